@@ -1,0 +1,32 @@
+# The paper V formation under actuator limits |v| <= 1.5 m/s, |w| <= 3 rad/s, with anti-windup.
+# Past t ~ 22 s the right arm would need more than 1.5 m/s in the left turn, so the run stops at 20 s.
+duration: 20.0              # s: with |v| <= 1.5 m/s the V is feasible until t ~ 22 s (docs/control.md)
+feedback: state             # state | output
+leader:
+  name: leader
+  pose: [0.3, 0.5, 100.0]   # x [m], y [m], heading [deg]
+  trajectory: {type: paper_sine}   # v0 = 1 + sin(0.005 pi t), w0 = 0.1 sin(0.02 pi t)
+followers:
+  - {name: f1, parent: leader, separation: 1.0, bearing: 240.0, pose: [2.5666, -1.7, 90.0]}
+  - {name: f2, parent: leader, separation: 2.0, bearing: 120.0, pose: [1.5, 3.0, 0.0]}
+  - {name: f3, parent: f1, separation: 1.0, bearing: 240.0, pose: [-0.5331, -2.5026, 45.0]}
+  - {name: f4, parent: f2, separation: 2.0, bearing: 120.0, pose: [-1.1356, 1.1, 30.0]}
+controller:
+  type: ism                 # ism (paper, body frame) | ism_world | desai (baseline)
+  offset: 0.6               # d [m], offset point ahead of the axle
+  k: [8.0, 8.0]             # K = diag(k1, k2) [1/s]
+  switching_gain: 0.11      # a [m/s] > sup |eta|
+  boundary_layer: 0.05      # eps [m]
+  reaching_gain: 20.0       # q [1/s]; 0 = the paper's law (tuned for 100 Hz sampling: docs/control.md)
+  damping: 0.05             # delta [m], damped inverse of G near ex = -d
+  anti_windup_tau: 0.05     # s, used only when limits clip the command
+  rate: 100.0               # Hz
+observer:                   # used when feedback: output
+  type: extended            # extended (HGO on the error, poses only) | parent_velocity (HGO on the parent)
+  epsilon: 0.01             # s, observer time scale (poles at -1/epsilon)
+limits: {v_max: 1.5, w_max: 3.0}   # m/s, rad/s; anti-windup engages while clipped
+disturbance: {type: paper, robots: followers}
+noise: {position_std: 0.0, heading_std: 0.0, seed: 1}   # m, deg
+simulation: {plant_dt: 0.001, publish_rate: 100.0}    # s, Hz
+watchdog: {cmd_timeout: 0.5, parent_timeout: 0.5}     # s
+recording: {enabled: true, exclude: ''}

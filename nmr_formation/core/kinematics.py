@@ -1,0 +1,134 @@
+"""Kinematic unicycle x' = v cos th, y' = v sin th, th' = w, with limits, slip disturbance and noise.
+
+The plant integrator is classical RK4 at a fixed step.  Between two control samples the inputs (v, w) are
+held (zero-order hold) and the only other input is the slip disturbance, which moves the position but not
+the heading.  So th(t) = th0 + w (t - t0) exactly (RK4 is exact for it), the position equations do not feed
+back into th, and an RK4 step reduces to Simpson's rule on a known function of time:
+
+    p(t+h) = p(t) + h/6 (f(t) + 4 f(t+h/2) + f(t+h)),   f(t) = v h(th(t)) + slip(t, th(t)).
+
+`integrate_held` evaluates exactly those RK4 steps, vectorised over all robots and all sub-steps of the hold
+interval, which is what makes a 30 s, 5-robot run at a 1 ms step cheap.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+TWO_PI = 2.0 * math.pi
+
+
+def wrap(angle):
+    """Map an angle (float or numpy array) to [-pi, pi)."""
+    return (angle + math.pi) % TWO_PI - math.pi
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Actuator limits |v| <= v_max [m/s], |w| <= w_max [rad/s]; inf means unlimited."""
+    v_max: float = math.inf
+    w_max: float = math.inf
+
+    @property
+    def active(self) -> bool:
+        return math.isfinite(self.v_max) or math.isfinite(self.w_max)
+
+    def clip(self, v: float, w: float) -> tuple[float, float, bool]:
+        """Clip (v, w); also say whether anything was clipped."""
+        vc = min(max(v, -self.v_max), self.v_max)
+        wc = min(max(w, -self.w_max), self.w_max)
+        return vc, wc, (vc != v or wc != w)
+
+
+def paper_disturbance(t):
+    """The paper's additive disturbance eta(t) = (0.01/(2+t), 0.01/(1 + 1/(t+1))) (section 4.4.2).
+
+    The second component equals 0.01 (t+1)/(t+2), which tends to 0.01 and does not vanish.  Both stay
+    below the switching gain a = 0.11, as the design needs.
+    """
+    t = np.asarray(t, dtype=float)
+    return np.stack([0.01 / (2.0 + t), 0.01 * (t + 1.0) / (t + 2.0)], axis=-1)
+
+
+def no_disturbance(t):
+    t = np.asarray(t, dtype=float)
+    return np.zeros(t.shape + (2,))
+
+
+DISTURBANCES = {'paper': paper_disturbance, 'none': no_disturbance}
+
+
+def unicycle_rhs(state, v, w, eta=(0.0, 0.0)):
+    """Time derivative of [x, y, th] with body-frame slip eta entering as p' += -R(th) eta.
+
+    The sign makes a follower's own offset-point error receive exactly +eta (see docs/control.md).
+    """
+    x, y, th = state
+    c, s = math.cos(th), math.sin(th)
+    ex, ey = eta
+    return np.array([v * c - (c * ex - s * ey), v * s - (s * ex + c * ey), w])
+
+
+def rk4_step(f, t: float, x: np.ndarray, h: float) -> np.ndarray:
+    """One classical Runge-Kutta 4 step of x' = f(t, x)."""
+    k1 = f(t, x)
+    k2 = f(t + h / 2, x + h / 2 * k1)
+    k3 = f(t + h / 2, x + h / 2 * k2)
+    k4 = f(t + h, x + h * k3)
+    return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def integrate_held(states: np.ndarray, v: np.ndarray, w: np.ndarray, t0: float, interval: float,
+                   dt: float, disturbance=None, disturbed: np.ndarray | None = None) -> np.ndarray:
+    """Advance N robots over one hold interval with RK4 sub-steps of (about) `dt`.
+
+    states: (N, 3) [x, y, th]; v, w: (N,) held inputs; disturbance(t) -> (..., 2) body-frame slip applied to
+    the robots where `disturbed` is True.  Returns the new (N, 3) states (th not wrapped).
+    """
+    n_sub = max(1, int(round(interval / dt)))
+    h = interval / n_sub
+    # times of the RK4 stages: t0 + k h/2, k = 0 .. 2 n_sub
+    tau = np.arange(2 * n_sub + 1) * (h / 2)
+    th = states[:, 2:3] + w[:, None] * tau[None, :]              # (N, 2n+1), exact
+    c, s = np.cos(th), np.sin(th)
+    fx = v[:, None] * c
+    fy = v[:, None] * s
+    if disturbance is not None and disturbed is not None and disturbed.any():
+        eta = disturbance(t0 + tau)                              # (2n+1, 2)
+        mask = disturbed[:, None].astype(float)
+        fx = fx - mask * (c * eta[:, 0] - s * eta[:, 1])
+        fy = fy - mask * (s * eta[:, 0] + c * eta[:, 1])
+    # Simpson weights 1, 4, 2, 4, ..., 2, 4, 1 (times h/6) == n_sub RK4 steps
+    weights = np.full(2 * n_sub + 1, 2.0)
+    weights[1::2] = 4.0
+    weights[0] = weights[-1] = 1.0
+    weights *= h / 6
+    out = states.copy()
+    out[:, 0] += fx @ weights
+    out[:, 1] += fy @ weights
+    out[:, 2] += w * interval
+    return out
+
+
+@dataclass
+class MeasurementNoise:
+    """Additive Gaussian noise on measured poses (seeded, so runs repeat)."""
+    position_std: float = 0.0      # m
+    heading_std: float = 0.0       # rad
+    seed: int = 0
+
+    def __post_init__(self):
+        self._rng = np.random.default_rng(self.seed)
+
+    @property
+    def active(self) -> bool:
+        return self.position_std > 0.0 or self.heading_std > 0.0
+
+    def apply(self, pose):
+        if not self.active:
+            return tuple(pose)
+        n = self._rng.standard_normal(3)
+        return (pose[0] + self.position_std * n[0], pose[1] + self.position_std * n[1],
+                pose[2] + self.heading_std * n[2])

@@ -1,0 +1,120 @@
+"""High-gain observers for output feedback from position-only measurements (paper section 5, redone).
+
+The paper's Eq. 48 copies the error model, uses exactly the parent velocities that are not measured, and
+corrects a measured signal: it estimates nothing.  Two Khalil-style observers replace it
+(docs/control.md section 4):
+
+* `ParentVelocityObserver` (HGO-A): a second-order HGO per measured parent coordinate q in {x_i, y_i, th_i}
+  (th unwrapped),  q^' = p^ + (a1/eps)(q - q^),  p^' = (a2/eps^2)(q - q^);  then
+  v_i^ = sat(p^_x cos th_i + p^_y sin th_i),  w_i^ = sat(p^_th).
+* `ExtendedErrorObserver` (HGO-B, Freidovich-Khalil): per error channel k in {x, y}, the lumped unknown
+  sigma = F(v_i, w_i, eth) + eta is an extended state,
+  e^' = sigma^ + (G u)_k + (a1/eps)(e - e^),  sigma^' = (a2/eps^2)(e - e^).  Needs only poses and the
+  follower's own applied input.
+
+Discretisation.  Between samples of period T the measurement and the known input are held, and each
+channel is the linear system x' = M x + l y + b_in b with M = [[-a1/eps, 1], [-a2/eps^2, 0]].  With the
+double pole (a1, a2) = (2, 1), M = -I/eps + N with N nilpotent (N^2 = 0), so the exact discrete map is
+    Phi = e^{-T/eps} (I + N T),   Psi = int_0^T e^{M tau} dtau = c0 I + c1 N,
+    c0 = eps (1 - e^{-T/eps}),   c1 = eps^2 (1 - e^{-T/eps} (1 + T/eps)),
+    x+ = Phi x + Psi (l y + b_in b).
+Its eigenvalue e^{-T/eps} lies in (0, 1) for every T > 0 and eps > 0, so the observer is stable at any
+sampling rate a node runs at (forward Euler would need T < eps).  Initialisation q^(0) = q(0), p^(0) = 0
+avoids peaking.
+"""
+from __future__ import annotations
+
+import math
+
+
+def _clip(x: float, bound: float) -> float:
+    return -bound if x < -bound else (bound if x > bound else x)
+
+
+class DiscreteHGO:
+    """One channel of a second-order high-gain observer with poles (s + 1/eps)^2, exactly discretised."""
+
+    def __init__(self, eps: float):
+        if not eps > 0:
+            raise ValueError('observer eps must be > 0')
+        self.eps = eps
+        self.q_hat = 0.0
+        self.p_hat = 0.0
+        self._T = None
+
+    def reset(self, y0: float) -> None:
+        self.q_hat, self.p_hat = y0, 0.0
+
+    def _coefficients(self, T: float):
+        eps = self.eps
+        lam = 1.0 / eps
+        decay = math.exp(-T * lam)
+        # N = [[-lam, 1], [-lam^2, lam]]
+        phi = (decay * (1 - lam * T), decay * T, -decay * lam * lam * T, decay * (1 + lam * T))
+        c0 = eps * (1 - decay)
+        c1 = eps * eps * (1 - decay * (1 + T * lam))
+        psi = (c0 - c1 * lam, c1, -c1 * lam * lam, c0 + c1 * lam)
+        l1, l2 = 2.0 * lam, lam * lam
+        return phi, psi, l1, l2
+
+    def update(self, y: float, T: float, known_input: float = 0.0) -> tuple[float, float]:
+        """Advance by T with measurement y held and known input b entering q^'; returns (q^, p^)."""
+        if T != self._T:
+            self._coef, self._T = self._coefficients(T), T
+        (f11, f12, f21, f22), (g11, g12, g21, g22), l1, l2 = self._coef
+        u1, u2 = l1 * y + known_input, l2 * y
+        q, p = self.q_hat, self.p_hat
+        self.q_hat = f11 * q + f12 * p + g11 * u1 + g12 * u2
+        self.p_hat = f21 * q + f22 * p + g21 * u1 + g22 * u2
+        return self.q_hat, self.p_hat
+
+
+class ParentVelocityObserver:
+    """HGO-A: estimates the parent's (v_i, w_i) from its measured pose alone."""
+
+    def __init__(self, eps: float = 0.01, v_bound: float = 100.0, w_bound: float = 100.0):
+        self.channels = [DiscreteHGO(eps) for _ in range(3)]
+        self.v_bound, self.w_bound = v_bound, w_bound
+        self._th_unwrapped = None
+        self.initialized = False
+
+    def _unwrap(self, th: float) -> float:
+        if self._th_unwrapped is None:
+            self._th_unwrapped = th
+        else:
+            self._th_unwrapped += math.remainder(th - self._th_unwrapped, 2 * math.pi)
+        return self._th_unwrapped
+
+    def update(self, parent_pose, T: float) -> tuple[float, float]:
+        x, y, th = parent_pose
+        thu = self._unwrap(th)
+        if not self.initialized:
+            for ch, q in zip(self.channels, (x, y, thu)):
+                ch.reset(q)
+            self.initialized = True
+            return 0.0, 0.0
+        _, px = self.channels[0].update(x, T)
+        _, py = self.channels[1].update(y, T)
+        _, pth = self.channels[2].update(thu, T)
+        v = px * math.cos(th) + py * math.sin(th)
+        return _clip(v, self.v_bound), _clip(pth, self.w_bound)
+
+
+class ExtendedErrorObserver:
+    """HGO-B: estimates sigma = F + eta in e' = sigma + G(e) u from the measured error and own input."""
+
+    def __init__(self, eps: float = 0.01, bound: float = 300.0):
+        self.channels = [DiscreteHGO(eps), DiscreteHGO(eps)]
+        self.bound = bound
+        self.initialized = False
+
+    def update(self, error, known_input, T: float) -> tuple[float, float]:
+        """error = (ex, ey, ...) measured now; known_input = G(e) u applied over the last interval."""
+        if not self.initialized:
+            self.channels[0].reset(error[0])
+            self.channels[1].reset(error[1])
+            self.initialized = True
+            return 0.0, 0.0
+        _, sx = self.channels[0].update(error[0], T, known_input[0])
+        _, sy = self.channels[1].update(error[1], T, known_input[1])
+        return _clip(sx, self.bound), _clip(sy, self.bound)

@@ -1,0 +1,76 @@
+"""Point stabilisation of the unicycle by sliding mode on the chained form (paper section 3.1, corrected).
+
+Chained form (paper Eq. 4, correct as printed):
+    x0 = th,  x1 = x sin th - y cos th,  x2 = x cos th + y sin th,  u0 = w,  u1 = v
+    x0' = u0,  x1' = x2 u0,  x2' = u1 - x1 u0
+Law (docs/control.md section 1 derives it; the paper's Eq. 15-16 do not stabilise):
+    u0 = -k0 clip(x0, +-eps0)             |w| <= k0 eps0 by construction
+    s  = x2 + lam x1/u0                   lam > k0 so that x2 = -lam x1/u0 decays on s = 0
+    u1 = x1 u0 - lam x2 - lam k0 chi x1/u0 - a sat(s/phi),   chi = 1 if |x0| <= eps0 else 0
+which makes s' = -a sat(s/phi) (plus any matched disturbance, dominated by a).
+Guards: an open-loop "kick" rotation when x0(0) ~ 0 with p != 0 (Brockett: w = 0 would freeze), and a
+dead-band that stops the robot on arrival.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .kinematics import wrap
+
+
+def sat(x: float) -> float:
+    return -1.0 if x < -1.0 else (1.0 if x > 1.0 else x)
+
+
+def chained_form(x: float, y: float, th: float) -> tuple[float, float, float]:
+    """(x0, x1, x2) of a pose; x1^2 + x2^2 = x^2 + y^2."""
+    c, s = math.cos(th), math.sin(th)
+    return wrap(th), x * s - y * c, x * c + y * s
+
+
+@dataclass
+class StabilizerGains:
+    k0: float = 5.0          # 1/s, heading rate gain
+    eps0: float = 0.5        # rad, heading saturation: |w| <= k0 eps0
+    lam: float = 6.0         # 1/s, sliding-surface slope, must exceed k0
+    a: float = 6.0           # m/s, switching gain
+    phi: float = 0.05        # m, boundary layer
+    kick_threshold: float = 1e-3   # rad: below this |x0| with p != 0, rotate open-loop first
+    arrive_position: float = 1e-9  # m: dead-band
+    arrive_heading: float = 1e-9   # rad
+
+
+class ChainedFormSMC:
+    """Sliding-mode point stabiliser to the origin (0, 0, 0).  Call with a pose, get (v, w, s)."""
+
+    def __init__(self, gains: StabilizerGains | None = None):
+        self.g = gains or StabilizerGains()
+        if self.g.lam <= self.g.k0:
+            raise ValueError(f'lam = {self.g.lam} must exceed k0 = {self.g.k0} (else x2 diverges on s = 0)')
+        self.kicking = False
+        self._started = False
+
+    def reset(self) -> None:
+        self.kicking = False
+        self._started = False
+
+    def __call__(self, x: float, y: float, th: float) -> tuple[float, float, float]:
+        g = self.g
+        x0, x1, x2 = chained_form(x, y, th)
+        p = math.hypot(x, y)
+        if not self._started:
+            self._started = True
+            self.kicking = abs(x0) < g.kick_threshold and p > g.arrive_position
+        if self.kicking:
+            if abs(x0) < g.eps0:
+                return 0.0, g.k0 * g.eps0, math.nan
+            self.kicking = False
+        if p < g.arrive_position and abs(x0) < g.arrive_heading or x0 == 0.0:
+            return 0.0, 0.0, 0.0
+        u0 = -g.k0 * min(max(x0, -g.eps0), g.eps0)
+        chi = 1.0 if abs(x0) <= g.eps0 else 0.0
+        ratio = x1 / u0
+        s = x2 + g.lam * ratio
+        u1 = x1 * u0 - g.lam * x2 - g.lam * g.k0 * chi * ratio - g.a * sat(s / g.phi)
+        return u1, u0, s

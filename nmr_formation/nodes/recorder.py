@@ -1,0 +1,188 @@
+"""Recorder node: writes every topic to a rosbag2-compatible MCAP file, like ``ros2 bag record -a``.
+
+Every ``DISCOVERY_PERIOD`` seconds the node looks at the ROS graph and subscribes, raw
+(CDR bytes, no deserialization), to each new topic that has a publisher and passes the
+filters.  The subscription asks for reliable / transient-local delivery only when every
+publisher offers it (as rosbag2 does), and the publishers' offered QoS profiles and the
+type hash go into the channel metadata.  A message's log time is its reception time and
+its publish time the publisher's source timestamp.
+
+Parameters:
+
+* ``output`` (string): path of the .mcap file; default ``rosbag2_<date>-<time>.mcap``.
+* ``topics`` (string array): record only these topics; empty (default) = all topics.
+* ``exclude`` (string): regex (searched) of topics not to record; default
+  ``^/(rosout|parameter_events)$``; set it to '' to record those too.
+* ``include_hidden`` (bool, false): also record hidden topics (a name part starting with _).
+
+The file is finalized on SIGINT / SIGTERM (both end ``rclpy.spin`` with an
+``ExternalShutdownException`` in Jazzy) and stays readable up to the last ~0.5 s if the
+process is killed outright.
+"""
+import datetime
+import functools
+import os
+import re
+import time
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+
+from nmr_formation.bag import BagError, BagWriter, load_message_class, qos_profiles_yaml
+
+DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
+DISCOVERY_PERIOD = 0.2  # s between looks at the graph
+FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
+QUEUE_DEPTH = 100  # subscription history depth
+
+
+def default_output() -> str:
+    """rosbag2-style file name from the current local time."""
+    return datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S.mcap')
+
+
+def request_qos(publishers) -> QoSProfile:
+    """Subscription QoS compatible with every publisher (rosbag2's adapt_request_to_offers)."""
+    offers = [p.qos_profile for p in publishers]
+    reliable = bool(offers) and all(q.reliability == ReliabilityPolicy.RELIABLE for q in offers)
+    latched = bool(offers) and all(
+        q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offers)
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+        reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+
+
+def publishers_type_hash(publishers) -> str:
+    """The RIHS01 type hash the publishers announce, or '' when none is valid."""
+    for publisher in publishers:
+        text = str(getattr(publisher, 'topic_type_hash', ''))
+        if text.startswith('RIHS'):
+            return text
+    return ''
+
+
+class Recorder(Node):
+    """Subscribe to the graph's topics and write their messages to an MCAP bag."""
+
+    def __init__(self, node_name: str = 'recorder', **kwargs):
+        super().__init__(node_name, **kwargs)
+        self._declare_parameters()
+        self.output = self.get_parameter('output').value or default_output()
+        self._topics = {self._absolute(t) for t in self.get_parameter('topics').value or []}
+        exclude = self.get_parameter('exclude').value
+        self._exclude = re.compile(exclude) if exclude else None
+        self._include_hidden = bool(self.get_parameter('include_hidden').value)
+        self.counts = {}
+        self._recorded = {}  # topic -> subscription
+        self._skipped = set()  # topics that cannot be recorded
+        self._bag = self._open_bag(self.output)
+        self._closed = False
+        self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover)
+        self._flush_timer = self.create_timer(FLUSH_PERIOD, self._bag.flush)
+        self.get_logger().info(f'Recording to {self.output}')
+
+    # -- setup
+
+    def _declare_parameters(self) -> None:
+        self.declare_parameter('output', '', ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING, description='path of the .mcap file to write'))
+        self.declare_parameter('topics', [], ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING_ARRAY,
+            description='topics to record; empty = all'))
+        self.declare_parameter('exclude', DEFAULT_EXCLUDE, ParameterDescriptor(
+            type=ParameterType.PARAMETER_STRING,
+            description='regex of topics not to record (searched in the name)'))
+        self.declare_parameter('include_hidden', False, ParameterDescriptor(
+            type=ParameterType.PARAMETER_BOOL, description='also record hidden topics'))
+
+    def _open_bag(self, path: str) -> BagWriter:
+        directory = os.path.dirname(os.path.abspath(path))
+        os.makedirs(directory, exist_ok=True)
+        if os.path.exists(path):
+            self.get_logger().warning(f'{path} exists and will be overwritten')
+        return BagWriter(path)
+
+    def _absolute(self, topic: str) -> str:
+        return topic if topic.startswith('/') else self.resolve_topic_name(topic)
+
+    # -- discovery
+
+    def _selected(self, topic: str) -> bool:
+        if self._topics:
+            return topic in self._topics
+        if not self._include_hidden and topic_or_service_is_hidden(topic):
+            return False
+        return not (self._exclude and self._exclude.search(topic))
+
+    def _discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._recorded or topic in self._skipped or not self._selected(topic):
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if publishers:
+                self._start_recording(topic, types, publishers)
+
+    def _start_recording(self, topic: str, types, publishers) -> None:
+        type_name = types[0]
+        if len(types) > 1:
+            self.get_logger().warning(f'{topic} has several types {types}; recording {type_name}')
+        try:
+            msg_class = load_message_class(type_name)
+            self._bag.add_topic(topic, type_name, qos_profiles_yaml(
+                [p.qos_profile for p in publishers]), publishers_type_hash(publishers))
+        except BagError as err:
+            self._skipped.add(topic)
+            self.get_logger().warning(f'not recording {topic}: {err}')
+            return
+        self.counts[topic] = 0
+        self._recorded[topic] = self.create_subscription(
+            msg_class, topic, functools.partial(self._on_message, topic),
+            request_qos(publishers), raw=True)
+        self.get_logger().info(f'Subscribed to topic {topic} [{type_name}]')
+
+    # -- recording
+
+    def _on_message(self, topic: str, data: bytes, info) -> None:
+        log_ns = info.get('received_timestamp') or time.time_ns()
+        publish_ns = info.get('source_timestamp') or log_ns
+        self._bag.write(topic, data, log_ns, publish_ns)
+        self.counts[topic] += 1
+
+    def close(self) -> None:
+        """Stop recording and finalize the bag (summary, metadata); idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for timer in (self._discovery_timer, self._flush_timer):
+            self.destroy_timer(timer)
+        for subscription in self._recorded.values():
+            self.destroy_subscription(subscription)
+        self._bag.close()
+        # After rclpy shutdown the node's logger can no longer publish to /rosout.
+        logger = self.get_logger() if self.context.ok() else self.get_logger().get_child('bag')
+        logger.info(f'Finalized {self.output}: {sum(self.counts.values())} messages '
+                    f'on {len(self.counts)} topics')
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = Recorder()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

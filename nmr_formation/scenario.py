@@ -1,0 +1,453 @@
+"""The scenario file: one YAML says everything about a run.  Loading validates it completely.
+
+A bad file raises `ScenarioError` with the field at fault and what to do; the CLI prints it on one line and
+exits 2 before anything starts.  Degrees appear only here: poses' headings, bearings and heading noise are
+written in degrees and converted to radians once, in this module.  Everything after it is SI and radians.
+"""
+from __future__ import annotations
+
+import difflib
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .core.formation import FormationGains, Geometry
+from .core.graph import FormationGraph, GraphError
+from .core.kinematics import Limits
+from .core.stabilization import StabilizerGains
+from .core.tracking import TrackerGains
+from .core.trajectories import TRAJECTORIES
+
+ROS_NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]*$')
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot run.  str() is one line: '<field>: <what is wrong>'."""
+
+    def __init__(self, field_name: str, message: str, path: str | None = None):
+        self.field, self.message, self.path = field_name, message, path
+        super().__init__(self.line())
+
+    def line(self) -> str:
+        where = f'{self.path}: ' if self.path else ''
+        return f'{where}{self.field}: {self.message}' if self.field else f'{where}{self.message}'
+
+
+# -- the schema --------------------------------------------------------------------------------------------
+# Each section lists its keys with defaults; `None` as a default means "required".  Checkers below turn raw
+# YAML values into typed ones or raise ScenarioError naming the field.
+
+TOP_KEYS = ['task', 'duration', 'feedback', 'leader', 'followers', 'robot', 'reference', 'controller',
+            'observer', 'stabilizer', 'tracker', 'limits', 'disturbance', 'noise', 'simulation', 'watchdog',
+            'recording']
+TASKS = ('formation', 'stabilization', 'tracking')
+FEEDBACKS = ('state', 'output')
+CONTROLLERS = ('ism', 'ism_world', 'desai')
+OBSERVERS = ('extended', 'parent_velocity')
+DISTURBANCES = ('paper', 'none')
+
+SECTION_DEFAULTS = {
+    'controller': {'type': 'ism', 'offset': 0.6, 'k': [8.0, 8.0], 'switching_gain': 0.11,
+                   'boundary_layer': 0.05, 'reaching_gain': 20.0, 'damping': 0.05, 'anti_windup_tau': 0.05,
+                   'desai_k': [8.0, 8.0], 'rate': 100.0},
+    'observer': {'type': 'extended', 'epsilon': 0.01, 'estimate_bound': None},
+    'stabilizer': {'k0': 5.0, 'eps0': 0.5, 'lam': 6.0, 'a': 6.0, 'phi': 0.05, 'rate': 100.0},
+    'tracker': {'k1': 8.0, 'k2': 8.0, 'phi': 1.0, 'd_min': 0.5, 'rate': 100.0},
+    'limits': {'v_max': None, 'w_max': None},
+    'disturbance': {'type': 'paper', 'robots': 'followers'},
+    'noise': {'position_std': 0.0, 'heading_std': 0.0, 'seed': 1},
+    'simulation': {'plant_dt': 0.001, 'publish_rate': 100.0},
+    'watchdog': {'cmd_timeout': 0.5, 'parent_timeout': 0.5},
+    'recording': {'enabled': True, 'exclude': ''},
+}
+ROBOT_KEYS = ['name', 'pose']
+LEADER_KEYS = ['name', 'pose', 'trajectory']
+FOLLOWER_KEYS = ['name', 'parent', 'separation', 'bearing', 'pose']
+REFERENCE_KEYS = ['pose', 'trajectory']
+TRAJECTORY_KEYS = {'paper_sine': ['literal'], 'circle': ['v', 'w'], 'line': ['v'],
+                   'figure_eight': ['a', 'period']}
+
+
+def _did_you_mean(key: str, allowed) -> str:
+    close = difflib.get_close_matches(str(key), list(allowed), n=1, cutoff=0.6)
+    hint = f"; did you mean '{close[0]}'?" if close else ''
+    return f"unknown key '{key}'{hint} (allowed: {', '.join(allowed)})"
+
+
+def _check_keys(mapping, allowed, where: str) -> None:
+    for key in mapping:
+        if key not in allowed:
+            raise ScenarioError(f'{where}.{key}' if where else str(key), _did_you_mean(key, allowed))
+
+
+def _mapping(value, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise ScenarioError(where, f'must be a mapping (key: value ...), got {type(value).__name__}')
+    return value
+
+
+def _number(value, where: str, *, positive=False, nonneg=False, allow_inf=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(where, f'must be a number, got {value!r}')
+    x = float(value)
+    if math.isnan(x) or (math.isinf(x) and not allow_inf):
+        raise ScenarioError(where, f'must be finite, got {value!r}')
+    if positive and not x > 0:
+        raise ScenarioError(where, f'must be > 0, got {value!r}')
+    if nonneg and x < 0:
+        raise ScenarioError(where, f'must be >= 0, got {value!r}')
+    return x
+
+
+def _integer(value, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ScenarioError(where, f'must be an integer, got {value!r}')
+    return value
+
+
+def _boolean(value, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise ScenarioError(where, f'must be true or false, got {value!r}')
+    return value
+
+
+def _choice(value, choices, where: str) -> str:
+    if value not in choices:
+        raise ScenarioError(where, f"must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def _name(value, where: str) -> str:
+    if not isinstance(value, str) or not ROS_NAME.match(value) or '__' in value or value.endswith('_'):
+        raise ScenarioError(where, f'{value!r} is not a valid ROS name: use letters, digits and single '
+                            'underscores, starting with a letter (e.g. f1, robot_2)')
+    return value
+
+
+def _pose(value, where: str) -> tuple[float, float, float]:
+    """[x m, y m, heading deg] -> (x, y, heading rad)."""
+    if not isinstance(value, (list, tuple)) or len(value) != 3:
+        raise ScenarioError(where, f'must be [x_m, y_m, heading_deg], got {value!r}')
+    x, y, deg = (_number(v, f'{where}[{i}]') for i, v in enumerate(value))
+    return x, y, math.radians(deg)
+
+
+def _pair(value, where: str, positive=True) -> tuple[float, float]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise ScenarioError(where, f'must be a pair [k1, k2], got {value!r}')
+    return tuple(_number(v, f'{where}[{i}]', positive=positive) for i, v in enumerate(value))
+
+
+def _section(raw: dict, name: str) -> dict:
+    """A section merged over its defaults, with unknown keys refused."""
+    given = raw.get(name)
+    if given is None:
+        given = {}
+    _mapping(given, name)
+    defaults = SECTION_DEFAULTS[name]
+    _check_keys(given, list(defaults), name)
+    return {**defaults, **given}
+
+
+def _trajectory(value, where: str) -> dict:
+    _mapping(value, where)
+    if 'type' not in value:
+        raise ScenarioError(f'{where}.type', f"missing; one of {', '.join(TRAJECTORIES)}")
+    kind = _choice(value['type'], list(TRAJECTORIES), f'{where}.type')
+    _check_keys(value, ['type'] + TRAJECTORY_KEYS[kind], where)
+    out = {'type': kind}
+    for key in TRAJECTORY_KEYS[kind]:
+        if key in value:
+            if key == 'literal':
+                out[key] = _boolean(value[key], f'{where}.{key}')
+            elif key in ('a', 'period'):
+                out[key] = _number(value[key], f'{where}.{key}', positive=True)
+            else:
+                out[key] = _number(value[key], f'{where}.{key}')
+    if kind == 'line' and out.get('v', 1.0) == 0.0:
+        raise ScenarioError(f'{where}.v', 'must be non-zero (a line needs motion)')
+    return out
+
+
+# -- the typed scenario ---------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Robot:
+    name: str
+    pose: tuple[float, float, float]            # x [m], y [m], heading [rad]
+    parent: str | None = None
+    geometry: Geometry | None = None            # followers only
+
+
+@dataclass
+class Scenario:
+    path: str
+    task: str
+    duration: float
+    feedback: str
+    robots: list[Robot]                         # leader (or the single robot) first, then followers parents-first
+    trajectory: dict | None                     # leader's (formation) or reference's (tracking)
+    reference_pose: tuple[float, float, float] | None
+    controller_type: str
+    formation_gains: FormationGains
+    control_rate: float
+    observer_type: str
+    observer_eps: float
+    observer_bound: float | None
+    stabilizer_gains: StabilizerGains
+    tracker_gains: TrackerGains
+    limits: Limits
+    disturbance: str
+    disturbed: tuple[str, ...]
+    noise_position_std: float
+    noise_heading_std: float                    # rad
+    noise_seed: int
+    plant_dt: float
+    publish_rate: float
+    cmd_timeout: float
+    parent_timeout: float
+    recording: dict
+    graph: FormationGraph | None
+    raw: dict = field(repr=False, default_factory=dict)
+
+    @property
+    def leader(self) -> Robot:
+        return self.robots[0]
+
+    @property
+    def followers(self) -> list[Robot]:
+        return self.robots[1:]
+
+    def robot(self, name: str) -> Robot:
+        return next(r for r in self.robots if r.name == name)
+
+    def with_overrides(self, feedback: str | None = None, duration: float | None = None) -> 'Scenario':
+        import dataclasses
+        changes = {}
+        if feedback is not None:
+            changes['feedback'] = _choice(feedback, FEEDBACKS, '--feedback')
+        if duration is not None:
+            changes['duration'] = _number(duration, '--duration', positive=True)
+        return dataclasses.replace(self, **changes)
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """SafeLoader that refuses a mapping with the same key twice (PyYAML silently keeps the last)."""
+
+
+def _construct_mapping(loader, node, deep=False):
+    seen = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node, deep=deep)
+        if key in seen:
+            raise ScenarioError(str(key), f'appears twice in the same mapping (line {key_node.start_mark.line + 1})')
+        seen.add(key)
+    return yaml.SafeLoader.construct_mapping(loader, node, deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+
+
+def load_scenario(path) -> Scenario:
+    """Read and validate a scenario file; raises ScenarioError (with `.path` set) on any problem."""
+    path = str(path)
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        raise ScenarioError('', 'no such file; give the path of a scenario YAML (e.g. config/v_formation.yaml)',
+                            path) from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise ScenarioError('', f'cannot read the file ({exc.__class__.__name__})', path) from None
+    try:
+        raw = yaml.load(text, Loader=_UniqueKeyLoader)
+    except ScenarioError as exc:
+        exc.path = path
+        raise ScenarioError(exc.field, exc.message, path) from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, 'problem_mark', None)
+        where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
+        problem = getattr(exc, 'problem', None) or 'invalid YAML'
+        raise ScenarioError('', f'YAML syntax error{where}: {problem}', path) from None
+    try:
+        return parse_scenario(raw, path)
+    except ScenarioError as exc:
+        raise ScenarioError(exc.field, exc.message, path) from None
+
+
+def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
+    """Validate an already-parsed YAML document."""
+    if raw is None:
+        raise ScenarioError('', 'the file is empty; a scenario needs at least duration and leader/followers '
+                            '(see config/v_formation.yaml)')
+    _mapping(raw, '(top level)')
+    _check_keys(raw, TOP_KEYS, '')
+    task = _choice(raw.get('task', 'formation'), TASKS, 'task')
+    if 'duration' not in raw:
+        raise ScenarioError('duration', 'missing; give the run length in seconds, e.g. duration: 30.0')
+    duration = _number(raw['duration'], 'duration', positive=True)
+    feedback = _choice(raw.get('feedback', 'state'), FEEDBACKS, 'feedback')
+
+    sections = {name: _section(raw, name) for name in SECTION_DEFAULTS}
+    robots, trajectory, reference_pose, graph = _robots(raw, task, sections['controller'])
+
+    c = sections['controller']
+    controller_type = _choice(c['type'], CONTROLLERS, 'controller.type')
+    gains = FormationGains(
+        k=_pair(c['k'], 'controller.k'),
+        a=_number(c['switching_gain'], 'controller.switching_gain', nonneg=True),
+        boundary_layer=_number(c['boundary_layer'], 'controller.boundary_layer', positive=True),
+        reaching=_number(c['reaching_gain'], 'controller.reaching_gain', nonneg=True),
+        damping=_number(c['damping'], 'controller.damping', nonneg=True),
+        anti_windup_tau=_number(c['anti_windup_tau'], 'controller.anti_windup_tau', positive=True),
+        desai_k=_pair(c['desai_k'], 'controller.desai_k'))
+    o = sections['observer']
+    observer_type = _choice(o['type'], OBSERVERS, 'observer.type')
+    if feedback == 'output' and observer_type == 'extended' and controller_type != 'ism':
+        raise ScenarioError('observer.type', f"the extended observer estimates the body-frame term of the "
+                            f"'ism' law; with controller.type {controller_type} use observer.type: "
+                            'parent_velocity')
+    if feedback == 'output' and task != 'formation':
+        raise ScenarioError('feedback', f'output feedback is for the formation task; {task} runs with '
+                            'feedback: state')
+    obs_bound = None if o['estimate_bound'] is None else _number(o['estimate_bound'], 'observer.estimate_bound',
+                                                                 positive=True)
+    lim = sections['limits']
+    limits = Limits(math.inf if lim['v_max'] is None else _number(lim['v_max'], 'limits.v_max', positive=True),
+                    math.inf if lim['w_max'] is None else _number(lim['w_max'], 'limits.w_max', positive=True))
+    dist = sections['disturbance']
+    disturbance = _choice(dist['type'], DISTURBANCES, 'disturbance.type')
+    disturbed = _disturbed(dist['robots'], robots, task)
+    n = sections['noise']
+    sim = sections['simulation']
+    plant_dt = _number(sim['plant_dt'], 'simulation.plant_dt', positive=True)
+    publish_rate = _number(sim['publish_rate'], 'simulation.publish_rate', positive=True)
+    rate_key = {'formation': 'controller', 'stabilization': 'stabilizer', 'tracking': 'tracker'}[task]
+    control_rate = _number(sections[rate_key]['rate'], f'{rate_key}.rate', positive=True)
+    if plant_dt > 1.0 / control_rate:
+        raise ScenarioError('simulation.plant_dt', f'{plant_dt} s is longer than the control period '
+                            f'{1.0 / control_rate:g} s; use a plant step at most the control period')
+    if duration * control_rate < 2:
+        raise ScenarioError('duration', f'{duration} s holds fewer than two control periods; make it longer')
+    s = sections['stabilizer']
+    stab = StabilizerGains(**{k: _number(s[k], f'stabilizer.{k}', positive=True)
+                              for k in ('k0', 'eps0', 'lam', 'a', 'phi')})
+    if stab.lam <= stab.k0:
+        raise ScenarioError('stabilizer.lam', f'must exceed stabilizer.k0 = {stab.k0} (else x2 diverges on '
+                            'the sliding surface)')
+    t = sections['tracker']
+    trk = TrackerGains(**{k: _number(t[k], f'tracker.{k}', positive=True) for k in ('k1', 'k2', 'phi', 'd_min')})
+    w = sections['watchdog']
+    rec = sections['recording']
+    if not isinstance(rec['exclude'], str):
+        raise ScenarioError('recording.exclude', f'must be a regular expression string, got {rec["exclude"]!r}')
+    try:
+        re.compile(rec['exclude'])
+    except re.error as exc:
+        raise ScenarioError('recording.exclude', f'is not a valid regular expression ({exc})') from None
+    return Scenario(
+        path=path, task=task, duration=duration, feedback=feedback, robots=robots, trajectory=trajectory,
+        reference_pose=reference_pose, controller_type=controller_type, formation_gains=gains,
+        control_rate=control_rate, observer_type=observer_type,
+        observer_eps=_number(o['epsilon'], 'observer.epsilon', positive=True), observer_bound=obs_bound,
+        stabilizer_gains=stab, tracker_gains=trk, limits=limits, disturbance=disturbance, disturbed=disturbed,
+        noise_position_std=_number(n['position_std'], 'noise.position_std', nonneg=True),
+        noise_heading_std=math.radians(_number(n['heading_std'], 'noise.heading_std', nonneg=True)),
+        noise_seed=_integer(n['seed'], 'noise.seed'), plant_dt=plant_dt, publish_rate=publish_rate,
+        cmd_timeout=_number(w['cmd_timeout'], 'watchdog.cmd_timeout', positive=True),
+        parent_timeout=_number(w['parent_timeout'], 'watchdog.parent_timeout', positive=True),
+        recording={'enabled': _boolean(rec['enabled'], 'recording.enabled'), 'exclude': rec['exclude']},
+        graph=graph, raw=raw)
+
+
+def _robots(raw, task, controller):
+    if task == 'formation':
+        for key in ('robot', 'reference'):
+            if key in raw:
+                raise ScenarioError(key, f"belongs to the stabilization/tracking tasks; a formation uses "
+                                    'leader and followers')
+        if 'leader' not in raw:
+            raise ScenarioError('leader', 'missing; a formation needs exactly one leader: '
+                                'leader: {name: leader, pose: [x, y, deg], trajectory: {type: paper_sine}}')
+        if isinstance(raw['leader'], list):
+            raise ScenarioError('leader', f"a formation has exactly one leader, got a list of "
+                                f"{len(raw['leader'])}; make the others followers with a parent")
+        lead = _mapping(raw['leader'], 'leader')
+        _check_keys(lead, LEADER_KEYS, 'leader')
+        for key in LEADER_KEYS:
+            if key not in lead:
+                raise ScenarioError(f'leader.{key}', 'missing')
+        leader = Robot(_name(lead['name'], 'leader.name'), _pose(lead['pose'], 'leader.pose'))
+        trajectory = _trajectory(lead['trajectory'], 'leader.trajectory')
+        followers_raw = raw.get('followers')
+        if not isinstance(followers_raw, list) or not followers_raw:
+            raise ScenarioError('followers', 'must be a non-empty list of {name, parent, separation, bearing, '
+                                'pose}')
+        offset = _number(controller['offset'], 'controller.offset', positive=True)
+        names = [leader.name]
+        followers = []
+        for i, f in enumerate(followers_raw):
+            where = f'followers[{i}]'
+            _mapping(f, where)
+            _check_keys(f, FOLLOWER_KEYS, where)
+            for key in FOLLOWER_KEYS:
+                if key not in f or (key == 'parent' and f[key] is None):
+                    hint = ('; only the leader has no parent' if key == 'parent' else '')
+                    raise ScenarioError(f'{where}.{key}', f'missing{hint}')
+            name = _name(f['name'], f'{where}.name')
+            if name in names:
+                raise ScenarioError(f'{where}.name', f"duplicate robot name '{name}'; names must be unique")
+            names.append(name)
+            parent = _name(f['parent'], f'{where}.parent')
+            geom = Geometry(_number(f['separation'], f'{where}.separation', positive=True),
+                            math.radians(_number(f['bearing'], f'{where}.bearing')), offset)
+            followers.append(Robot(name, _pose(f['pose'], f'{where}.pose'), parent, geom))
+        try:
+            graph = FormationGraph(leader.name, {f.name: f.parent for f in followers})
+        except GraphError as exc:
+            raise ScenarioError(exc.field, str(exc)) from None
+        by_name = {f.name: f for f in followers}
+        return [leader] + [by_name[n] for n in graph.order], trajectory, None, graph
+    for key in ('leader', 'followers'):
+        if key in raw:
+            raise ScenarioError(key, f'a {task} scenario drives one robot: use robot: {{name, pose}}')
+    if 'robot' not in raw:
+        raise ScenarioError('robot', f'missing; a {task} scenario needs robot: {{name: robot, pose: [x, y, deg]}}')
+    rb = _mapping(raw['robot'], 'robot')
+    _check_keys(rb, ROBOT_KEYS, 'robot')
+    for key in ROBOT_KEYS:
+        if key not in rb:
+            raise ScenarioError(f'robot.{key}', 'missing')
+    robot = Robot(_name(rb['name'], 'robot.name'), _pose(rb['pose'], 'robot.pose'))
+    if task == 'stabilization':
+        if 'reference' in raw:
+            raise ScenarioError('reference', 'a stabilization scenario drives the robot to the origin; '
+                                'reference belongs to task: tracking')
+        return [robot], None, None, None
+    ref = _mapping(raw.get('reference'), 'reference') if 'reference' in raw else None
+    if ref is None:
+        raise ScenarioError('reference', 'missing; tracking needs reference: {pose: [x, y, deg], trajectory: '
+                            '{type: circle, v: 1.0, w: 0.5}}')
+    _check_keys(ref, REFERENCE_KEYS, 'reference')
+    for key in REFERENCE_KEYS:
+        if key not in ref:
+            raise ScenarioError(f'reference.{key}', 'missing')
+    return [robot], _trajectory(ref['trajectory'], 'reference.trajectory'), _pose(ref['pose'], 'reference.pose'), None
+
+
+def _disturbed(value, robots, task) -> tuple[str, ...]:
+    names = [r.name for r in robots]
+    if value == 'followers':
+        return tuple(names[1:]) if task == 'formation' else tuple(names)
+    if value == 'all':
+        return tuple(names)
+    if value == 'none':
+        return ()
+    if isinstance(value, list):
+        for i, n in enumerate(value):
+            if n not in names:
+                raise ScenarioError(f'disturbance.robots[{i}]', f"unknown robot {n!r} (robots: {', '.join(names)})")
+        return tuple(value)
+    raise ScenarioError('disturbance.robots', f"must be followers, all, none or a list of robot names, got {value!r}")

@@ -1,0 +1,220 @@
+"""Headless lockstep simulator: the reference every distributed ROS run is checked against.
+
+Timing is the nodes' timing.  The plant integrates with RK4 at `simulation.plant_dt`; controllers and
+observers run sampled at `controller.rate` with zero-order hold.  At each sample t_k every follower sees
+the poses at t_k (with measurement noise, if any) and, in state feedback, its parent's *applied* velocity
+over the last interval (what the parent's odometry reports at t_k); the new commands are then held over
+[t_k, t_k + T].  The same core objects run inside the ROS nodes.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .core.formation import FormationController, input_term
+from .core.kinematics import DISTURBANCES, MeasurementNoise, integrate_held
+from .core.metrics import build_summary
+from .core.observer import ExtendedErrorObserver, ParentVelocityObserver
+from .core.stabilization import ChainedFormSMC
+from .core.tracking import SlidingModeTracker
+from .core.trajectories import make_trajectory
+from .scenario import Scenario
+
+
+@dataclass
+class SimResult:
+    t: np.ndarray
+    columns: dict            # name -> np.ndarray, in column order
+    summary: dict
+
+
+def observer_bounds(scn: Scenario) -> tuple[float, float, float]:
+    """(v, w, sigma) saturation of the observers' estimates: 1.2 x the actuator limits when there are any."""
+    lim = scn.limits
+    v_b = scn.observer_bound or (1.2 * lim.v_max if math.isfinite(lim.v_max) else 100.0)
+    w_b = scn.observer_bound or (1.2 * lim.w_max if math.isfinite(lim.w_max) else 100.0)
+    if scn.observer_bound:
+        s_b = scn.observer_bound
+    elif lim.active and math.isfinite(lim.v_max) and math.isfinite(lim.w_max):
+        s_b = 1.2 * (lim.v_max + 2 * lim.w_max) + 0.05
+    else:
+        s_b = 300.0
+    return v_b, w_b, s_b
+
+
+def make_controller(scn: Scenario, robot) -> FormationController:
+    return FormationController(robot.geometry, scn.formation_gains, scn.controller_type, scn.limits)
+
+
+def make_observer(scn: Scenario):
+    v_b, w_b, s_b = observer_bounds(scn)
+    if scn.observer_type == 'extended':
+        return ExtendedErrorObserver(scn.observer_eps, s_b)
+    return ParentVelocityObserver(scn.observer_eps, v_b, w_b)
+
+
+class _Recorder:
+    """Preallocated per-sample columns."""
+
+    def __init__(self, n: int, names):
+        self.data = {name: np.full(n, np.nan) for name in names}
+
+    def put(self, k: int, name: str, value: float) -> None:
+        self.data[name][k] = value
+
+
+def simulate(scn: Scenario) -> SimResult:
+    return {'formation': _simulate_formation, 'stabilization': _simulate_single,
+            'tracking': _simulate_single}[scn.task](scn)
+
+
+def _time_grid(scn: Scenario) -> tuple[float, int]:
+    T = 1.0 / scn.control_rate
+    return T, int(math.floor(scn.duration * scn.control_rate + 1e-9)) + 1
+
+
+def _simulate_formation(scn: Scenario) -> SimResult:
+    T, n = _time_grid(scn)
+    robots = scn.robots
+    names = [r.name for r in robots]
+    index = {name: i for i, name in enumerate(names)}
+    followers = scn.followers
+    output = scn.feedback == 'output'
+    traj = make_trajectory(scn.trajectory)
+    disturbance = DISTURBANCES[scn.disturbance] if scn.disturbance != 'none' else None
+    disturbed = np.array([name in scn.disturbed for name in names])
+    noise = MeasurementNoise(scn.noise_position_std, scn.noise_heading_std, scn.noise_seed)
+    controllers = {f.name: make_controller(scn, f) for f in followers}
+    observers = {f.name: make_observer(scn) for f in followers} if output else {}
+
+    cols = ['t']
+    for name in names:
+        cols += [f'{name}.{q}' for q in ('x', 'y', 'theta', 'v', 'w')]
+    for f in followers:
+        cols += [f'{f.name}.{q}' for q in ('e_x', 'e_y', 'e_theta', 's_x', 's_y')]
+        if output:
+            cols += ([f'{f.name}.sigma_x', f'{f.name}.sigma_y'] if scn.observer_type == 'extended'
+                     else [f'{f.name}.v_parent_hat', f'{f.name}.w_parent_hat'])
+    rec = _Recorder(n, cols)
+
+    state = np.array([r.pose for r in robots], dtype=float)
+    applied = np.zeros((len(robots), 2))          # (v, w) held over the last interval
+    cmd = np.zeros((len(robots), 2))
+    for k in range(n):
+        t = k * T
+        measured = [noise.apply(state[i]) for i in range(len(robots))]
+        ref = traj(t)
+        cmd[0] = scn.limits.clip(ref.v, ref.w)[:2]
+        for f in followers:
+            j, i = index[f.name], index[f.parent]
+            ctl = controllers[f.name]
+            if not output:
+                out = ctl.update(measured[j], measured[i], T, parent_velocity=(applied[i, 0], applied[i, 1]))
+            elif scn.observer_type == 'extended':
+                obs = observers[f.name]
+                from .core.formation import offset_point_error
+                e = offset_point_error(measured[j], measured[i], f.geometry)
+                sigma = obs.update(e, input_term(e, applied[j, 0], applied[j, 1], f.geometry), T)
+                out = ctl.update(measured[j], measured[i], T, lumped=sigma)
+                rec.put(k, f'{f.name}.sigma_x', sigma[0])
+                rec.put(k, f'{f.name}.sigma_y', sigma[1])
+            else:
+                vw_hat = observers[f.name].update(measured[i], T)
+                out = ctl.update(measured[j], measured[i], T, parent_velocity=vw_hat)
+                rec.put(k, f'{f.name}.v_parent_hat', vw_hat[0])
+                rec.put(k, f'{f.name}.w_parent_hat', vw_hat[1])
+            cmd[j] = (out.v, out.w)
+            for q, val in zip(('e_x', 'e_y', 'e_theta', 's_x', 's_y'), out.error + out.sliding):
+                rec.put(k, f'{f.name}.{q}', val)
+        rec.put(k, 't', t)
+        for i, name in enumerate(names):
+            for q, val in zip(('x', 'y', 'theta', 'v', 'w'), (*state[i], *cmd[i])):
+                rec.put(k, f'{name}.{q}', val)
+        state = integrate_held(state, cmd[:, 0], cmd[:, 1], t, T, scn.plant_dt, disturbance, disturbed)
+        applied[:] = cmd
+    rec.data_theta_wrap = None
+    for name in names:
+        rec.data[f'{name}.theta'] = (rec.data[f'{name}.theta'] + math.pi) % (2 * math.pi) - math.pi
+    summary = build_summary(scn.feedback, {f.name: f.parent for f in followers}, rec.data['t'], rec.data)
+    summary['scenario'] = scn.path
+    summary['controller'] = scn.controller_type
+    if output:
+        summary['observer'] = {'type': scn.observer_type, 'epsilon': scn.observer_eps}
+    return SimResult(rec.data['t'], rec.data, summary)
+
+
+def _simulate_single(scn: Scenario) -> SimResult:
+    """Section 3: one robot stabilised to the origin, or tracking a reference unicycle."""
+    T, n = _time_grid(scn)
+    robot = scn.robots[0]
+    tracking = scn.task == 'tracking'
+    disturbance = DISTURBANCES[scn.disturbance] if scn.disturbance != 'none' else None
+    noise = MeasurementNoise(scn.noise_position_std, scn.noise_heading_std, scn.noise_seed)
+    names = [robot.name] + (['reference'] if tracking else [])
+    cols = ['t'] + [f'{nm}.{q}' for nm in names for q in ('x', 'y', 'theta', 'v', 'w')]
+    cols += [f'{robot.name}.{q}' for q in ('e_x', 'e_y', 'e_theta', 's_x', 's_y')]
+    rec = _Recorder(n, cols)
+    state = np.array([robot.pose] + ([scn.reference_pose] if tracking else []), dtype=float)
+    disturbed = np.array([robot.name in scn.disturbed] + ([False] if tracking else []))
+    law = SlidingModeTracker(scn.tracker_gains) if tracking else ChainedFormSMC(scn.stabilizer_gains)
+    traj = make_trajectory(scn.trajectory) if tracking else None
+    cmd = np.zeros((len(names), 2))
+    for k in range(n):
+        t = k * T
+        pose = noise.apply(state[0])
+        if tracking:
+            ref = traj(t)
+            v, w, s, e = law(pose, state[1], ref.v, ref.v_dot, ref.w)
+            cmd[1] = (ref.v, ref.w)
+        else:
+            v, w, s1 = law(*pose)
+            x0 = (pose[2] + math.pi) % (2 * math.pi) - math.pi
+            e, s = (pose[0], pose[1], x0), (s1, 0.0)
+        cmd[0] = scn.limits.clip(v, w)[:2]
+        rec.put(k, 't', t)
+        for i, nm in enumerate(names):
+            for q, val in zip(('x', 'y', 'theta', 'v', 'w'), (*state[i], *cmd[i])):
+                rec.put(k, f'{nm}.{q}', val)
+        for q, val in zip(('e_x', 'e_y', 'e_theta', 's_x', 's_y'), (*e, *s)):
+            rec.put(k, f'{robot.name}.{q}', val)
+        state = integrate_held(state, cmd[:, 0], cmd[:, 1], t, T, scn.plant_dt, disturbance, disturbed)
+    for nm in names:
+        rec.data[f'{nm}.theta'] = (rec.data[f'{nm}.theta'] + math.pi) % (2 * math.pi) - math.pi
+    parent = 'reference' if tracking else 'origin'
+    summary = build_summary(scn.feedback, {robot.name: parent}, rec.data['t'], rec.data, task=scn.task)
+    summary['scenario'] = scn.path
+    return SimResult(rec.data['t'], rec.data, summary)
+
+
+def write_outputs(result: SimResult, out_dir) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    summary_path, csv_path = out / 'summary.json', out / 'timeseries.csv'
+    summary_path.write_text(json.dumps(result.summary, indent=2) + '\n')
+    names = list(result.columns)
+    table = np.column_stack([result.columns[c] for c in names])
+    with open(csv_path, 'w', newline='') as fh:
+        fh.write(','.join(names) + '\n')
+        np.savetxt(fh, table, delimiter=',', fmt='%.9g')
+    return summary_path, csv_path
+
+
+def format_table(summary: dict) -> str:
+    """The short per-robot table printed by `nmr-formation sim` and `run`."""
+    key = 'followers' if 'followers' in summary else 'robots'
+    head = f"{'robot':<10} {'parent':<10} {'e0 [m]':>8} {'t5% [s]':>8} {'t1cm [s]':>9} {'final [m]':>10} " \
+           f"{'peak v':>8} {'peak w':>8}"
+    lines = [head, '-' * len(head)]
+
+    def fmt(x):
+        return '   never' if x is None else f'{x:8.3f}'
+    for name, r in summary[key].items():
+        lines.append(f"{name:<10} {r['parent']:<10} {r['initial_error_m']:8.3f} {fmt(r['settle_5pct_s'])} "
+                     f"{fmt(r['settle_1cm_s']):>9} {r['final_error_m']:10.2e} {r['peak_v']:8.2f} "
+                     f"{r['peak_w']:8.2f}")
+    return '\n'.join(lines)
