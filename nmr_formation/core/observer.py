@@ -12,15 +12,18 @@ corrects a measured signal: it estimates nothing.  Two Khalil-style observers re
   e^' = sigma^ + (G u)_k + (a1/eps)(e - e^),  sigma^' = (a2/eps^2)(e - e^).  Needs only poses and the
   follower's own applied input.
 
-Discretisation.  Between samples of period T the measurement and the known input are held, and each
-channel is the linear system x' = M x + l y + b_in b with M = [[-a1/eps, 1], [-a2/eps^2, 0]].  With the
-double pole (a1, a2) = (2, 1), M = -I/eps + N with N nilpotent (N^2 = 0), so the exact discrete map is
-    Phi = e^{-T/eps} (I + N T),   Psi = int_0^T e^{M tau} dtau = c0 I + c1 N,
-    c0 = eps (1 - e^{-T/eps}),   c1 = eps^2 (1 - e^{-T/eps} (1 + T/eps)),
-    x+ = Phi x + Psi (l y + b_in b).
-Its eigenvalue e^{-T/eps} lies in (0, 1) for every T > 0 and eps > 0, so the observer is stable at any
-sampling rate a node runs at (forward Euler would need T < eps).  Initialisation q^(0) = q(0), p^(0) = 0
-avoids peaking.
+Discretisation.  Each channel is the linear system x' = M x + l y(t) + b_in b, M = [[-a1/eps, 1],
+[-a2/eps^2, 0]], l = (a1/eps, a2/eps^2), b_in = (1, 0).  Between samples t_{k-1}, t_k (period T) the known
+input b is held and the measurement is interpolated linearly (first-order hold) from y_{k-1} to y_k, so a
+ramp is reproduced exactly and the velocity estimate has no sampling bias (with a zero-order hold it is
+biased by ~2 % at T = eps/2).  With the double pole (a1, a2) = (2, 1), M = -I/eps + N with N nilpotent
+(N^2 = 0), so with lam = 1/eps and E = e^{-lam T} the exact map is
+    Phi = E (I + N T),    Psi = int_0^T e^{M s} ds = c0 I + c1 N,    Xi = int_0^T e^{M s} s ds = c1 I + c2 N,
+    c0 = (1 - E)/lam,  c1 = (1 - E (1 + lam T))/lam^2,  c2 = (2 - E (lam^2 T^2 + 2 lam T + 2))/lam^3,
+    x_k = Phi x_{k-1} + Psi (l y_k + b_in b) - Xi l (y_k - y_{k-1})/T.
+(The last term is the first-order hold: y(t_k - s) = y_k - (y_k - y_{k-1}) s/T.)  The eigenvalue E lies
+in (0, 1) for every T > 0 and eps > 0, so the observer is stable at any rate a node runs at (forward Euler
+would need T < eps).  Initialisation q^(0) = q(0), p^(0) = 0 avoids peaking.
 """
 from __future__ import annotations
 
@@ -40,32 +43,36 @@ class DiscreteHGO:
         self.eps = eps
         self.q_hat = 0.0
         self.p_hat = 0.0
+        self._y_prev = 0.0
         self._T = None
 
     def reset(self, y0: float) -> None:
-        self.q_hat, self.p_hat = y0, 0.0
+        self.q_hat, self.p_hat, self._y_prev = y0, 0.0, y0
 
     def _coefficients(self, T: float):
-        eps = self.eps
-        lam = 1.0 / eps
-        decay = math.exp(-T * lam)
-        # N = [[-lam, 1], [-lam^2, lam]]
-        phi = (decay * (1 - lam * T), decay * T, -decay * lam * lam * T, decay * (1 + lam * T))
-        c0 = eps * (1 - decay)
-        c1 = eps * eps * (1 - decay * (1 + T * lam))
-        psi = (c0 - c1 * lam, c1, -c1 * lam * lam, c0 + c1 * lam)
-        l1, l2 = 2.0 * lam, lam * lam
-        return phi, psi, l1, l2
+        lam = 1.0 / self.eps
+        E = math.exp(-T * lam)
+        c0 = (1 - E) / lam
+        c1 = (1 - E * (1 + lam * T)) / lam ** 2
+        c2 = (2 - E * (lam * lam * T * T + 2 * lam * T + 2)) / lam ** 3
+
+        def combo(a, b):                      # a I + b N, N = [[-lam, 1], [-lam^2, lam]]
+            return (a - b * lam, b, -b * lam * lam, a + b * lam)
+        return combo(E, E * T), combo(c0, c1), combo(c1, c2), (2.0 * lam, lam * lam)
 
     def update(self, y: float, T: float, known_input: float = 0.0) -> tuple[float, float]:
-        """Advance by T with measurement y held and known input b entering q^'; returns (q^, p^)."""
+        """Advance by T to the sample y (first-order hold from the previous one), with the known input b
+        held and entering q^'; returns (q^, p^)."""
         if T != self._T:
             self._coef, self._T = self._coefficients(T), T
-        (f11, f12, f21, f22), (g11, g12, g21, g22), l1, l2 = self._coef
+        (f11, f12, f21, f22), (g11, g12, g21, g22), (h11, h12, h21, h22), (l1, l2) = self._coef
         u1, u2 = l1 * y + known_input, l2 * y
+        slope = (y - self._y_prev) / T
+        r1, r2 = l1 * slope, l2 * slope
         q, p = self.q_hat, self.p_hat
-        self.q_hat = f11 * q + f12 * p + g11 * u1 + g12 * u2
-        self.p_hat = f21 * q + f22 * p + g21 * u1 + g22 * u2
+        self.q_hat = f11 * q + f12 * p + g11 * u1 + g12 * u2 - (h11 * r1 + h12 * r2)
+        self.p_hat = f21 * q + f22 * p + g21 * u1 + g22 * u2 - (h21 * r1 + h22 * r2)
+        self._y_prev = y
         return self.q_hat, self.p_hat
 
 

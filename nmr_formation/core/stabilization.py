@@ -66,8 +66,11 @@ class ChainedFormSMC:
             if abs(x0) < g.eps0:
                 return 0.0, g.k0 * g.eps0, math.nan
             self.kicking = False
-        if p < g.arrive_position and abs(x0) < g.arrive_heading or x0 == 0.0:
-            return 0.0, 0.0, 0.0
+        if p < g.arrive_position and abs(x0) < g.arrive_heading:
+            return 0.0, 0.0, 0.0                              # arrived: dead-band
+        if x0 == 0.0:                                         # w = 0 would freeze x1/u0: rotate first
+            self.kicking = True
+            return 0.0, g.k0 * g.eps0, math.nan
         u0 = -g.k0 * min(max(x0, -g.eps0), g.eps0)
         chi = 1.0 if abs(x0) <= g.eps0 else 0.0
         ratio = x1 / u0
