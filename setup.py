@@ -60,7 +60,6 @@ setup(
     maintainer_email='dev@nmr-formation.invalid',
     description='Leader-follower sliding-mode formation control with output feedback for unicycle robots',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [f'{exe} = {module}:main' for exe, module in NODES.items()]
         + ['nmr-formation = nmr_formation.cli:main'],

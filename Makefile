@@ -1,0 +1,42 @@
+# nmr_formation: every target creates or refreshes the local virtual environment first.
+#   make demo   - the V formation scenario, state and output feedback: recordings, summaries, report
+#   make test   - the whole test suite (what CI runs)
+#   make bench  - benchmarks that print the figures quoted in README.md
+VENV   ?= .venv
+PYTHON ?= python3
+PY     := $(VENV)/bin/python
+export AMENT_PREFIX_PATH := $(abspath $(VENV))
+export PYTHONDONTWRITEBYTECODE := 1
+OUT    ?= out
+
+.PHONY: venv install demo test bench clean
+
+$(VENV)/.deps: requirements.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements.txt
+	touch $@
+
+# (re)install the package itself, non-editable, so that data_files put the `ros2 run` launchers,
+# the ament index marker and package.xml under the venv prefix
+install: $(VENV)/.deps
+	$(PY) -m pip install -q --no-deps --no-build-isolation --force-reinstall .
+	rm -rf build *.egg-info
+
+venv: install
+
+demo: install
+	$(PY) -m nmr_formation.cli run config/v_formation.yaml --feedback state --out $(OUT)/v_formation_state
+	$(PY) -m nmr_formation.cli run config/v_formation.yaml --feedback output --out $(OUT)/v_formation_output
+	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation.mcap \
+		--compare $(OUT)/v_formation_state/v_formation.mcap --out $(OUT)/v_formation_compare
+
+test: install
+	$(PY) -m pytest -q -p no:cacheprovider
+
+bench: install
+	$(PY) bench/bench_core.py
+	@for b in bench/bench_stack.py bench/bench_analysis.py; do [ -f $$b ] && $(PY) $$b || true; done
+
+clean:
+	rm -rf $(OUT) build *.egg-info .pytest_cache

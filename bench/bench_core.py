@@ -1,0 +1,99 @@
+"""Benchmark of the headless core: speed, convergence figures, and a randomised batch.
+
+Prints:
+  1. wall time of the 30 s paper V formation at a 1 ms plant step (state and output feedback);
+  2. each follower's 1 cm settle time, state and output feedback (targets <= 1.0 s and <= 1.5 s);
+  3. the same under |v| <= 1.5 m/s, |w| <= 3 rad/s with anti-windup (target <= 6.5 s);
+  4. a batch of 200 randomised V formations (initial positions +-2 m around the paper's, headings +-180
+     deg), on all cores: the fraction that converged to 1 cm and the worst settle time.
+Run: make bench   (or: python bench/bench_core.py [--batch N] [--seed S])
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
+
+from nmr_formation.scenario import load_scenario  # noqa: E402
+from nmr_formation.sim import simulate  # noqa: E402
+
+V = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'config', 'v_formation.yaml')
+LIMITED = os.path.join(os.path.dirname(V), 'v_formation_limited.yaml')
+
+
+def settle_row(summary) -> str:
+    f = summary['followers']
+    return ' '.join(f"{n}={f[n]['settle_1cm_s']:.2f}" if f[n]['settle_1cm_s'] is not None else f'{n}=never'
+                    for n in f)
+
+
+def worst(summary) -> float:
+    vals = [f['settle_1cm_s'] for f in summary['followers'].values()]
+    return math.inf if any(v is None for v in vals) else max(vals)
+
+
+def timed(scn, repeat=3):
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        r = simulate(scn)
+        best = min(best, time.perf_counter() - t0)
+    return best, r
+
+
+def random_case(seed: int):
+    base = load_scenario(V)
+    rng = np.random.default_rng(seed)
+    robots = []
+    for r in base.robots:
+        if r.parent is None:
+            robots.append(r)
+            continue
+        x, y, _ = r.pose
+        robots.append(dataclasses.replace(r, pose=(x + rng.uniform(-2, 2), y + rng.uniform(-2, 2),
+                                                   rng.uniform(-math.pi, math.pi))))
+    s = simulate(dataclasses.replace(base, robots=robots))
+    return worst(s.summary)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument('--batch', type=int, default=200)
+    ap.add_argument('--seed', type=int, default=1)
+    args = ap.parse_args()
+    base = load_scenario(V)
+    print(f'python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} cores')
+    for fb in ('state', 'output'):
+        wall, r = timed(dataclasses.replace(base, feedback=fb))
+        print(f'[speed] 30 s V formation, {fb} feedback, plant 1 ms, control {base.control_rate:g} Hz: '
+              f'{wall:.3f} s wall (target <= 0.5 s)')
+        target = 1.0 if fb == 'state' else 1.5
+        print(f'[settle] {fb:6} feedback t1cm [s]: {settle_row(r.summary)}  worst {worst(r.summary):.2f} '
+              f'(target <= {target}; paper claims < {2.0 if fb == "state" else 1.2})')
+    lim = load_scenario(LIMITED)
+    for fb in ('state', 'output'):
+        r = simulate(dataclasses.replace(lim, feedback=fb))
+        print(f'[limits] |v|<=1.5, |w|<=3, anti-windup, {fb:6}: {settle_row(r.summary)}  worst '
+              f'{worst(r.summary):.2f} (target <= 6.5)')
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(max_workers=os.cpu_count()) as pool:
+        results = list(pool.map(random_case, range(args.seed, args.seed + args.batch), chunksize=4))
+    wall = time.perf_counter() - t0
+    ok = [w for w in results if math.isfinite(w)]
+    print(f'[batch] {args.batch} randomised V formations (positions +-2 m, headings +-180 deg, 30 s, state '
+          f'feedback): {wall:.1f} s wall (target <= 60 s); converged to 1 cm: {len(ok)}/{args.batch} '
+          f'({100.0 * len(ok) / args.batch:.1f} %); worst settle {max(ok) if ok else float("nan"):.2f} s; '
+          f'median {np.median(ok) if ok else float("nan"):.2f} s')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
