@@ -3,9 +3,8 @@
 The files follow the conventions of ``rosbag2_storage_mcap``:
 
 * header profile ``ros2``; one schema per message type, encoded ``ros2msg`` with the
-  "full dependency text" (the type's ``.msg`` followed by one
-  ``================================================================================\\nMSG: pkg/Type``
-  block per nested type, recursively, each type once);
+  "full dependency text" (the type's ``.msg`` followed, for each nested type, recursively
+  and once each, by a line of 80 ``=``, a line ``MSG: pkg/Type`` and that type's ``.msg``);
 * one channel per topic, message encoding ``cdr``, with the channel metadata keys
   ``offered_qos_profiles`` (the publishers' QoS, YAML as rosbag2 Jazzy writes it) and
   ``topic_type_hash`` (``RIHS01_...``);
@@ -36,7 +35,7 @@ from typing import Any, Dict, Iterable, Iterator, List, NamedTuple, Optional, Tu
 import yaml
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
-from mcap.records import Channel, Header, Metadata, Schema
+from mcap.records import Channel, Header, Schema
 from mcap.writer import CompressionType, Writer
 
 PROFILE = 'ros2'
@@ -253,7 +252,6 @@ class BagWriter:
             self._file = open(self.path, 'wb')
         except OSError as err:
             raise BagError(f'cannot create {self.path}: {err.strerror}') from None
-        self._compression = '' if compressions[compression] is CompressionType.NONE else compression
         self._writer = Writer(self._file, chunk_size=chunk_size,
                               compression=compressions[compression])
         self._flush_interval = flush_interval
@@ -263,6 +261,7 @@ class BagWriter:
         self._first_ns: Optional[int] = None
         self._last_ns: Optional[int] = None
         self._closed = False
+        self._last_flush = time.monotonic()
         self._writer.start(profile=PROFILE, library=LIBRARY)
         self._write_metadata_record()
         self.flush()
@@ -300,10 +299,10 @@ class BagWriter:
             self._writer.add_message(channel_id=stats.channel_id, log_time=int(log_time_ns),
                                      data=bytes(data), publish_time=int(publish_time_ns),
                                      sequence=stats.count & 0xFFFFFFFF)
-            self._first_ns = log_time_ns if self._first_ns is None else min(self._first_ns,
-                                                                            log_time_ns)
-            self._last_ns = log_time_ns if self._last_ns is None else max(self._last_ns,
-                                                                          log_time_ns)
+            if self._first_ns is None:
+                self._first_ns = self._last_ns = log_time_ns
+            self._first_ns = min(self._first_ns, log_time_ns)
+            self._last_ns = max(self._last_ns, log_time_ns)
             if time.monotonic() - self._last_flush >= self._flush_interval:
                 self.flush()
 
@@ -432,7 +431,6 @@ class _Index:
         self.counts: Dict[int, int] = {}
         self.first_ns: Dict[int, int] = {}
         self.last_ns: Dict[int, int] = {}
-        self.complete = False
 
     def count(self, channel_id: int, log_time: int) -> None:
         self.counts[channel_id] = self.counts.get(channel_id, 0) + 1
@@ -575,7 +573,6 @@ def _scan(path: Any, f: Any, size: int) -> _Index:
     in_data = True
     for opcode, offset, body in _iter_records(f, size):
         if opcode == Opcode.FOOTER:
-            index.complete = True
             break
         if opcode == Opcode.DATA_END:
             in_data = False  # the summary only repeats schemas and channels
@@ -658,27 +655,43 @@ def load_message_class(type_name: str) -> Any:
         raise BagError(f'cannot load message type {type_name}: {err}') from None
 
 
+def _index_bag(path: Any) -> _Index:
+    f, size = _open_bag(path)
+    try:
+        return _scan(path, f, size)
+    finally:
+        f.close()
+
+
 def read_bag(path: Any, topics: Optional[Iterable[str]] = None,
              raw: bool = False) -> Iterator[BagMessage]:
-    """Iterate a bag's messages in log-time order.
+    """Iterate a bag's messages in log-time order (file order breaks ties).
 
     Works on closed bags and on bags whose writer was killed (complete chunks are read,
     the truncated tail is ignored).  ``topics`` limits the topics; ``raw`` yields the CDR
-    bytes instead of deserialized messages (no rclpy needed then).
+    bytes instead of deserialized messages (no rclpy needed then).  The file is checked
+    and indexed by this call, so a missing or foreign file raises BagError right away.
     """
-    f, size = _open_bag(path)
+    path = os.fspath(path)
+    index = _index_bag(path)
+    channels = _selected_channels(index, topics)
+    deserialize = None if raw else _Deserializer()
+    return _iter_bag_messages(path, index, channels, deserialize)
+
+
+def _iter_bag_messages(path: str, index: _Index, channels: Dict[int, Channel],
+                       deserialize: Optional[_Deserializer]) -> Iterator[BagMessage]:
     try:
-        index = _scan(path, f, size)
-        channels = _selected_channels(index, topics)
-        deserialize = None if raw else _Deserializer()
+        f = open(path, 'rb')
+    except OSError as err:
+        raise BagError(f'{path}: cannot open: {err.strerror}') from None
+    with f:
         for log_ns, _, cid, publish_ns, data in _messages_in_log_order(
-                os.fspath(path), f, index, set(channels)):
+                path, f, index, set(channels)):
             channel = channels[cid]
             type_name = _channel_type(index, channel)
             msg = data if deserialize is None else deserialize(type_name, data)
             yield BagMessage(channel.topic, type_name, log_ns, publish_ns, msg)
-    finally:
-        f.close()
 
 
 def bag_info(path: Any) -> Dict[str, Dict[str, Any]]:
@@ -687,11 +700,7 @@ def bag_info(path: Any) -> Dict[str, Dict[str, Any]]:
     ``qos`` is the stored ``offered_qos_profiles`` YAML text; ``first_ns``/``last_ns``
     are log times (None for a topic without messages).
     """
-    f, size = _open_bag(path)
-    try:
-        index = _scan(path, f, size)
-    finally:
-        f.close()
+    index = _index_bag(path)
     info = {}
     for cid, channel in sorted(index.channels.items()):
         info[channel.topic] = {

@@ -26,9 +26,12 @@ import re
 import time
 
 import rclpy
+import rclpy.logging
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
@@ -73,7 +76,7 @@ class Recorder(Node):
         super().__init__(node_name, **kwargs)
         self._declare_parameters()
         self.output = self.get_parameter('output').value or default_output()
-        self._topics = {self._absolute(t) for t in self.get_parameter('topics').value or []}
+        self._topics = {self._absolute(t) for t in self._string_array('topics')}
         exclude = self.get_parameter('exclude').value
         self._exclude = re.compile(exclude) if exclude else None
         self._include_hidden = bool(self.get_parameter('include_hidden').value)
@@ -91,14 +94,22 @@ class Recorder(Node):
     def _declare_parameters(self) -> None:
         self.declare_parameter('output', '', ParameterDescriptor(
             type=ParameterType.PARAMETER_STRING, description='path of the .mcap file to write'))
-        self.declare_parameter('topics', [], ParameterDescriptor(
+        # An empty-list default would make the parameter a byte array: declare it typed
+        # and without a value instead (unset = record all topics).
+        self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
             type=ParameterType.PARAMETER_STRING_ARRAY,
-            description='topics to record; empty = all'))
+            description='topics to record; empty or unset = all'))
         self.declare_parameter('exclude', DEFAULT_EXCLUDE, ParameterDescriptor(
             type=ParameterType.PARAMETER_STRING,
             description='regex of topics not to record (searched in the name)'))
         self.declare_parameter('include_hidden', False, ParameterDescriptor(
             type=ParameterType.PARAMETER_BOOL, description='also record hidden topics'))
+
+    def _string_array(self, name: str) -> list:
+        try:
+            return list(self.get_parameter(name).value or [])
+        except ParameterUninitializedException:
+            return []
 
     def _open_bag(self, path: str) -> BagWriter:
         directory = os.path.dirname(os.path.abspath(path))
@@ -163,8 +174,11 @@ class Recorder(Node):
         for subscription in self._recorded.values():
             self.destroy_subscription(subscription)
         self._bag.close()
-        # After rclpy shutdown the node's logger can no longer publish to /rosout.
-        logger = self.get_logger() if self.context.ok() else self.get_logger().get_child('bag')
+        # After rclpy shutdown the node's logger can no longer publish to /rosout, so a
+        # logger of another name (not forwarded to /rosout) reports the end.
+        logger = self.get_logger()
+        if not self.context.ok():
+            logger = rclpy.logging.get_logger(f'{logger.name}.close')
         logger.info(f'Finalized {self.output}: {sum(self.counts.values())} messages '
                     f'on {len(self.counts)} topics')
 

@@ -1,0 +1,543 @@
+"""Tests of nmr_formation.bag (rosbag2-compatible MCAP I/O) and the recorder node.
+
+(a) round trips read back by our reader, rosbags and mcap_ros2; (b) truncated and foreign
+files; (c) the recorder as a process, stopped by SIGINT, SIGTERM and SIGKILL.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # noqa: E402
+from geometry_msgs.msg import Pose2D, Twist  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from rclpy.serialization import serialize_message  # noqa: E402
+
+from nmr_formation.bag import (  # noqa: E402
+    BagError, BagWriter, DEFAULT_QOS_PROFILES, bag_info, message_definition, qos_profiles_yaml,
+    read_bag, type_description_hash)
+
+T0 = 1_700_000_000_000_000_000
+TOPICS = {
+    '/pose': 'geometry_msgs/msg/Pose2D',
+    '/cmd_vel': 'geometry_msgs/msg/Twist',
+    '/odom': 'nav_msgs/msg/Odometry',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',
+}
+
+
+# ------------------------------------------------------------------------ sample data
+
+def sample(topic, i):
+    """A message for ``topic`` whose fields encode ``i``."""
+    if topic == '/pose':
+        return Pose2D(x=float(i), y=-float(i), theta=0.5)
+    if topic == '/cmd_vel':
+        msg = Twist()
+        msg.linear.x, msg.angular.z = 0.1 * i, -0.2
+        return msg
+    if topic == '/odom':
+        msg = Odometry()
+        msg.header.frame_id, msg.child_frame_id = 'odom', f'robot{i}'
+        msg.header.stamp.sec = i
+        msg.pose.pose.position.x = float(i)
+        msg.pose.covariance[0] = 0.01 * i
+        return msg
+    values = [KeyValue(key='i', value=str(i))]
+    return DiagnosticArray(status=[DiagnosticStatus(level=b'\x01', name='rob', values=values)])
+
+
+def key_of(topic, msg):
+    """The ``i`` encoded by :func:`sample`, read from an rclpy, rosbags or mcap_ros2 object."""
+    if topic == '/pose':
+        return round(msg.x)
+    if topic == '/cmd_vel':
+        return round(msg.linear.x * 10)
+    if topic == '/odom':
+        return round(msg.pose.pose.position.x)
+    return int(msg.status[0].values[0].value)
+
+
+def write_sample_bag(path, n=40, chunk_size=1024 * 1024, shuffle_times=True):
+    """Write ``n`` messages per topic; returns the expected [(log_ns, topic, i)] sorted."""
+    expected = []
+    with BagWriter(str(path), chunk_size=chunk_size) as writer:
+        for topic, type_name in TOPICS.items():
+            writer.add_topic(topic, type_name)
+            writer.add_topic(topic, type_name)  # idempotent
+        for i in range(n):
+            for k, topic in enumerate(TOPICS):
+                # Topics interleave with log times slightly out of write order.
+                jitter = (3 - k) * 1000 if shuffle_times else k * 1000
+                log_ns = T0 + i * 10_000_000 + jitter
+                writer.write(topic, serialize_message(sample(topic, i)), log_ns, log_ns - 5)
+                expected.append((log_ns, topic, i))
+    return sorted(expected)
+
+
+@pytest.fixture(scope='module')
+def sample_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp('bag') / 'sample.mcap'
+    # A small chunk size gives several chunks whose time ranges overlap.
+    expected = write_sample_bag(path, chunk_size=2048)
+    return path, expected
+
+
+# --------------------------------------------------------------------- (a) round trip
+
+def test_round_trip_with_our_reader(sample_bag):
+    path, expected = sample_bag
+    got = list(read_bag(path))
+    assert [(m.log_time_ns, m.topic, key_of(m.topic, m.msg)) for m in got] == expected
+    assert all(m.publish_time_ns == m.log_time_ns - 5 for m in got)
+    assert {m.topic: m.type_name for m in got} == TOPICS
+    odom = next(m.msg for m in got if m.topic == '/odom' and key_of('/odom', m.msg) == 7)
+    assert odom.child_frame_id == 'robot7' and odom.header.stamp.sec == 7
+    assert odom.pose.covariance[0] == pytest.approx(0.07)
+
+
+def test_read_bag_topic_filter_and_raw(sample_bag):
+    path, expected = sample_bag
+    poses = list(read_bag(path, topics=['/pose']))
+    assert [key_of('/pose', m.msg) for m in poses] == list(range(40))
+    raw = list(read_bag(path, topics='/cmd_vel', raw=True))
+    assert raw[3].msg == serialize_message(sample('/cmd_vel', 3))
+
+
+def test_bag_info(sample_bag):
+    path, expected = sample_bag
+    info = bag_info(path)
+    assert set(info) == set(TOPICS)
+    for topic, type_name in TOPICS.items():
+        times = [t for t, top, _ in expected if top == topic]
+        entry = info[topic]
+        assert entry['type'] == type_name and entry['count'] == 40
+        assert (entry['first_ns'], entry['last_ns']) == (min(times), max(times))
+        assert entry['qos'] == DEFAULT_QOS_PROFILES
+        assert entry['type_hash'] == type_description_hash(type_name)
+
+
+def test_rosbags_reads_our_bag(sample_bag):
+    from rosbags.highlevel import AnyReader
+
+    path, expected = sample_bag
+    with AnyReader([Path(path)]) as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == TOPICS
+        got = [(t, c.topic, key_of(c.topic, reader.deserialize(raw, c.msgtype)))
+               for c, t, raw in reader.messages()]
+        # The type hash rosbags computes from our embedded definition is the stored one.
+        for connection in reader.connections:
+            assert reader.typestore.hash_rihs01(connection.msgtype) == \
+                type_description_hash(connection.msgtype)
+            qos = connection.ext.offered_qos_profiles[0]
+            assert (qos.reliability.name, qos.durability.name) == ('RELIABLE', 'VOLATILE')
+    assert got == expected
+
+
+@pytest.mark.filterwarnings('ignore::DeprecationWarning')  # mcap_ros2.reader's own notice
+def test_mcap_ros2_reads_our_bag(sample_bag):
+    from mcap.reader import make_reader
+    from mcap_ros2.reader import read_ros2_messages
+
+    path, expected = sample_bag
+    got = [(m.log_time_ns, m.channel.topic, key_of(m.channel.topic, m.ros_msg))
+           for m in read_ros2_messages(str(path))]
+    assert got == expected
+    with open(path, 'rb') as f:
+        reader = make_reader(f)
+        assert reader.get_header().profile == 'ros2'
+        summary = reader.get_summary()
+        assert {s.encoding for s in summary.schemas.values()} == {'ros2msg'}
+        for channel in summary.channels.values():
+            assert channel.message_encoding == 'cdr'
+            assert set(channel.metadata) == {'offered_qos_profiles', 'topic_type_hash'}
+            assert channel.metadata['topic_type_hash'].startswith('RIHS01_')
+            assert yaml.safe_load(channel.metadata['offered_qos_profiles'])[0]['history'] == \
+                'keep_last'
+        records = [m for m in reader.iter_metadata() if m.name == 'rosbag2']
+    assert records and all(set(r.metadata) == {'serialized_metadata', 'ROS_DISTRO'}
+                           for r in records)
+    final = yaml.safe_load(records[-1].metadata['serialized_metadata'])
+    assert final['version'] == 9 and final['message_count'] == len(expected)
+    assert final['ros_distro'] == records[-1].metadata['ROS_DISTRO'] == 'jazzy'
+    counts = {t['topic_metadata']['name']: t['message_count']
+              for t in final['topics_with_message_count']}
+    assert counts == {topic: 40 for topic in TOPICS}
+
+
+def test_message_definition_is_full_dependency_text():
+    text = message_definition('nav_msgs/msg/Odometry')
+    sep = '=' * 80 + '\n'
+    blocks = text.split('\n' + sep)
+    names = [b.split('\n', 1)[0] for b in blocks[1:]]
+    assert all(n.startswith('MSG: ') for n in names)
+    assert len(names) == len(set(names))  # each nested type once
+    assert {'MSG: std_msgs/Header', 'MSG: builtin_interfaces/Time',
+            'MSG: geometry_msgs/Vector3', 'MSG: geometry_msgs/Quaternion'} <= set(names)
+    msg_file = Path(sys.prefix, 'share', 'nav_msgs', 'msg', 'Odometry.msg')
+    assert text.startswith(msg_file.read_text() + '\n' + sep + 'MSG: ')
+    assert message_definition('geometry_msgs/Pose2D').strip().endswith('float64 theta')
+    with pytest.raises(BagError):
+        message_definition('no_such_pkg/msg/Nothing')
+
+
+def test_qos_yaml_matches_rosbag2_format():
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    profile = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    text = qos_profiles_yaml([profile, profile])
+    lines = text.split('\n')
+    assert lines[:4] == ['- history: keep_last', '  depth: 5', '  reliability: best_effort',
+                         '  durability: transient_local']
+    assert lines[4:7] == ['  deadline:', '    sec: 0', '    nsec: 0']
+    assert len(yaml.safe_load(text)) == 2
+    assert qos_profiles_yaml([]) == '[]'
+    assert yaml.safe_load(DEFAULT_QOS_PROFILES)[0]['deadline'] == {
+        'sec': 9223372036, 'nsec': 854775807}
+
+
+def test_writer_misuse_raises_bag_error(tmp_path):
+    writer = BagWriter(str(tmp_path / 'w.mcap'))
+    writer.add_topic('/pose', 'geometry_msgs/msg/Pose2D')
+    with pytest.raises(BagError):
+        writer.add_topic('/pose', 'geometry_msgs/msg/Twist')
+    with pytest.raises(BagError):
+        writer.write('/unknown', b'', 1, 1)
+    with pytest.raises(BagError):
+        writer.add_topic('/x', 'no_such_pkg/msg/Nothing')
+    writer.close()
+    writer.close()  # idempotent
+    with pytest.raises(BagError):
+        writer.write('/pose', serialize_message(Pose2D()), 1, 1)
+    with pytest.raises(BagError):
+        BagWriter(str(tmp_path / 'missing_dir' / 'w.mcap'))
+    assert bag_info(tmp_path / 'w.mcap')['/pose']['count'] == 0
+
+
+# ------------------------------------------------------------ (b) truncated / foreign
+
+def assert_one_line_bag_error(path):
+    with pytest.raises(BagError) as err:
+        read_bag(path)  # raised by the call, before any iteration
+    assert str(err.value) and '\n' not in str(err.value)
+    with pytest.raises(BagError):
+        bag_info(path)
+
+
+def chunk_ends(path):
+    """[(end offset of each chunk, messages in it and all earlier chunks)], via mcap."""
+    import io
+
+    from mcap.reader import make_reader
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    data = Path(path).read_bytes()
+    with open(path, 'rb') as f:
+        indexes = sorted(make_reader(f).get_summary().chunk_indexes,
+                         key=lambda c: c.chunk_start_offset)
+    ends, total = [], 0
+    for index in indexes:
+        end = index.chunk_start_offset + index.chunk_length
+        chunk = next(iter(StreamReader(io.BytesIO(data[index.chunk_start_offset:end]),
+                                       skip_magic=True, emit_chunks=True).records))
+        total += sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+        ends.append((end, total))
+    return ends
+
+
+def test_truncated_bags_read_complete_prefix(tmp_path):
+    full = tmp_path / 'full.mcap'
+    expected = write_sample_bag(full, n=30, chunk_size=1024, shuffle_times=False)
+    data = full.read_bytes()
+    cut_path = tmp_path / 'cut.mcap'
+
+    def read_cut(size):
+        cut_path.write_bytes(data[:size])
+        try:
+            got = [(m.log_time_ns, m.topic, key_of(m.topic, m.msg)) for m in read_bag(cut_path)]
+        except BagError as err:
+            assert '\n' not in str(err)
+            return None
+        assert sum(e['count'] for e in bag_info(cut_path).values()) == len(got)
+        return got
+
+    previous = 0
+    for size in sorted(set(range(0, len(data), max(1, len(data) // 150))) | {len(data) - 1}):
+        got = read_cut(size)
+        if got is None:
+            assert size < 200, f'BagError for a cut at {size} of {len(data)} bytes'
+            continue
+        assert got == expected[:len(got)]  # always a prefix, in order
+        assert len(got) >= previous
+        previous = len(got)
+    ends = chunk_ends(full)
+    assert len(ends) > 5
+    for end, count in ends:  # a cut right after a chunk keeps every message up to it
+        assert len(read_cut(end)) == count
+    assert read_cut(len(data)) == expected
+
+
+def test_killed_writer_file_is_readable(tmp_path):
+    """A writer process killed without close() leaves the flushed chunks readable."""
+    path = tmp_path / 'killed.mcap'
+    script = (
+        'import sys, time\n'
+        f'sys.path.insert(0, {str(REPO)!r})\n'
+        'from nmr_formation.bag import BagWriter\n'
+        f'w = BagWriter({str(path)!r}, flush_interval=0.1)\n'
+        "w.add_topic('/pose', 'geometry_msgs/msg/Pose2D')\n"
+        'i = 0\n'
+        'while True:\n'
+        "    w.write('/pose', bytes(28), i, i); i += 1; time.sleep(0.002)\n")
+    proc = subprocess.Popen([sys.executable, '-c', script])
+    try:
+        assert wait_for(lambda: bag_count(path, '/pose') >= 100, timeout=20)
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
+    got = list(read_bag(path, raw=True))
+    assert len(got) >= 100
+    assert [m.log_time_ns for m in got] == list(range(len(got)))
+
+
+@pytest.mark.parametrize('content', [b'', b'\x89MCA', os.urandom(4096),
+                                     json.dumps({'not': 'a bag'}).encode()])
+def test_foreign_files_raise_bag_error(tmp_path, content):
+    path = tmp_path / 'foreign.mcap'
+    path.write_bytes(content)
+    assert_one_line_bag_error(path)
+
+
+def test_missing_directory_and_non_ros2_mcap_raise_bag_error(tmp_path):
+    from mcap.writer import Writer
+
+    assert_one_line_bag_error(tmp_path / 'missing.mcap')
+    assert_one_line_bag_error(tmp_path)
+    path = tmp_path / 'other.mcap'
+    with open(path, 'wb') as f:
+        writer = Writer(f)
+        writer.start(profile='', library='test')
+        schema = writer.register_schema('foo', 'jsonschema', b'{}')
+        channel = writer.register_channel('/foo', 'json', schema)
+        writer.add_message(channel, 1, b'{}', 1)
+        writer.finish()
+    assert_one_line_bag_error(path)
+
+
+# --------------------------------------------------------------------- (c) live tests
+
+PUBLISHER = '''
+import sys
+import rclpy
+from rclpy.executors import ExternalShutdownException
+from geometry_msgs.msg import Pose2D
+
+rclpy.init()
+node = rclpy.create_node('pose_publisher')
+pub = node.create_publisher(Pose2D, '/pose', 10)
+count = [0]
+
+
+def tick():
+    count[0] += 1
+    pub.publish(Pose2D(x=float(count[0])))
+
+
+node.create_timer(0.02, tick)
+try:
+    rclpy.spin(node)
+except (KeyboardInterrupt, ExternalShutdownException):
+    pass
+finally:
+    node.destroy_node()
+    rclpy.try_shutdown()
+'''
+
+DOMAIN_ID = 100 + os.getpid() % 100
+MIN_MESSAGES = 25
+
+
+def ros_env():
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(DOMAIN_ID)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONPATH'] = os.pathsep.join(
+        p for p in [str(REPO), env.get('PYTHONPATH', '')] if p)
+    return env
+
+
+def wait_for(predicate, timeout, period=0.05):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(period)
+    return predicate()
+
+
+def bag_count(path, topic):
+    """Messages on ``topic`` in a bag being written (0 while it does not exist yet)."""
+    try:
+        return bag_info(path).get(topic, {}).get('count', 0)
+    except BagError:
+        return 0
+
+
+def child_pids():
+    """PIDs of the live (not zombie) children of this process."""
+    me, pids = str(os.getpid()), []
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f'/proc/{entry}/stat') as f:
+                fields = f.read().rsplit(')', 1)[1].split()
+        except OSError:
+            continue
+        if fields[1] == me and fields[0] != 'Z':
+            pids.append(int(entry))
+    return pids
+
+
+@pytest.fixture
+def processes():
+    """Start ROS processes; at the end make sure none is left behind."""
+    started = []
+
+    def start(*argv):
+        proc = subprocess.Popen([sys.executable, *argv], cwd=str(REPO), env=ros_env(),
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        started.append(proc)
+        return proc
+
+    yield start
+    leftovers = [p.args for p in started if p.poll() is None]
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)
+    assert not leftovers, f'processes left running: {leftovers}'
+    assert child_pids() == []
+
+
+def start_recording(processes, tmp_path):
+    """Start publisher and recorder; return (recorder, bag path) once the bag holds data."""
+    script = tmp_path / 'pose_publisher.py'
+    script.write_text(PUBLISHER)
+    bag = tmp_path / 'live.mcap'
+    publisher = processes(str(script))
+    recorder = processes('-m', 'nmr_formation.nodes.recorder',
+                         '--ros-args', '-p', f'output:={bag}')
+    if not wait_for(lambda: bag_count(bag, '/pose') >= MIN_MESSAGES, timeout=30):
+        recorder.kill()
+        pytest.fail(f'no {MIN_MESSAGES} messages recorded: {recorder.communicate()[0]}')
+    return publisher, recorder, bag
+
+
+def stop(proc, sig, timeout=20):
+    proc.send_signal(sig)
+    output, _ = proc.communicate(timeout=timeout)
+    return proc.returncode, output
+
+
+def check_recording(bag, minimum):
+    messages = list(read_bag(bag))
+    poses = [m for m in messages if m.topic == '/pose']
+    assert len(poses) >= minimum
+    xs = [m.msg.x for m in poses]
+    assert xs == sorted(xs) and len(set(xs)) == len(xs)
+    times = [m.log_time_ns for m in messages]
+    assert times == sorted(times)
+    assert {m.topic for m in messages} == {'/pose'}  # /rosout, /parameter_events excluded
+    return poses
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM])
+def test_recorder_finalizes_on_signal(processes, tmp_path, sig):
+    from rosbags.highlevel import AnyReader
+
+    publisher, recorder, bag = start_recording(processes, tmp_path)
+    code, output = stop(recorder, sig)
+    assert code == 0, output
+    assert 'Subscribed to topic /pose [geometry_msgs/msg/Pose2D]' in output
+    assert 'Finalized' in output
+    poses = check_recording(bag, MIN_MESSAGES)
+    info = bag_info(bag)['/pose']
+    assert info['count'] == len(poses)
+    assert 'reliability: reliable' in info['qos'] and 'durability: volatile' in info['qos']
+    assert info['type_hash'] == type_description_hash('geometry_msgs/msg/Pose2D')
+    with AnyReader([bag]) as reader:  # rosbags needs a finalized file (summary, footer)
+        assert reader.message_count == len(poses)
+    assert stop(publisher, signal.SIGINT)[0] == 0
+
+
+def test_recorder_killed_keeps_all_but_last_second(processes, tmp_path):
+    publisher, recorder, bag = start_recording(processes, tmp_path)
+    time.sleep(0.5)
+    killed_ns = time.time_ns()
+    code, _ = stop(recorder, signal.SIGKILL)
+    assert code == -signal.SIGKILL
+    poses = check_recording(bag, MIN_MESSAGES)
+    assert poses[-1].log_time_ns >= killed_ns - 1_000_000_000
+    assert stop(publisher, signal.SIGINT)[0] == 0
+
+
+def test_recorder_topic_selection(tmp_path):
+    """In one process: the topics list, the default exclude and include_hidden."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from nmr_formation.nodes.recorder import Recorder
+
+    context = Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID)
+    recorders = {}
+    try:
+        node = rclpy.create_node('selection_publisher', context=context)
+        publishers = [node.create_publisher(String, t, 10) for t in ('/a', '/b', '/ns/_hidden')]
+        options = {
+            'all': [],
+            'only_b': [Parameter('topics', value=['b'])],
+            'hidden': [Parameter('include_hidden', value=True),
+                       Parameter('exclude', value='^/a$')],
+        }
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        for name, params in options.items():
+            output = Parameter('output', value=str(tmp_path / f'{name}.mcap'))
+            recorders[name] = Recorder(f'rec_{name}', context=context,
+                                       parameter_overrides=[output, *params])
+            executor.add_node(recorders[name])
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (
+                recorders['hidden'].counts.get('/ns/_hidden')
+                and recorders['all'].counts.get('/b') and recorders['only_b'].counts.get('/b')):
+            for publisher in publishers:
+                publisher.publish(String(data='x'))
+            executor.spin_once(timeout_sec=0.05)
+    finally:
+        for recorder in recorders.values():
+            recorder.close()
+        rclpy.try_shutdown(context=context)
+    assert set(recorders['all'].counts) == {'/a', '/b'}
+    assert set(recorders['only_b'].counts) == {'/b'}
+    hidden = set(recorders['hidden'].counts)
+    assert {'/b', '/ns/_hidden', '/rosout'} <= hidden and '/a' not in hidden
+    info = bag_info(tmp_path / 'hidden.mcap')
+    assert info['/rosout']['type'] == 'rcl_interfaces/msg/Log'
+    assert info['/b']['count'] == recorders['hidden'].counts['/b'] > 0
