@@ -33,6 +33,47 @@ def cmd_sim(args) -> int:
     return 0
 
 
+def cmd_run(args) -> int:
+    scn = _load(args)                       # a bad scenario exits 2 before anything starts
+    from pathlib import Path
+    if args.domain_id is not None and not 0 < args.domain_id <= 232:
+        raise ScenarioError('--domain-id', f'must be in 1..232 (0 is the shared default), got {args.domain_id}')
+
+    from .orchestrator import run
+    out = args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
+    return run(scn, out, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress)
+
+
+def cmd_analyze(args) -> int:
+    from .analysis import AnalysisError, analyze
+    from .sim import format_table
+    try:
+        result = analyze(args.bag, args.out, compare=args.compare)
+    except AnalysisError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(format_table(result['summary']))
+    for claim in result['claims']:
+        print(f"{claim['claim']}: {claim['status']} ({claim['detail'].split(';')[0]})")
+    print(f"wrote {result['report_md']}, {result['report_html']}, {result['summary_json']} and "
+          f"{len(result['figures'])} figures")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    try:
+        from .analysis import AnalysisError
+        from .replay import replay
+        return replay(args.bag, rate=args.rate, topics=args.topics or None, clock_hz=args.clock, loop=args.loop,
+                      start_offset=args.start_offset, markers=args.markers, domain_id=args.domain_id,
+                      delay=args.delay, verbose=True)
+    except AnalysisError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog='nmr-formation', description=__doc__)
     sub = p.add_subparsers(dest='command', required=True)
@@ -45,6 +86,35 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--duration', type=float)
     s.add_argument('--out', help='output directory (default out/sim_<feedback>)')
     s.set_defaults(func=cmd_sim)
+    r = sub.add_parser('run', help='run the scenario as ROS 2 nodes (one process each) and record it')
+    r.add_argument('scenario')
+    r.add_argument('--feedback', choices=['state', 'output'])
+    r.add_argument('--duration', type=float, help='scenario time to run [s]')
+    r.add_argument('--out', help='output directory (default out/<scenario-stem>_<feedback>)')
+    r.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the run (default: a free one, 1..232)')
+    r.add_argument('--respawn', action='store_true', help='restart a node that dies (up to 3 times)')
+    r.add_argument('--no-progress', action='store_true', help='no progress line')
+    r.set_defaults(func=cmd_run)
+    a = sub.add_parser('analyze', help='figures, summary.json and a report from a recording (.mcap)')
+    a.add_argument('bag', help='rosbag2 MCAP recording of a run')
+    a.add_argument('--out', help="output directory (default: the bag's directory)")
+    a.add_argument('--compare', nargs='+', action='extend', default=[], metavar='OTHER.mcap',
+                   help='other recordings to compare with (e.g. output vs state feedback)')
+    a.set_defaults(func=cmd_analyze)
+    y = sub.add_parser('replay', help='publish a recording again, like ros2 bag play')
+    y.add_argument('bag', help='rosbag2 MCAP recording')
+    y.add_argument('--rate', type=float, default=1.0, help='playback speed factor (default 1)')
+    y.add_argument('--topics', nargs='+', action='extend', metavar='T', help='replay only these topics')
+    y.add_argument('--clock', type=float, nargs='?', const=100.0, metavar='HZ',
+                   help='publish /clock with the recorded time (default 100 Hz)')
+    y.add_argument('--loop', action='store_true', help='play again from the start when done')
+    y.add_argument('--start-offset', type=float, default=0.0, metavar='S', help='skip the first S seconds')
+    y.add_argument('--markers', action='store_true',
+                   help='also publish /formation/markers (visualization_msgs/MarkerArray) for RViz/Foxglove')
+    y.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID to publish on (default: the environment)')
+    y.add_argument('--delay', type=float, default=0.5, metavar='S',
+                   help='wait S seconds for discovery before the first message (default 0.5)')
+    y.set_defaults(func=cmd_replay)
     return p
 
 

@@ -59,7 +59,7 @@ SECTION_DEFAULTS = {
     'limits': {'v_max': None, 'w_max': None},
     'disturbance': {'type': 'paper', 'robots': 'followers'},
     'noise': {'position_std': 0.0, 'heading_std': 0.0, 'seed': 1},
-    'simulation': {'plant_dt': 0.001, 'publish_rate': 100.0},
+    'simulation': {'plant_dt': 0.001, 'publish_rate': 100.0, 'latency': 0.0},
     'watchdog': {'cmd_timeout': 0.5, 'parent_timeout': 0.5},
     'recording': {'enabled': True, 'exclude': ''},
 }
@@ -207,6 +207,7 @@ class Scenario:
     noise_seed: int
     plant_dt: float
     publish_rate: float
+    latency: float                              # s, pose -> applied command delay modelled by `sim`
     cmd_timeout: float
     parent_timeout: float
     recording: dict
@@ -356,6 +357,7 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
         noise_position_std=_number(n['position_std'], 'noise.position_std', nonneg=True),
         noise_heading_std=math.radians(_number(n['heading_std'], 'noise.heading_std', nonneg=True)),
         noise_seed=_integer(n['seed'], 'noise.seed'), plant_dt=plant_dt, publish_rate=publish_rate,
+        latency=_number(sim['latency'], 'simulation.latency', nonneg=True),
         cmd_timeout=_number(w['cmd_timeout'], 'watchdog.cmd_timeout', positive=True),
         parent_timeout=_number(w['parent_timeout'], 'watchdog.parent_timeout', positive=True),
         recording={'enabled': _boolean(rec['enabled'], 'recording.enabled'), 'exclude': rec['exclude']},

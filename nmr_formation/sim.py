@@ -135,9 +135,14 @@ def _simulate_formation(scn: Scenario) -> SimResult:
         for i, name in enumerate(names):
             for q, val in zip(('x', 'y', 'theta', 'v', 'w'), (*state[i], *cmd[i])):
                 rec.put(k, f'{name}.{q}', val)
-        state = integrate_held(state, cmd[:, 0], cmd[:, 1], t, T, scn.plant_dt, disturbance, disturbed)
+        delay = min(scn.latency, T)
+        if delay > 0:                     # the old command still acts for the pose -> cmd_vel latency
+            state = integrate_held(state, applied[:, 0], applied[:, 1], t, delay, scn.plant_dt, disturbance,
+                                   disturbed)
+        if delay < T:
+            state = integrate_held(state, cmd[:, 0], cmd[:, 1], t + delay, T - delay, scn.plant_dt,
+                                   disturbance, disturbed)
         applied[:] = cmd
-    rec.data_theta_wrap = None
     for name in names:
         rec.data[f'{name}.theta'] = (rec.data[f'{name}.theta'] + math.pi) % (2 * math.pi) - math.pi
     summary = build_summary(scn.feedback, {f.name: f.parent for f in followers}, rec.data['t'], rec.data)

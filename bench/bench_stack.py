@@ -1,0 +1,425 @@
+"""Benchmarks of the distributed stack (`nmr-formation run`) on the V formation.
+
+    PYTHONPATH=. .venv/bin/python bench/bench_stack.py [--feedback state|output|both] [--duration 6]
+
+Prints, per feedback mode, from one `nmr-formation run` started as a subprocess on its own domain:
+
+(a) time from the command to "all nodes up and all pairs matched": measured outside (bench clock from
+    Popen to the `ready:` line) and inside (the orchestrator's own figure, from its process start).
+(b) pose -> controller -> cmd_vel -> applied latency, per follower, median and p90 over the run:
+    - which input the controller used for each update is identified exactly, by recomputing the recorded
+      `formation/error` (e_x, e_y, e_theta) from the candidate own/parent inputs in the bag
+      (core.formation.offset_point_error; exact without measurement noise);
+    - `pose->publish`: source timestamp of the cmd_vel minus the stamp of the own pose it was computed
+      from (odom header stamp in state feedback, the pose message's source timestamp in output feedback);
+    - `->applied`, bracketed: lower bound = the cmd_vel's reception time at the recorder (a sibling
+      subscriber of the sim on the same machine), upper bound = stamp of the first odom of the follower
+      whose twist equals that command (the sim publishes the applied v, w at `publish_rate`);
+    compared with a bare rclpy round trip measured during the same run: this process pings (std_msgs/Header)
+    a second process that echoes it back, both at 50 Hz; one way = RTT / 2.
+(c) messages lost between the publishers and the recording on the reliable topics: per topic, messages with
+    a source timestamp inside the run's window counted by an independent raw subscriber in this process
+    versus the bag; and the sibling check (pose vs odom of one sim, cmd_vel vs formation/error vs
+    formation/sliding of one controller: published in the same tick, so equal counts when nothing is lost).
+Also the CPU time of every node process over the run (from /proc, just before the stop).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from nmr_formation.bag import bag_info, read_bag  # noqa: E402
+from nmr_formation.core.formation import offset_point_error  # noqa: E402
+from nmr_formation.launch_plan import plan  # noqa: E402
+from nmr_formation.orchestrator import child_env, pick_domain_id  # noqa: E402
+from nmr_formation.scenario import load_scenario  # noqa: E402
+
+SCENARIO = ROOT / 'config' / 'v_formation.yaml'
+PING_RATE = 50.0
+EDGE = 0.5          # s trimmed at both ends of the loss-count window
+
+
+def _ns(stamp) -> int:
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def pct(values, q):
+    return float(np.percentile(values, q)) if len(values) else math.nan
+
+
+def fmt_ms(values) -> str:
+    if not len(values):
+        return 'n/a'
+    return f'median {1e3 * pct(values, 50):6.2f} ms  p90 {1e3 * pct(values, 90):6.2f} ms  (n={len(values)})'
+
+
+# -- pong (a separate process) --------------------------------------------------------------------------
+
+def pong_main() -> None:
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.qos import QoSProfile
+    from std_msgs.msg import Header
+    rclpy.init()
+    node = rclpy.create_node('bench_pong')
+    pub = node.create_publisher(Header, '/bench/pong', QoSProfile(depth=10))
+    node.create_subscription(Header, '/bench/ping', pub.publish, QoSProfile(depth=10))
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+# -- the observing node in this process ---------------------------------------------------------------------
+
+class Observer:
+    """Raw counting subscriptions on the recorded topics, and the ping side of the ping-pong."""
+
+    def __init__(self, domain_id: int, topics: dict, count: bool):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import Header
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node('bench', context=self.context)
+        self.stamps = defaultdict(list)            # topic -> source timestamps (ns)
+        self.rtts = []
+        self.pinging = False
+        self._subs = []
+        if count:
+            from nmr_formation.bag import load_message_class
+            for topic, type_name in topics.items():
+                latched = topic.startswith('/formation/')
+                qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+                self._subs.append(self.node.create_subscription(
+                    load_message_class(type_name), topic, self._counter(topic), qos, raw=True))
+        self._ping_pub = self.node.create_publisher(Header, '/bench/ping', QoSProfile(depth=10))
+        self.node.create_subscription(Header, '/bench/pong', self._on_pong, QoSProfile(depth=10))
+        self.node.create_timer(1.0 / PING_RATE, self._ping)
+        self._executor = SingleThreadedExecutor(context=self.context)
+        self._executor.add_node(self.node)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _counter(self, topic):
+        stamps = self.stamps[topic]
+
+        def cb(data, info):
+            stamps.append(info.get('source_timestamp') or 0)
+        return cb
+
+    def _ping(self):
+        if self.pinging:
+            from std_msgs.msg import Header
+            msg = Header()
+            msg.stamp = self.node.get_clock().now().to_msg()
+            self._ping_pub.publish(msg)
+
+    def _on_pong(self, msg):
+        self.rtts.append((self.node.get_clock().now().nanoseconds - _ns(msg.stamp)) * 1e-9)
+
+    def _spin(self):
+        while not self._stop.is_set() and self.context.ok():
+            self._executor.spin_once(timeout_sec=0.05)
+
+    def close(self):
+        import rclpy
+        self._stop.set()
+        self._thread.join(timeout=5)
+        self._executor.shutdown(timeout_sec=2)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+# -- /proc ---------------------------------------------------------------------------------------------------
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir('/proc'):
+        if entry.isdigit():
+            try:
+                with open(f'/proc/{entry}/stat') as fh:
+                    if int(fh.read().rsplit(')', 1)[1].split()[1]) == pid:
+                        out.append(int(entry))
+            except (OSError, ValueError, IndexError):
+                pass
+    return out
+
+
+def cpu_seconds(pid: int) -> tuple[str, float] | None:
+    try:
+        with open(f'/proc/{pid}/stat') as fh:
+            fields = fh.read().rsplit(')', 1)[1].split()
+        with open(f'/proc/{pid}/cmdline', 'rb') as fh:
+            args = fh.read().split(b'\0')
+    except OSError:
+        return None
+    ns = next((a.decode().split(':=')[1] for a in args if a.startswith(b'__ns:=')), '/')
+    name = next((a.decode().split(':=')[1] for a in args if a.startswith(b'__node:=')), '?')
+    fqn = f'/{name}' if ns == '/' else f'{ns}/{name}'
+    return fqn, (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+
+
+# -- analysis of the bag ----------------------------------------------------------------------------------------
+
+def load(bag, topics):
+    """topic -> list of (stamp_ns or None, publish_ns, log_ns, msg)."""
+    out = defaultdict(list)
+    for m in read_bag(bag, topics=topics):
+        header = getattr(m.msg, 'header', None)
+        out[m.topic].append((_ns(header.stamp) if header is not None else None, m.publish_time_ns,
+                             m.log_time_ns, m.msg))
+    return out
+
+
+def _pose(msg):
+    if hasattr(msg, 'theta'):
+        return msg.x, msg.y, msg.theta
+    from nmr_formation.nodes.common import pose_from_odom
+    return pose_from_odom(msg)
+
+
+def latency(scn, bag) -> dict:
+    """Per follower: lists of pose->publish, ->applied (lower bound) and ->applied (upper bound) [s]."""
+    kind = 'odom' if scn.feedback == 'state' else 'pose'
+    names = [r.name for r in scn.robots]
+    topics = [f'/{n}/{kind}' for n in names] + [f'/{n}/odom' for n in names]
+    topics += [f'/{f.name}/{t}' for f in scn.followers for t in ('cmd_vel', 'formation/error')]
+    data = load(bag, sorted(set(topics)))
+    out = {}
+    for f in scn.followers:
+        own = data[f'/{f.name}/{kind}']
+        par = data[f'/{f.parent}/{kind}']
+        # when an input was sent: header stamp for odom, source timestamp for Pose2D
+        own_t = np.array([(s if s is not None else p) for s, p, _, _ in own])
+        par_t = np.array([(s if s is not None else p) for s, p, _, _ in par])
+        own_rx = np.array([lg for _, _, lg, _ in own])
+        par_rx = np.array([lg for _, _, lg, _ in par])
+        cmds = data[f'/{f.name}/cmd_vel']
+        cmd_pub = np.array([p for _, p, _, _ in cmds])
+        odom = data[f'/{f.name}/odom']
+        odom_t = np.array([s for s, _, _, _ in odom])
+        res = {'pose_to_publish': [], 'to_applied_lower': [], 'to_applied_upper': [], 'unmatched': 0}
+        for _, e_pub, _, e in data[f'/{f.name}/formation/error']:
+            target = np.array([e.vector.x, e.vector.y, e.vector.z])
+            # candidates: inputs received by the recorder (a proxy) from 100 ms before to 20 ms after the update
+            oi = np.flatnonzero((own_rx <= e_pub + 20e6) & (own_rx >= e_pub - 100e6))
+            pi = np.flatnonzero((par_rx <= e_pub + 20e6) & (par_rx >= e_pub - 100e6))
+            best, best_err = None, math.inf
+            for i in oi[::-1]:
+                for j in pi[::-1]:
+                    err = offset_point_error(_pose(own[i][3]), _pose(par[j][3]), f.geometry)
+                    d = max(abs(err[0] - target[0]), abs(err[1] - target[1]),
+                            abs(math.remainder(err[2] - target[2], 2 * math.pi)))
+                    if d < best_err:
+                        best, best_err = (i, j), d
+                if best_err < 1e-9:
+                    break
+            if best is None or best_err > 1e-6:
+                res['unmatched'] += 1
+                continue
+            k = int(np.argmin(np.abs(cmd_pub - e_pub)))
+            if abs(cmd_pub[k] - e_pub) > 5e6:
+                res['unmatched'] += 1
+                continue
+            t_pose = own_t[best[0]]
+            _, c_pub, c_rx, c = cmds[k]
+            res['pose_to_publish'].append((c_pub - t_pose) * 1e-9)
+            res['to_applied_lower'].append((c_rx - t_pose) * 1e-9)
+            after = np.flatnonzero(odom_t >= c_pub)
+            for a in after[:20]:
+                tw = odom[a][3].twist.twist
+                if abs(tw.linear.x - c.linear.x) < 1e-12 and abs(tw.angular.z - c.angular.z) < 1e-12:
+                    res['to_applied_upper'].append((odom_t[a] - t_pose) * 1e-9)
+                    break
+        out[f.name] = res
+    return out
+
+
+def losses(scn, bag, observer_stamps: dict, start_ns: int) -> tuple[list, list]:
+    """(per-topic rows (topic, bench count, bag count), sibling mismatches) in the trimmed window."""
+    lo, hi = start_ns + int(EDGE * 1e9), start_ns + int((scn.duration - EDGE) * 1e9)
+    bag_stamps = defaultdict(list)
+    for m in read_bag(bag, raw=True):
+        bag_stamps[m.topic].append(m.publish_time_ns)
+
+    def n(stamps):
+        return sum(1 for s in stamps if lo <= s <= hi)
+    rows = []
+    for topic in sorted(bag_stamps):
+        if topic.startswith(('/formation/', '/bench/')):
+            continue
+        rows.append((topic, n(observer_stamps.get(topic, [])) if observer_stamps else None, n(bag_stamps[topic])))
+    counts = {t: b for t, _, b in rows}
+    siblings = []
+    for r in scn.robots:
+        groups = [[f'/{r.name}/pose', f'/{r.name}/odom']]
+        if r.parent is not None:
+            groups.append([f'/{r.name}/cmd_vel', f'/{r.name}/formation/error', f'/{r.name}/formation/sliding'])
+        for g in groups:
+            c = [counts.get(t, 0) for t in g]
+            if max(c) - min(c) > 1:           # a window edge can split one tick
+                siblings.append((g, c))
+    return rows, siblings
+
+
+# -- one benchmark run ----------------------------------------------------------------------------------------
+
+def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
+    scn = load_scenario(SCENARIO).with_overrides(feedback=feedback, duration=duration)
+    out.mkdir(parents=True, exist_ok=True)
+    domain = pick_domain_id()
+    env = child_env(domain)
+    specs = plan(scn, out)
+    observer = None
+    pong = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), '--pong'], env=env,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        topic_types = _topic_types(specs)
+        observer = Observer(domain, topic_types, count)
+        cmd = [sys.executable, '-m', 'nmr_formation.cli', 'run', str(SCENARIO), '--feedback', feedback,
+               '--duration', str(duration), '--out', str(out), '--domain-id', str(domain), '--no-progress']
+        t0 = time.monotonic()
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+        lines, ready_ext, cpu = [], None, {}
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith('ready:') and ready_ext is None:
+                ready_ext = time.monotonic() - t0
+                observer.pinging = True
+                threading.Thread(target=_sample_cpu, args=(proc.pid, duration - 0.3, cpu),
+                                 daemon=True).start()
+            if line.startswith('run '):
+                observer.pinging = False
+        proc.wait()
+    finally:
+        if observer is not None:
+            observer.pinging = False
+        time.sleep(0.2)
+        if observer is not None:
+            observer.close()
+        pong.send_signal(2)
+        try:
+            pong.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            pong.kill()
+    text = ''.join(lines)
+    run = json.loads((out / 'run.json').read_text())
+    bag = out / 'v_formation.mcap'
+    lat = latency(scn, bag)
+    rows, siblings = losses(scn, bag, observer.stamps if count else {}, run['start_ns'])
+    return {'feedback': feedback, 'rc': proc.returncode, 'output': text, 'ready_external_s': ready_ext,
+            'ready_internal_s': run['ready_since_command_s'], 'ready_orchestrator_s': run['ready_s'],
+            'rtt': list(observer.rtts), 'latency': lat, 'loss_rows': rows, 'siblings': siblings, 'cpu': cpu,
+            'bag_counts': {t: v['count'] for t, v in bag_info(bag).items()}, 'duration': duration}
+
+
+def _topic_types(specs) -> dict:
+    kinds = {'pose': 'geometry_msgs/msg/Pose2D', 'odom': 'nav_msgs/msg/Odometry',
+             'cmd_vel': 'geometry_msgs/msg/Twist', 'reference': 'geometry_msgs/msg/TwistStamped',
+             'formation/error': 'geometry_msgs/msg/Vector3Stamped',
+             'formation/sliding': 'geometry_msgs/msg/Vector3Stamped',
+             'observer/disturbance': 'geometry_msgs/msg/Vector3Stamped',
+             'observer/parent_velocity': 'geometry_msgs/msg/TwistStamped'}
+    out = {'/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray'}
+    for s in specs:
+        for t in s.publishes:
+            rel = t.split('/', 2)[2] if t.count('/') >= 2 else t
+            if rel in kinds:
+                out[t] = kinds[rel]
+    return out
+
+
+def _sample_cpu(orchestrator_pid: int, after: float, out: dict) -> None:
+    """CPU seconds of each node process between 'ready' and `after` s later (start-up excluded)."""
+    def sample():
+        return dict(filter(None, (cpu_seconds(pid) for pid in children_of(orchestrator_pid))))
+    before, t0 = sample(), time.monotonic()
+    time.sleep(max(0.0, after))
+    end, dt = sample(), time.monotonic() - t0
+    out['_window_s'] = dt
+    for fqn, s in end.items():
+        out[fqn] = s - before.get(fqn, 0.0)
+
+
+def report(r: dict) -> None:
+    print(f"\n=== V formation, {r['feedback']} feedback, {r['duration']:g} s: exit code {r['rc']} ===")
+    if r['rc'] != 0:
+        print(r['output'])
+    print(f"(a) command -> all nodes matched: {r['ready_external_s']:.2f} s (bench clock, Popen to 'ready:'); "
+          f"orchestrator says {r['ready_internal_s']:.2f} s since its process start "
+          f"({r['ready_orchestrator_s']:.2f} s after its run() began)")
+    print('(b) latency, over all control updates of the run:')
+    allp, alllo, allhi = [], [], []
+    for name, res in r['latency'].items():
+        allp += res['pose_to_publish']
+        alllo += res['to_applied_lower']
+        allhi += res['to_applied_upper']
+        print(f"    {name}: pose->cmd_vel published {fmt_ms(res['pose_to_publish'])}; unmatched {res['unmatched']}")
+    print(f'    all  pose -> cmd_vel published        {fmt_ms(allp)}')
+    print(f'    all  pose -> applied, lower bound     {fmt_ms(alllo)}  (cmd_vel received by the recorder)')
+    print(f'    all  pose -> applied, upper bound     {fmt_ms(allhi)}  (first odom showing the command)')
+    rtt = np.array(r['rtt'])
+    print(f'    bare rclpy ping-pong (2 processes, same run): RTT {fmt_ms(rtt)}; one way ~ {fmt_ms(rtt / 2)}')
+    print('(c) messages lost on the way to the bag (source timestamps in [t0 + 0.5 s, t_end - 0.5 s]):')
+    lost = [(t, a, b) for t, a, b in r['loss_rows'] if a is not None and a != b]
+    total_bag = sum(b for _, _, b in r['loss_rows'])
+    total_obs = sum(a for _, a, _ in r['loss_rows'] if a is not None)
+    print(f'    {len(r["loss_rows"])} topics; bag {total_bag} messages, independent subscriber {total_obs}; '
+          f'topics where they differ: {len(lost)}')
+    for t, a, b in lost[:10]:
+        print(f'      {t}: subscriber {a}, bag {b} (bag - subscriber = {b - a:+d})')
+    print(f"    sibling check (same-tick topics): {'all equal' if not r['siblings'] else r['siblings']}")
+    cpu = dict(r['cpu'])
+    window = cpu.pop('_window_s', None)
+    if cpu and window:
+        total = sum(cpu.values())
+        print(f"CPU of the node processes while running ({window:.1f} s window after 'ready', start-up excluded): "
+              f"{100 * total / window:.0f} % of one core in all (the machine has {os.cpu_count()})")
+        for fqn, s in sorted(cpu.items(), key=lambda kv: -kv[1]):
+            print(f'      {fqn:<20} {100 * s / window:5.1f} %')
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('--feedback', choices=['state', 'output', 'both'], default='state')
+    p.add_argument('--duration', type=float, default=6.0)
+    p.add_argument('--out', default='out/bench_stack')
+    p.add_argument('--no-count', action='store_true', help='no independent counting subscriber (less load)')
+    p.add_argument('--pong', action='store_true', help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.pong:
+        pong_main()
+        return 0
+    modes = ['state', 'output'] if args.feedback == 'both' else [args.feedback]
+    rc = 0
+    for fb in modes:
+        r = bench(fb, args.duration, Path(args.out) / fb, not args.no_count)
+        report(r)
+        rc |= r['rc']
+    return rc
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,286 @@
+"""The launch description of a scenario: which node processes to start, with which parameters and remaps.
+
+`plan(scenario, out_dir)` is a pure function of the validated Scenario (no rclpy): it returns one `NodeSpec`
+per process, writes each node's parameter file to `out_dir/params/<robot>_<node>.yaml` (in the
+`/<ns>/<node>: ros__parameters:` form that `--params-file` reads) and fills in the command line
+
+    python -m nmr_formation.nodes.<exe> --ros-args -r __ns:=/<ns> -r __node:=<name>
+        --params-file FILE -r parent/pose:=/<parent>/pose ...
+
+Every node gets `wait_for_start: true`, so nothing moves before the orchestrator's `/formation/start`.
+Each spec also lists the endpoints the orchestrator waits for before it starts the run: `pairs`, the
+(topic, publisher FQN, subscriber FQN) triples in which that node is the subscriber (including the recorder
+on every topic it must record, and every node on `/formation/start`), see docs/interfaces.md.
+
+Formation: a robot_sim per robot, a leader_reference for the leader, a formation_controller per follower,
+in output feedback also an hgo_observer per follower.  Stabilization / tracking: robot_sim + stabilizer /
+tracker.  Plus one recorder writing `out_dir/<scenario-stem>.mcap` (unless `recording.enabled: false`).
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from .scenario import Scenario
+from .sim import observer_bounds
+
+ORCHESTRATOR = '/orchestrator'           # FQN of the orchestrator's own node
+START_TOPIC = '/formation/start'
+SCENARIO_TOPIC = '/formation/scenario'
+DIAGNOSTICS = '/diagnostics'
+RECORDER_DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
+
+# executable -> default node name (docs/interfaces.md)
+EXECUTABLES = {
+    'robot_sim': 'sim',
+    'leader_reference': 'reference',
+    'formation_controller': 'controller',
+    'hgo_observer': 'observer',
+    'stabilizer': 'stabilizer',
+    'tracker': 'tracker',
+    'recorder': 'recorder',
+}
+
+
+@dataclass(frozen=True)
+class Pair:
+    """An endpoint pair to wait for: `subscriber` subscribes to `topic`, on which `publisher` publishes."""
+    topic: str
+    publisher: str        # node FQN
+    subscriber: str       # node FQN
+
+
+@dataclass
+class NodeSpec:
+    executable: str
+    name: str                                  # node name
+    namespace: str                             # '/f1', or '/' for the recorder
+    robot: str | None
+    parameters: dict
+    remaps: list = field(default_factory=list)             # [(from, to)]
+    publishes: list = field(default_factory=list)          # absolute topics, /diagnostics included
+    subscribes: list = field(default_factory=list)         # absolute topics (after remapping)
+    pairs: list = field(default_factory=list)              # [Pair] with this node as the subscriber
+    params_file: str = ''
+    cmd: list = field(default_factory=list)
+
+    @property
+    def module(self) -> str:
+        return f'nmr_formation.nodes.{self.executable}'
+
+    @property
+    def fqn(self) -> str:
+        return f'/{self.name}' if self.namespace == '/' else f'{self.namespace}/{self.name}'
+
+    @property
+    def key(self) -> str:
+        """File stem of the node's params and log: '<robot>_<node>', or the node name without a robot."""
+        return f'{self.robot}_{self.name}' if self.robot else self.name
+
+
+def expected_pairs(specs) -> list[Pair]:
+    return [p for s in specs for p in s.pairs]
+
+
+def _f(x) -> float:
+    """A double parameter: Python float, and 0.0 for 'unlimited' (inf)."""
+    x = float(x)
+    return 0.0 if math.isinf(x) else x
+
+
+def _trajectory_params(traj: dict) -> tuple[str, str]:
+    return traj['type'], json.dumps({k: v for k, v in traj.items() if k != 'type'}, sort_keys=True)
+
+
+def _common(robot: str) -> dict:
+    return {'wait_for_start': True, 'robot': robot}
+
+
+def _sim(scn: Scenario, index: int, robot) -> NodeSpec:
+    ns = f'/{robot.name}'
+    disturbed = scn.disturbance != 'none' and robot.name in scn.disturbed
+    params = {**_common(robot.name),
+              'initial_pose': [float(v) for v in robot.pose],
+              'plant_dt': float(scn.plant_dt),
+              'publish_rate': float(scn.publish_rate),
+              'v_max': _f(scn.limits.v_max), 'w_max': _f(scn.limits.w_max),
+              'disturbance': scn.disturbance if disturbed else 'none',
+              'noise_position_std': float(scn.noise_position_std),
+              'noise_heading_std': float(scn.noise_heading_std),
+              'noise_seed': int(scn.noise_seed) + index,       # independent noise per robot
+              'cmd_timeout': float(scn.cmd_timeout)}
+    return NodeSpec('robot_sim', 'sim', ns, robot.name, params,
+                    publishes=[f'{ns}/pose', f'{ns}/odom'], subscribes=[f'{ns}/cmd_vel'])
+
+
+def _reference(scn: Scenario, robot) -> NodeSpec:
+    ns = f'/{robot.name}'
+    kind, tparams = _trajectory_params(scn.trajectory)
+    params = {**_common(robot.name), 'trajectory': kind, 'trajectory_params': tparams,
+              'rate': float(scn.control_rate), 'v_max': _f(scn.limits.v_max), 'w_max': _f(scn.limits.w_max)}
+    return NodeSpec('leader_reference', 'reference', ns, robot.name, params,
+                    publishes=[f'{ns}/cmd_vel', f'{ns}/reference'])
+
+
+def _observer_topic(scn: Scenario) -> str:
+    return 'observer/disturbance' if scn.observer_type == 'extended' else 'observer/parent_velocity'
+
+
+def _controller(scn: Scenario, robot) -> NodeSpec:
+    ns, parent = f'/{robot.name}', f'/{robot.parent}'
+    g, geo = scn.formation_gains, robot.geometry
+    params = {**_common(robot.name), 'parent': robot.parent,
+              'separation': float(geo.separation), 'bearing': float(geo.bearing), 'offset': float(geo.offset),
+              'law': scn.controller_type, 'k': [float(v) for v in g.k], 'switching_gain': float(g.a),
+              'boundary_layer': float(g.boundary_layer), 'reaching_gain': float(g.reaching),
+              'damping': float(g.damping), 'anti_windup_tau': float(g.anti_windup_tau),
+              'desai_k': [float(v) for v in g.desai_k], 'rate': float(scn.control_rate),
+              'feedback': scn.feedback, 'observer_type': scn.observer_type,
+              'v_max': _f(scn.limits.v_max), 'w_max': _f(scn.limits.w_max),
+              'parent_timeout': float(scn.parent_timeout)}
+    if scn.feedback == 'state':
+        remaps = [('parent/odom', f'{parent}/odom')]
+        subs = [(f'{ns}/odom', f'{ns}/sim'), (f'{parent}/odom', f'{parent}/sim')]
+    else:
+        remaps = [('parent/pose', f'{parent}/pose')]
+        subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim'),
+                (f'{ns}/{_observer_topic(scn)}', f'{ns}/observer')]
+    spec = NodeSpec('formation_controller', 'controller', ns, robot.name, params, remaps=remaps,
+                    publishes=[f'{ns}/cmd_vel', f'{ns}/formation/error', f'{ns}/formation/sliding'],
+                    subscribes=[t for t, _ in subs])
+    spec.pairs = [Pair(t, pub, spec.fqn) for t, pub in subs]
+    return spec
+
+
+def _observer(scn: Scenario, robot) -> NodeSpec:
+    ns, parent = f'/{robot.name}', f'/{robot.parent}'
+    geo = robot.geometry
+    v_b, w_b, s_b = observer_bounds(scn)
+    params = {**_common(robot.name), 'parent': robot.parent, 'observer_type': scn.observer_type,
+              'epsilon': float(scn.observer_eps), 'rate': float(scn.control_rate),
+              'separation': float(geo.separation), 'bearing': float(geo.bearing), 'offset': float(geo.offset),
+              'v_bound': float(v_b), 'w_bound': float(w_b), 'sigma_bound': float(s_b),
+              'parent_timeout': float(scn.parent_timeout)}
+    subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim')]
+    if scn.observer_type == 'extended':
+        subs.append((f'{ns}/cmd_vel', f'{ns}/controller'))
+    spec = NodeSpec('hgo_observer', 'observer', ns, robot.name, params,
+                    remaps=[('parent/pose', f'{parent}/pose')],
+                    publishes=[f'{ns}/{_observer_topic(scn)}'], subscribes=[t for t, _ in subs])
+    spec.pairs = [Pair(t, pub, spec.fqn) for t, pub in subs]
+    return spec
+
+
+def _single(scn: Scenario, robot) -> NodeSpec:
+    ns = f'/{robot.name}'
+    if scn.task == 'stabilization':
+        g = scn.stabilizer_gains
+        params = {**_common(robot.name), **{k: float(getattr(g, k)) for k in ('k0', 'eps0', 'lam', 'a', 'phi')},
+                  'rate': float(scn.control_rate)}
+        return NodeSpec('stabilizer', 'stabilizer', ns, robot.name, params,
+                        publishes=[f'{ns}/cmd_vel', f'{ns}/stabilizer/error'], subscribes=[f'{ns}/pose'])
+    g = scn.tracker_gains
+    kind, tparams = _trajectory_params(scn.trajectory)
+    params = {**_common(robot.name), **{k: float(getattr(g, k)) for k in ('k1', 'k2', 'phi', 'd_min')},
+              'rate': float(scn.control_rate), 'reference_pose': [float(v) for v in scn.reference_pose],
+              'trajectory': kind, 'trajectory_params': tparams}
+    return NodeSpec('tracker', 'tracker', ns, robot.name, params,
+                    publishes=[f'{ns}/cmd_vel', f'{ns}/reference/pose', f'{ns}/tracking/error',
+                               f'{ns}/tracking/sliding'], subscribes=[f'{ns}/pose'])
+
+
+def bag_path(scenario: Scenario, out_dir) -> Path:
+    return Path(out_dir) / f'{Path(scenario.path).stem}.mcap'
+
+
+def recorder_exclude(scenario: Scenario) -> str:
+    """The recorder's exclude regex: rosout/parameter_events always, plus the scenario's `recording.exclude`."""
+    extra = scenario.recording.get('exclude') or ''
+    return f'{RECORDER_DEFAULT_EXCLUDE}|{extra}' if extra else RECORDER_DEFAULT_EXCLUDE
+
+
+def error_topics(scenario: Scenario) -> dict:
+    """robot -> its error topic (Vector3Stamped, x/y = position error), for progress displays."""
+    if scenario.task == 'formation':
+        return {f.name: f'/{f.name}/formation/error' for f in scenario.followers}
+    sub = 'stabilizer/error' if scenario.task == 'stabilization' else 'tracking/error'
+    return {r.name: f'/{r.name}/{sub}' for r in scenario.robots}
+
+
+def _command(spec: NodeSpec, python: str) -> list[str]:
+    cmd = [python, '-m', spec.module, '--ros-args', '-r', f'__ns:={spec.namespace}', '-r', f'__node:={spec.name}',
+           '--params-file', spec.params_file]
+    for src, dst in spec.remaps:
+        cmd += ['-r', f'{src}:={dst}']
+    return cmd
+
+
+class _ParamsDumper(yaml.SafeDumper):
+    """Block mappings, flow sequences ([1.0, 2.0]): the subset rcl_yaml_param_parser reads for sure."""
+
+
+_ParamsDumper.add_representer(list, lambda d, v: d.represent_sequence('tag:yaml.org,2002:seq', v, flow_style=True))
+
+
+def params_yaml(spec: NodeSpec) -> str:
+    return yaml.dump({spec.fqn: {'ros__parameters': spec.parameters}}, Dumper=_ParamsDumper, sort_keys=False,
+                     default_flow_style=False)
+
+
+def _write_params(spec: NodeSpec, directory: Path) -> str:
+    path = directory / f'{spec.key}.yaml'
+    path.write_text(params_yaml(spec))
+    return str(path)
+
+
+def plan(scenario: Scenario, out_dir, python: str | None = None) -> list[NodeSpec]:
+    """The node processes of a scenario, parameter files written under out_dir/params.  See module doc."""
+    scn = scenario
+    specs: list[NodeSpec] = []
+    if scn.task == 'formation':
+        for i, robot in enumerate(scn.robots):
+            specs.append(_sim(scn, i, robot))
+        specs.append(_reference(scn, scn.leader))
+        for f in scn.followers:
+            specs.append(_controller(scn, f))
+            if scn.feedback == 'output':
+                specs.append(_observer(scn, f))
+    else:
+        robot = scn.robots[0]
+        specs += [_sim(scn, 0, robot), _single(scn, robot)]
+
+    # cmd_vel of every sim comes from the node that drives it
+    drivers = {s.namespace: s.fqn for s in specs if f'{s.namespace}/cmd_vel' in s.publishes}
+    for s in specs:
+        if s.executable == 'robot_sim':
+            s.pairs.append(Pair(f'{s.namespace}/cmd_vel', drivers[s.namespace], s.fqn))
+        elif s.executable in ('stabilizer', 'tracker'):
+            s.pairs.append(Pair(f'{s.namespace}/pose', f'{s.namespace}/sim', s.fqn))
+    for s in specs:
+        s.publishes.append(DIAGNOSTICS)
+        s.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, s.fqn))
+
+    if scn.recording.get('enabled', True):
+        exclude = recorder_exclude(scn)
+        rec = NodeSpec('recorder', 'recorder', '/', None,
+                       {'output': str(bag_path(scn, out_dir)), 'exclude': exclude})
+        pattern = re.compile(exclude)
+        published = [(t, s.fqn) for s in specs for t in s.publishes]
+        published += [(START_TOPIC, ORCHESTRATOR), (SCENARIO_TOPIC, ORCHESTRATOR)]
+        rec.pairs = [Pair(t, pub, rec.fqn) for t, pub in published if not pattern.search(t)]
+        rec.subscribes = sorted({p.topic for p in rec.pairs})
+        specs.append(rec)
+
+    directory = Path(out_dir) / 'params'
+    directory.mkdir(parents=True, exist_ok=True)
+    python = python or sys.executable
+    for s in specs:
+        s.params_file = _write_params(s, directory)
+        s.cmd = _command(s, python)
+    return specs

@@ -1,0 +1,603 @@
+"""`nmr-formation run`: the launch file of this package, in plain Python.
+
+`run(scenario, out_dir)` starts every node of `launch_plan.plan(scenario, out_dir)` as its own process,
+waits until the ROS graph shows every node and every expected publisher/subscriber pair (the recorder's
+subscriptions on every topic included), then publishes `/formation/scenario` and `/formation/start`
+(reliable, transient_local) so that all robots start at one instant, shows the progress, and stops at the
+scenario's `duration`, on Ctrl-C / SIGTERM, or when a node dies.  Afterwards it writes
+`out_dir/summary.json` (``analysis.summary_from_bag``), prints the per-follower table and runs
+``analysis.analyze`` on the bag.
+
+Processes
+    Every child runs `python -m nmr_formation.nodes.<exe> --ros-args ...` in its own process group (so a
+    Ctrl-C in the terminal reaches only the orchestrator, which then stops the children in launch order),
+    with ``prctl(PR_SET_PDEATHSIG, SIGINT)``: if the orchestrator is killed outright every child still
+    gets SIGINT and shuts down cleanly.  stdout and stderr of each go to `out_dir/logs/<robot>_<node>.log`.
+    The run uses its own ROS_DOMAIN_ID (a free one, by default) and ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST;
+    it is printed as `ROS_DOMAIN_ID=N` so that other tools can attach.
+
+Shutdown (as ros2 launch does)
+    SIGINT to every node except the recorder, wait up to `SHUTDOWN_TIMEOUT` s, SIGTERM to those still
+    alive, wait, SIGKILL; then the same for the recorder, so the bag holds the nodes' last messages.  A
+    second Ctrl-C during shutdown shortens the waits.
+
+Exit code
+    0   the run completed (duration reached, or stopped by the user with Ctrl-C / SIGTERM: the bag and
+        the summary are still written) and every node exited with 0;
+    1   a node died during the run (even when it was respawned with `respawn=True`), a node exited
+        non-zero at shutdown, the graph never became ready, or the analysis failed.
+    The CLI exits 2 for a bad scenario before anything starts.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .launch_plan import (ORCHESTRATOR, SCENARIO_TOPIC, START_TOPIC, NodeSpec, bag_path, error_topics,
+                          expected_pairs, plan)
+from .scenario import Scenario
+
+SHUTDOWN_TIMEOUT = 5.0        # s per stage (SIGINT, SIGTERM) of the shutdown
+READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
+START_LEAD = 0.3              # s: the start stamp lies this far ahead of its publication, so that every node
+                              # has it (and has finished its own discovery) before the instant comes
+END_MARGIN = 0.25             # s run past `duration` so the bag covers the sample at t = duration
+MAX_RESPAWNS = 3
+POLL = 0.05                   # s
+
+PR_SET_PDEATHSIG = 1
+_libc = ctypes.CDLL(None, use_errno=True)
+PACKAGE_ROOT = str(Path(__file__).resolve().parents[1])
+
+
+class StackError(RuntimeError):
+    """The stack cannot run: a node died or the graph never became ready.  str() is one line."""
+
+
+# -- domain id --------------------------------------------------------------------------------------------
+
+def _udp_ports() -> set[int]:
+    ports = set()
+    for name in ('/proc/net/udp', '/proc/net/udp6'):
+        try:
+            with open(name) as fh:
+                next(fh)
+                for line in fh:
+                    ports.add(int(line.split()[1].rsplit(':', 1)[1], 16))
+        except (OSError, StopIteration, ValueError, IndexError):
+            pass
+    return ports
+
+
+def domain_in_use(domain_id: int, ports: set[int] | None = None) -> bool:
+    """Whether a DDS participant on this machine holds a port of the domain (RTPS: 7400 + 250 d ... + 249)."""
+    ports = _udp_ports() if ports is None else ports
+    base = 7400 + 250 * domain_id
+    return any(base <= p < base + 250 for p in ports)
+
+
+def pick_domain_id(seed: int | None = None) -> int:
+    """A domain id in 1..232 that no participant on this machine uses, starting from one derived from the pid."""
+    ports = _udp_ports()
+    start = (os.getpid() if seed is None else seed) % 232
+    for k in range(232):
+        d = 1 + (start + k) % 232
+        if not domain_in_use(d, ports):
+            return d
+    raise StackError('no free ROS domain id in 1..232')
+
+
+def child_env(domain_id: int, base: dict | None = None) -> dict:
+    env = dict(os.environ if base is None else base)
+    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1',
+               RCUTILS_COLORIZED_OUTPUT='0')
+    env.pop('ROS_LOCALHOST_ONLY', None)
+    paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
+    if PACKAGE_ROOT not in paths:
+        env['PYTHONPATH'] = os.pathsep.join([PACKAGE_ROOT] + paths)
+    return env
+
+
+def process_age() -> float | None:
+    """Seconds since this process was started (from /proc), i.e. since the command was typed."""
+    try:
+        with open('/proc/self/stat') as fh:
+            start_ticks = int(fh.read().rsplit(')', 1)[1].split()[19])
+        return time.clock_gettime(time.CLOCK_BOOTTIME) - start_ticks / os.sysconf('SC_CLK_TCK')
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+# -- child processes --------------------------------------------------------------------------------------
+
+def _preexec(parent_pid: int):
+    def setup():                    # runs in the child between fork and exec: keep it to system calls
+        _libc.prctl(PR_SET_PDEATHSIG, signal.SIGINT, 0, 0, 0)
+        if os.getppid() != parent_pid:          # the parent died before prctl took effect
+            os._exit(1)
+        os.setpgid(0, 0)
+    return setup
+
+
+@dataclass
+class Child:
+    spec: NodeSpec
+    log_path: Path
+    popen: object = None
+    restarts: int = 0
+    returncode: int | None = None          # final exit code (after shutdown)
+    deaths: list = field(default_factory=list)   # exit codes of unexpected deaths
+    all_pids: list = field(default_factory=list)  # every pid it had (respawns)
+    _log: object = None
+
+    @property
+    def name(self) -> str:
+        return self.spec.fqn
+
+    def start(self, env: dict) -> None:
+        import subprocess
+        if self._log is None:
+            self._log = open(self.log_path, 'wb' if not self.all_pids else 'ab', buffering=0)
+        self._log.write(f'--- {time.strftime("%Y-%m-%d %H:%M:%S")} start #{self.restarts}: '
+                        f'{" ".join(self.spec.cmd)}\n'.encode())
+        self.popen = subprocess.Popen(self.spec.cmd, stdin=subprocess.DEVNULL, stdout=self._log,
+                                      stderr=subprocess.STDOUT, env=env,
+                                      preexec_fn=_preexec(os.getpid()), close_fds=True)
+        self.all_pids.append(self.popen.pid)
+        self.returncode = None
+
+    @property
+    def pid(self) -> int | None:
+        return self.popen.pid if self.popen is not None else None
+
+    def poll(self) -> int | None:
+        return None if self.popen is None else self.popen.poll()
+
+    def alive(self) -> bool:
+        return self.popen is not None and self.popen.poll() is None
+
+    def signal(self, sig) -> None:
+        if self.alive():
+            with contextlib.suppress(ProcessLookupError):
+                self.popen.send_signal(sig)
+
+    def close_log(self) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+
+def stop_processes(children, timeout: float = SHUTDOWN_TIMEOUT, hurry=lambda: False, log=None) -> None:
+    """SIGINT, wait, SIGTERM, wait, SIGKILL, wait: the launch escalation, on one group of children."""
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
+        alive = [c for c in children if c.alive()]
+        if not alive:
+            return
+        if sig != signal.SIGINT and log:
+            log(f'sending {sig.name} to {", ".join(c.name for c in alive)}')
+        for c in alive:
+            c.signal(sig)
+        deadline = time.monotonic() + (timeout if sig != signal.SIGKILL else 10.0)
+        while time.monotonic() < deadline and any(c.alive() for c in alive):
+            if hurry() and sig != signal.SIGKILL:
+                deadline = min(deadline, time.monotonic() + 0.5)
+            time.sleep(POLL)
+    for c in children:
+        if c.popen is not None:
+            with contextlib.suppress(Exception):
+                c.popen.wait(timeout=1.0)
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with that pid still exists (and is not a zombie), from /proc."""
+    try:
+        with open(f'/proc/{pid}/stat') as fh:
+            state = fh.read().rsplit(')', 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state not in ('Z', 'X')
+
+
+# -- the stack ------------------------------------------------------------------------------------------------
+
+class Stack:
+    """The processes of one scenario plus the orchestrator's own rclpy node (`/orchestrator`).
+
+    Used by `run()` and by the test harness.  Lifecycle: `launch()` (processes), `ros_init()` (context,
+    node, /formation/* publishers), `wait_ready()`, `start()`, `check_children()` while running,
+    `shutdown()` (launch order; returns the exit codes), `ros_close()`.  `close()` does the last two.
+    """
+
+    def __init__(self, scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
+                 max_respawns: int = MAX_RESPAWNS, log=None, shutdown_timeout: float = SHUTDOWN_TIMEOUT):
+        self.scenario = scenario
+        self.out_dir = Path(out_dir).resolve()         # children get absolute paths only
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / 'logs').mkdir(exist_ok=True)
+        self.specs = plan(scenario, self.out_dir)
+        self.pairs = expected_pairs(self.specs)
+        self.domain_id = int(domain_id) if domain_id else pick_domain_id()
+        if not 0 < self.domain_id <= 232:
+            raise StackError(f'domain id {self.domain_id} out of range 1..232')
+        self.env = child_env(self.domain_id)
+        self.respawn, self.max_respawns = respawn, max_respawns
+        self.shutdown_timeout = shutdown_timeout
+        self.log = log or (lambda line: print(line, flush=True))
+        self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log') for s in self.specs]
+        self.bag = bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) else None
+        self.run_id = f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
+        self.start_ns = None
+        self.context = self.node = None
+        self.hurry = False
+        self._shut = False
+        self.failures: list[str] = []        # one line per node death / failure
+
+    # processes
+    def launch(self) -> None:
+        for c in self.children:
+            c.start(self.env)
+
+    def child(self, fqn: str) -> Child:
+        return next(c for c in self.children if c.name == fqn)
+
+    def check_children(self) -> list[Child]:
+        """Children that died since the last look (respawned if allowed); each also logged as a failure."""
+        dead = []
+        for c in self.children:
+            rc = c.poll()
+            if rc is None or c.popen is None:
+                continue
+            c.deaths.append(rc)
+            dead.append(c)
+            if self.respawn and c.restarts < self.max_respawns:
+                c.restarts += 1
+                line = f'node {c.name} died with exit code {rc}; respawning ({c.restarts}/{self.max_respawns})'
+                self.failures.append(line)
+                self.log(line)
+                c.start(self.env)
+            else:
+                line = f'node {c.name} died with exit code {rc} (log: {c.log_path})'
+                self.failures.append(line)
+                self.log(f'error: {line}')
+                c.returncode, c.popen = rc, None
+                c.close_log()
+        return dead
+
+    def any_dead(self) -> bool:
+        return any(c.popen is None and c.deaths for c in self.children)
+
+    # ROS side
+    def ros_init(self, node_name: str = ORCHESTRATOR.lstrip('/')) -> None:
+        import rclpy
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from rclpy.signals import SignalHandlerOptions
+        from std_msgs.msg import Header, String
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+        os.environ.pop('ROS_LOCALHOST_ONLY', None)
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(node_name, context=self.context)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self._scenario_pub = self.node.create_publisher(String, SCENARIO_TOPIC, latched)
+        self._start_pub = self.node.create_publisher(Header, START_TOPIC, latched)
+
+    def ros_close(self) -> None:
+        import rclpy
+        if self.node is not None:
+            self.node.destroy_node()
+            self.node = None
+        if self.context is not None:
+            rclpy.try_shutdown(context=self.context)
+            self.context = None
+
+    def graph_status(self) -> tuple[list[str], list]:
+        """(nodes not yet in the graph, pairs not yet matched) as seen by the orchestrator's node."""
+        from rclpy.qos import QoSCompatibility, qos_check_compatible
+        nodes = {ns.rstrip('/') + '/' + n for n, ns in self.node.get_node_names_and_namespaces()}
+        missing_nodes = [s.fqn for s in self.specs if s.fqn not in nodes]
+        endpoints = {}
+        missing = []
+        for p in self.pairs:
+            if p.topic not in endpoints:
+                endpoints[p.topic] = (self.node.get_publishers_info_by_topic(p.topic),
+                                      self.node.get_subscriptions_info_by_topic(p.topic))
+            pubs, subs = endpoints[p.topic]
+            pubs = [e for e in pubs if _fqn(e) == p.publisher]
+            subs = [e for e in subs if _fqn(e) == p.subscriber]
+            if not any(qos_check_compatible(a.qos_profile, b.qos_profile)[0] != QoSCompatibility.ERROR
+                       for a in pubs for b in subs):
+                missing.append(p)
+        return missing_nodes, missing
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT, should_stop=lambda: False) -> float:
+        """Block until every node is up and every pair matched; seconds waited.  StackError on failure."""
+        t0 = time.monotonic()
+        missing_nodes, missing = [s.fqn for s in self.specs], self.pairs
+        while time.monotonic() - t0 < timeout:
+            self.check_children()
+            if self.any_dead():
+                raise StackError(self.failures[-1])
+            if should_stop():
+                raise StackError('stopped before the graph was ready')
+            missing_nodes, missing = self.graph_status()
+            if not missing_nodes and not missing:
+                return time.monotonic() - t0
+            time.sleep(0.1)
+        what = []
+        if missing_nodes:
+            what.append(f'nodes not in the graph: {", ".join(missing_nodes)}')
+        if missing:
+            shown = ', '.join(f'{p.topic} {p.publisher}->{p.subscriber}' for p in missing[:6])
+            what.append(f'{len(missing)} pairs unmatched: {shown}' + (' ...' if len(missing) > 6 else ''))
+        raise StackError(f'graph not ready after {timeout:g} s: ' + '; '.join(what))
+
+    def scenario_json(self, start_ns: int) -> str:
+        try:
+            text = Path(self.scenario.path).read_text()
+        except OSError:
+            import yaml
+            text = yaml.safe_dump(self.scenario.raw, sort_keys=False)
+        return json.dumps({'scenario_yaml': text, 'feedback': self.scenario.feedback,
+                           'duration': self.scenario.duration, 'run_id': self.run_id, 'start_ns': start_ns})
+
+    def start(self, lead: float = START_LEAD) -> int:
+        """Publish /formation/scenario and /formation/start; the start instant in ns (node clock).
+
+        The stamp is `lead` s in the future: the nodes' StartGate holds until the node clock reaches it, so
+        all robots start at that one instant even though the message reaches them at different times.
+        """
+        from std_msgs.msg import Header, String
+        self.start_ns = self.node.get_clock().now().nanoseconds + int(lead * 1e9)
+        self._scenario_pub.publish(String(data=self.scenario_json(self.start_ns)))
+        header = Header(frame_id=self.run_id)
+        header.stamp.sec, header.stamp.nanosec = divmod(self.start_ns, 1_000_000_000)
+        self._start_pub.publish(header)
+        return self.start_ns
+
+    def elapsed(self) -> float:
+        """Scenario time t (s since the start stamp; negative just before it), 0 before the start."""
+        if self.start_ns is None or self.node is None:
+            return 0.0
+        return (self.node.get_clock().now().nanoseconds - self.start_ns) * 1e-9
+
+    def shutdown(self) -> dict:
+        """Stop all children in launch order (nodes, then the recorder); fqn -> exit code.  Idempotent."""
+        if not self._shut:
+            self._shut = True
+            nodes = [c for c in self.children if c.spec.executable != 'recorder']
+            recorder = [c for c in self.children if c.spec.executable == 'recorder']
+            for group in (nodes, recorder):
+                stop_processes(group, self.shutdown_timeout, hurry=lambda: self.hurry, log=self.log)
+            for c in self.children:
+                if c.popen is not None:
+                    c.returncode = c.popen.returncode
+                c.close_log()
+        return self.exit_codes()
+
+    def exit_codes(self) -> dict:
+        return {c.name: c.returncode for c in self.children}
+
+    def pids(self) -> list[int]:
+        return [c.popen.pid for c in self.children if c.popen is not None]
+
+    def close(self) -> dict:
+        try:
+            return self.shutdown()
+        finally:
+            self.ros_close()
+
+
+def _fqn(endpoint) -> str:
+    return endpoint.node_namespace.rstrip('/') + '/' + endpoint.node_name
+
+
+# -- run -------------------------------------------------------------------------------------------------------
+
+class _Signals:
+    """SIGINT/SIGTERM set `reason` instead of raising; restored on exit.  A second one hurries the shutdown."""
+
+    def __init__(self, stack_ref):
+        self.reason = None
+        self._stack_ref = stack_ref
+        self._old = {}
+
+    def _handler(self, signum, frame):
+        if self.reason is not None and self._stack_ref():
+            self._stack_ref().hurry = True
+        self.reason = self.reason or signal.Signals(signum).name
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+class _Progress:
+    """One status line: scenario time and the largest current error of the followers.
+
+    The error topics are subscribed raw and only the latest message of each is deserialized, when the line
+    is drawn: the orchestrator shares the CPU with the nodes.
+    """
+
+    def __init__(self, stack: Stack, enabled: bool, stream=None):
+        from rclpy.qos import QoSProfile
+        self.stack, self.enabled = stack, enabled
+        self.stream = stream or sys.stdout
+        self.tty = self.stream.isatty()
+        self._raw = {}
+        self._last = 0.0
+        self._written = False
+        self._subs = []
+        if enabled:
+            from geometry_msgs.msg import Vector3Stamped
+            self._type = Vector3Stamped
+            self._subs = [stack.node.create_subscription(Vector3Stamped, topic, self._cb(robot), QoSProfile(depth=1),
+                                                         raw=True)
+                          for robot, topic in error_topics(stack.scenario).items()]
+
+    def _cb(self, robot):
+        def cb(data):
+            self._raw[robot] = data
+        return cb
+
+    @property
+    def errors(self) -> dict:
+        from rclpy.serialization import deserialize_message
+        out = {}
+        for robot, data in list(self._raw.items()):
+            msg = deserialize_message(data, self._type)
+            out[robot] = math.hypot(msg.vector.x, msg.vector.y)
+        return out
+
+    def line(self) -> str:
+        t, dur = self.stack.elapsed(), self.stack.scenario.duration
+        errors = self.errors
+        if errors:
+            robot, err = max(errors.items(), key=lambda kv: kv[1])
+            return f't = {min(max(t, 0.0), dur):6.2f} / {dur:g} s   max |e| = {err:.4f} m ({robot})'
+        return f't = {min(max(t, 0.0), dur):6.2f} / {dur:g} s'
+
+    def update(self, force=False) -> None:
+        now = time.monotonic()
+        if not self.enabled or (not force and now - self._last < (0.25 if self.tty else 5.0)):
+            return
+        self._last = now
+        if self.tty:
+            self.stream.write('\r' + self.line().ljust(60))
+        else:
+            self.stream.write(self.line() + '\n')
+        self.stream.flush()
+        self._written = True
+
+    def end(self) -> None:
+        if self.enabled:
+            self.update(force=True)
+            if self.tty and self._written:
+                self.stream.write('\n')
+                self.stream.flush()
+
+
+def _finalize(stack: Stack, out_dir: Path, log) -> bool:
+    """summary.json, the table and the analysis; False when the analysis failed."""
+    from .sim import format_table
+    if stack.bag is None:
+        log('recording disabled: no summary')
+        return True
+    if not stack.bag.exists():
+        log(f'error: no bag was written ({stack.bag})')
+        return False
+    try:
+        from . import analysis
+    except ImportError:
+        log('note: nmr_formation.analysis is not available: no summary.json, no analysis')
+        return True
+    ok = True
+    try:
+        summary = analysis.summary_from_bag(str(stack.bag))
+        path = out_dir / 'summary.json'
+        path.write_text(json.dumps(summary, indent=2) + '\n')
+        log(format_table(summary))
+        log(f'wrote {path}')
+    except Exception as exc:         # noqa: BLE001 - report in one line, keep going
+        log(f'error: summary of {stack.bag} failed: {exc.__class__.__name__}: {exc}')
+        ok = False
+    if hasattr(analysis, 'analyze'):
+        try:
+            analysis.analyze(str(stack.bag), str(out_dir))
+        except Exception as exc:     # noqa: BLE001
+            log(f'error: analysis of {stack.bag} failed: {exc.__class__.__name__}: {exc}')
+            ok = False
+    return ok
+
+
+def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
+        progress: bool = True, ready_timeout: float = READY_TIMEOUT, max_respawns: int = MAX_RESPAWNS) -> int:
+    """Run the scenario as ROS processes; exit code per the module docstring."""
+    age0 = process_age()
+    t0 = time.monotonic()
+    out_dir = Path(out_dir)
+
+    def log(line):
+        print(line, flush=True)
+
+    stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log)
+    log(f'ROS_DOMAIN_ID={stack.domain_id}')
+    log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s: {len(stack.specs)} processes, '
+        f'logs in {out_dir / "logs"}')
+    completed = False
+    ready_s = since_cmd = None
+    stop_reason = None
+    with _Signals(lambda: stack) as sig:
+        try:
+            stack.launch()
+            stack.ros_init()
+            stack.wait_ready(ready_timeout, should_stop=lambda: sig.reason is not None)
+            ready_s = time.monotonic() - t0
+            since_cmd = None if age0 is None else age0 + ready_s
+            log(f'ready: {len(stack.specs)} nodes up, {len(stack.pairs)} endpoint pairs matched in {ready_s:.2f} s'
+                + (f' ({since_cmd:.2f} s since the command)' if since_cmd is not None else ''))
+            prog = _Progress(stack, progress)
+            stack.start()
+            from rclpy.executors import SingleThreadedExecutor
+            executor = SingleThreadedExecutor(context=stack.context)
+            executor.add_node(stack.node)
+            end = scenario.duration + END_MARGIN
+            while True:
+                executor.spin_once(timeout_sec=POLL)
+                prog.update()
+                stack.check_children()
+                if stack.any_dead():
+                    stop_reason = 'node died'
+                    break
+                if sig.reason is not None:
+                    stop_reason = sig.reason
+                    break
+                if stack.elapsed() >= end:
+                    completed, stop_reason = True, 'duration'
+                    break
+            prog.end()
+            executor.remove_node(stack.node)
+            if sig.reason is not None and not stack.any_dead():
+                completed = True              # a user stop still finalizes
+                log(f'stopped by {sig.reason} at t = {stack.elapsed():.2f} s')
+        except StackError as exc:
+            if str(exc) not in stack.failures:
+                stack.failures.append(str(exc))
+                log(f'error: {exc}')
+        finally:
+            codes = stack.shutdown()
+            stack.ros_close()
+    died = {c.name for c in stack.children if c.deaths}
+    bad = {n: rc for n, rc in codes.items() if rc != 0 and n not in died}
+    for name, rc in bad.items():
+        log(f'error: node {name} exited with code {rc} (log: {stack.child(name).log_path})')
+    ok = completed and not stack.failures and not bad
+    _write_run_json(stack, out_dir, ready_s, since_cmd, stop_reason, codes, ok)
+    if stack.start_ns is not None:
+        ok = _finalize(stack, out_dir, log) and ok
+    log(f'run {"completed" if ok else "FAILED"} in {time.monotonic() - t0:.1f} s; bag: {stack.bag}')
+    return 0 if ok else 1
+
+
+def _write_run_json(stack: Stack, out_dir: Path, ready_s, since_cmd, stop_reason, codes, ok) -> None:
+    info = {'run_id': stack.run_id, 'domain_id': stack.domain_id, 'start_ns': stack.start_ns,
+            'ready_s': ready_s, 'ready_since_command_s': since_cmd, 'stop_reason': stop_reason,
+            'bag': str(stack.bag) if stack.bag else None, 'ok': ok, 'exit_codes': codes,
+            'failures': stack.failures, 'restarts': {c.name: c.restarts for c in stack.children if c.restarts},
+            'commands': {s.fqn: s.cmd for s in stack.specs}}
+    (out_dir / 'run.json').write_text(json.dumps(info, indent=2) + '\n')

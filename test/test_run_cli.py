@@ -1,0 +1,128 @@
+"""`nmr-formation run` end to end, in a subprocess, and its agreement with the headless reference.
+
+Each feedback mode is run once (10 s of scenario time, module-scoped cache) and used by every test.
+"""
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from launch_harness import node_processes_of, summary_of_run
+from nmr_formation.bag import bag_info
+from nmr_formation.orchestrator import pid_alive
+from nmr_formation.scenario import load_scenario
+from nmr_formation.sim import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / 'config' / 'v_formation_limited.yaml'
+DURATION = 10.0
+SETTLE_TOLERANCE = 0.20      # run's settle_1cm_s within 20 % of the headless one
+
+
+def _cli(*args, timeout=240):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)           # the orchestrator picks a free one
+    return subprocess.run([sys.executable, '-m', 'nmr_formation.cli', *args], cwd=ROOT, env=env,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope='module')
+def cli_run(tmp_path_factory):
+    cache = {}
+
+    def get(feedback):
+        if feedback not in cache:
+            out = tmp_path_factory.mktemp(f'run_{feedback}')
+            proc = _cli('run', str(SCENARIO), '--feedback', feedback, '--duration', str(DURATION),
+                        '--out', str(out), '--no-progress')
+            cache[feedback] = (proc, out)
+        return cache[feedback]
+    return get
+
+
+def test_bad_scenario_exits_2_before_anything_starts(tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('duration: -1\nleader: {name: leader, pose: [0, 0, 0], trajectory: {type: line}}\n')
+    out = tmp_path / 'out'
+    proc = _cli('run', str(bad), '--out', str(out), timeout=60)
+    assert proc.returncode == 2, proc.stderr
+    assert 'duration' in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_run_state_end_to_end(cli_run):
+    proc, out = cli_run('state')
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert 'ROS_DOMAIN_ID=' in proc.stdout
+    assert 'ready:' in proc.stdout
+    bag = out / 'v_formation_limited.mcap'
+    assert bag.is_file()
+    info = bag_info(bag)
+    assert info['/formation/start']['count'] == 1
+    assert info['/f4/cmd_vel']['count'] > 0
+    summary = json.loads((out / 'summary.json').read_text())
+    assert set(summary['followers']) == {'f1', 'f2', 'f3', 'f4'}
+    run = json.loads((out / 'run.json').read_text())
+    assert run['ok'] and all(rc == 0 for rc in run['exit_codes'].values()), run
+    assert sorted(p.name for p in (out / 'logs').iterdir()) == sorted(
+        f'{k}.log' for k in ['recorder', 'leader_sim', 'leader_reference']
+        + [f'f{i}_{n}' for i in range(1, 5) for n in ('sim', 'controller')])
+    assert not node_processes_of(os.getpid())
+
+
+@pytest.mark.parametrize('feedback', ['state', 'output'])
+def test_run_agrees_with_sim(cli_run, feedback):
+    """Every follower's settle_1cm_s within 20 % of the headless reference's, final error < 1 cm."""
+    proc, out = cli_run(feedback)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    scn = load_scenario(SCENARIO).with_overrides(feedback=feedback, duration=DURATION)
+    reference = simulate(scn).summary['followers']
+    summary, source = summary_of_run(out / 'v_formation_limited.mcap', scn)
+    problems = []
+    for name, ref in reference.items():
+        got = summary['followers'][name]
+        t_ref, t_run = ref['settle_1cm_s'], got['settle_1cm_s']
+        if t_run is None or abs(t_run - t_ref) > SETTLE_TOLERANCE * t_ref:
+            problems.append(f'{name}: settle_1cm {t_run} s vs headless {t_ref:.3f} s')
+        if not got['final_error_m'] < 0.01:
+            problems.append(f"{name}: final error {got['final_error_m']:.3g} m")
+    assert not problems, f'({source}) ' + '; '.join(problems)
+
+
+def test_sigterm_stops_cleanly(tmp_path):
+    """SIGTERM to the orchestrator mid-run: launch-order shutdown, bag finalized, exit 0, no child left."""
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    env.pop('ROS_DOMAIN_ID', None)
+    scn = tmp_path / 'v_formation.yaml'
+    scn.write_text(SCENARIO.read_text())
+    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(scn), '--duration', '60',
+                             '--out', str(tmp_path / 'out'), '--no-progress'], cwd=ROOT, env=env,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+    try:
+        deadline = time.monotonic() + 120
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith('ready:') or time.monotonic() > deadline:
+                break
+        assert any(ln.startswith('ready:') for ln in lines), ''.join(lines)
+        children = node_processes_of(proc.pid)
+        assert len(children) == 11
+        time.sleep(1.0)
+        proc.terminate()
+        rest, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    text = ''.join(lines) + rest
+    assert proc.returncode == 0, text
+    assert 'stopped by SIGTERM' in text
+    assert not [p for p in children if pid_alive(p)]
+    run = json.loads((tmp_path / 'out' / 'run.json').read_text())
+    assert run['stop_reason'] == 'SIGTERM' and all(rc == 0 for rc in run['exit_codes'].values())
+    assert bag_info(tmp_path / 'out' / 'v_formation.mcap')['/formation/start']['count'] == 1
