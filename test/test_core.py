@@ -263,3 +263,11 @@ def test_actuator_limits_with_antiwindup():
     for name, f in r.summary['followers'].items():
         assert f['peak_v'] <= 1.5 + 1e-9 and f['peak_w'] <= 3.0 + 1e-9
         assert f['settle_1cm_s'] is not None and f['settle_1cm_s'] <= 6.5, name
+
+
+def test_predict_pose_is_the_exact_arc():
+    from nmr_formation.core.kinematics import predict_pose
+    for _ in range(20):
+        pose, (v, w), dt = RNG.normal(size=3), RNG.normal(size=2), RNG.uniform(0, 0.1)
+        assert np.allclose(predict_pose(pose, v, w, dt), _exact_motion(pose, v, w, dt), atol=1e-12)
+    assert np.allclose(predict_pose((1.0, 2.0, 0.3), 2.0, 0.0, 0.5), (1 + math.cos(0.3), 2 + math.sin(0.3), 0.3))

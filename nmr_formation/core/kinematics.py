@@ -132,3 +132,19 @@ class MeasurementNoise:
         n = self._rng.standard_normal(3)
         return (pose[0] + self.position_std * n[0], pose[1] + self.position_std * n[1],
                 pose[2] + self.heading_std * n[2])
+
+
+def predict_pose(pose, v: float, w: float, dt: float) -> tuple[float, float, float]:
+    """Pose after `dt` seconds of constant (v, w): the exact unicycle arc (a line when w ~ 0).
+
+    Nodes use it to bring poses sampled at different instants to one instant before forming an error,
+    so that the age of a message does not show up as a formation error.
+    """
+    x, y, th = pose
+    if dt == 0.0:
+        return x, y, th
+    dth = w * dt
+    if abs(dth) < 1e-9:
+        return x + v * dt * math.cos(th), y + v * dt * math.sin(th), th
+    r = v / w
+    return x + r * (math.sin(th + dth) - math.sin(th)), y - r * (math.cos(th + dth) - math.cos(th)), th + dth
