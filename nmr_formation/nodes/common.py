@@ -1,0 +1,611 @@
+"""Shared shell of the nmr_formation nodes: parameters, QoS, health, the start protocol and main().
+
+The nodes are thin shells around `nmr_formation.core`: they declare their parameters here, take their
+inputs from topics, call the core once per timer tick and publish the result.  Everything that is the
+same in every node lives in this module:
+
+* `Param` / `declare_parameters`: parameters with descriptors (description, range, explicit type,
+  read-only since the nodes read them once at start-up); a malformed value raises `ConfigError`.
+* QoS profiles of docs/interfaces.md: `SENSOR_QOS` (sensor and command topics), `LATCHED_QOS`
+  (`/formation/*`), `DIAGNOSTICS_QOS`.
+* `Health`: one DiagnosticStatus on `/diagnostics` at 1 Hz and on every change of level, with the
+  counters `rejected_nonfinite`, `rejected_stale`, `timeouts` and the `state`.
+* `StartGate`: the start protocol (`/formation/start`, `wait_for_start`).
+* `Input`: the latest value of one input with its receive time (freshness watchdogs) and its measurement
+  time (header stamp, or for stampless Pose2D the DDS publish time: `measurement_time`).
+* `CommandHistory` / `advance_pose`: move a robot's measured pose in time with the commands it was sent
+  (`integrate_held`), so a law sees its robot and the parent at one instant, as in the headless reference.
+* `ShellNode`: a Node that declares the common parameters and owns a Health and a StartGate;
+  `SingleRobotNode`: its `pose`-watchdog variant for the stabilizer and the tracker.
+* `run_node(node_cls, args)`: the ros2/examples main; exits 0 on SIGINT and SIGTERM.
+
+Every node class takes `**kwargs` through to `rclpy.node.Node`, so nodes can be composed in one process
+(several nodes in one executor, each with its own context, namespace, overrides and remappings).  All
+time comes from `self.get_clock()`, so `use_sim_time` works.
+"""
+from __future__ import annotations
+
+import math
+import signal
+import sys
+from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Pose2D, Twist
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.time import Duration, Time
+from std_msgs.msg import Header
+
+from nmr_formation.core.kinematics import Limits, integrate_held
+
+# -- QoS (docs/interfaces.md) --------------------------------------------------------------------------
+SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                        reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+COMMAND_QOS = SENSOR_QOS
+DIAGNOSTICS_QOS = SENSOR_QOS
+LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+START_TOPIC = '/formation/start'
+DIAGNOSTICS_TOPIC = '/diagnostics'
+
+OK = 0
+WARN = 1
+ERROR = 2
+LEVEL_NAMES = {OK: 'OK', WARN: 'WARN', ERROR: 'ERROR'}
+
+COUNTERS = ('rejected_nonfinite', 'rejected_stale', 'timeouts')
+
+RESET_AFTER_STOP = 1.0   # s: a controller stopped longer than this re-initialises its ISM (s = 0)
+
+
+class ConfigError(ValueError):
+    """A parameter value the node cannot run with; `run_node` logs it and exits with status 2."""
+
+
+# -- parameters --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: name, default, description and constraints (the descriptor is built from them)."""
+    name: str
+    default: Any
+    description: str
+    type: Optional[int] = None          # ParameterType.PARAMETER_*; inferred from `default` when None
+    min: Optional[float] = None         # inclusive range for numbers
+    max: Optional[float] = None
+    choices: tuple = ()                 # allowed values of a string parameter
+    length: Optional[int] = None        # required length of an array parameter
+
+
+def _infer_type(default) -> int:
+    if isinstance(default, bool):
+        return ParameterType.PARAMETER_BOOL
+    if isinstance(default, int):
+        return ParameterType.PARAMETER_INTEGER
+    if isinstance(default, float):
+        return ParameterType.PARAMETER_DOUBLE
+    if isinstance(default, str):
+        return ParameterType.PARAMETER_STRING
+    if isinstance(default, (list, tuple)) and default:
+        if all(isinstance(v, float) for v in default):
+            return ParameterType.PARAMETER_DOUBLE_ARRAY
+        if all(isinstance(v, str) for v in default):
+            return ParameterType.PARAMETER_STRING_ARRAY
+    raise TypeError(f'give an explicit type for a parameter with default {default!r}')
+
+
+def _descriptor(spec: Param, ptype: int) -> ParameterDescriptor:
+    constraints = []
+    if spec.choices:
+        constraints.append('one of: ' + ', '.join(map(str, spec.choices)))
+    if spec.length is not None:
+        constraints.append(f'exactly {spec.length} values')
+    desc = ParameterDescriptor(description=spec.description, type=ptype, read_only=True,
+                               additional_constraints='; '.join(constraints))
+    lo = -math.inf if spec.min is None else spec.min
+    hi = math.inf if spec.max is None else spec.max
+    if ptype == ParameterType.PARAMETER_DOUBLE and (spec.min is not None or spec.max is not None):
+        desc.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]
+    if ptype == ParameterType.PARAMETER_INTEGER and (spec.min is not None or spec.max is not None):
+        desc.integer_range = [IntegerRange(from_value=int(spec.min if spec.min is not None else -2**63),
+                                           to_value=int(spec.max if spec.max is not None else 2**63 - 1),
+                                           step=1)]
+    return desc
+
+
+def _coerce_integer_override(node: Node, name: str, ptype: int) -> None:
+    """Accept `-p v_max:=1` / `initial_pose:=[1,2,0]` for double parameters (integers are exact in doubles)."""
+    overrides = getattr(node, '_parameter_overrides', None)
+    if not isinstance(overrides, dict) or name not in overrides:
+        return
+    given = overrides[name]
+    if ptype == ParameterType.PARAMETER_DOUBLE and given.type_ == Parameter.Type.INTEGER:
+        overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(given.value))
+    elif ptype == ParameterType.PARAMETER_DOUBLE_ARRAY and given.type_ == Parameter.Type.INTEGER_ARRAY:
+        overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in given.value])
+
+
+def declare_parameters(node: Node, specs: Sequence[Param]) -> SimpleNamespace:
+    """Declare `specs` on `node` and return their values as attributes (arrays as lists)."""
+    values = {}
+    for spec in specs:
+        ptype = spec.type if spec.type is not None else _infer_type(spec.default)
+        _coerce_integer_override(node, spec.name, ptype)
+        default = spec.default
+        if ptype == ParameterType.PARAMETER_DOUBLE_ARRAY:
+            default = [float(v) for v in default]
+        try:
+            value = node.declare_parameter(spec.name, default, _descriptor(spec, ptype)).value
+        except ParameterException as exc:
+            raise ConfigError(f'parameter {spec.name}: {exc}') from None
+        if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+            value = list(value)
+        if spec.choices and value not in spec.choices:
+            raise ConfigError(f"parameter {spec.name}: {value!r} is not one of "
+                              f"{', '.join(map(str, spec.choices))}")
+        if spec.length is not None and len(value) != spec.length:
+            raise ConfigError(f'parameter {spec.name}: needs exactly {spec.length} values, got {value!r}')
+        if ptype == ParameterType.PARAMETER_DOUBLE_ARRAY and not all(math.isfinite(v) for v in value):
+            raise ConfigError(f'parameter {spec.name}: values must be finite, got {value!r}')
+        values[spec.name] = value
+    return SimpleNamespace(**values)
+
+
+def limits_from(v_max: float, w_max: float) -> Limits:
+    """Limits from the `v_max`, `w_max` parameters (0.0 = unlimited)."""
+    return Limits(v_max if v_max > 0.0 else math.inf, w_max if w_max > 0.0 else math.inf)
+
+
+def rate_param(default: float = 100.0, what: str = 'control') -> Param:
+    return Param('rate', default, f'{what} rate [Hz]', min=0.1, max=10000.0)
+
+
+def limit_params() -> list[Param]:
+    return [Param('v_max', 0.0, 'linear speed limit |v| <= v_max [m/s]; 0.0 = unlimited', min=0.0),
+            Param('w_max', 0.0, 'turn rate limit |w| <= w_max [rad/s]; 0.0 = unlimited', min=0.0)]
+
+
+# -- small helpers -----------------------------------------------------------------------------------------
+
+def all_finite(*values) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def is_finite_pose(pose) -> bool:
+    """True if a Pose2D message or an (x, y, theta) sequence has only finite values."""
+    if hasattr(pose, 'theta'):
+        return all_finite(pose.x, pose.y, pose.theta)
+    return all_finite(*pose)
+
+
+def is_finite_twist(twist) -> bool:
+    return all_finite(twist.linear.x, twist.linear.y, twist.linear.z,
+                      twist.angular.x, twist.angular.y, twist.angular.z)
+
+
+def is_finite_odom(msg) -> bool:
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
+    return all_finite(p.x, p.y, p.z, q.x, q.y, q.z, q.w) and is_finite_twist(msg.twist.twist)
+
+
+def yaw_from_quaternion(q) -> float:
+    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+
+
+def quaternion_from_yaw(q, yaw: float):
+    """Fill geometry_msgs/Quaternion `q` with a rotation of `yaw` about z; returns q."""
+    q.x = q.y = 0.0
+    q.z = math.sin(0.5 * yaw)
+    q.w = math.cos(0.5 * yaw)
+    return q
+
+
+def pose_from_odom(msg) -> tuple[float, float, float]:
+    p = msg.pose.pose.position
+    return p.x, p.y, yaw_from_quaternion(msg.pose.pose.orientation)
+
+
+def advance_pose(pose, v: float, w: float, dt: float, step: float = 0.001) -> tuple[float, float, float]:
+    """The pose `dt` seconds later (earlier, if dt < 0) with (v, w) held: `integrate_held` with RK4 steps."""
+    if dt == 0.0:
+        return tuple(pose)
+    state = integrate_held(np.array([pose], dtype=float), np.array([float(v)]), np.array([float(w)]),
+                           0.0, dt, math.copysign(step, dt))
+    return tuple(float(q) for q in state[0])
+
+
+class CommandHistory:
+    """The (v, w) commands a node published, with when; moves its robot's measured pose in time.
+
+    A measured pose is a few ms old when the law runs (the sim publishes on its own timer, and more on a
+    loaded machine); some laws do not tolerate that delay (the chained-form stabiliser fails from about
+    8 ms).  `advance(pose, t_from, t_to)` moves the pose from its measurement instant to another with the
+    commands that were in force in between (each from its publication on; delivery is ~1 ms).
+    """
+
+    def __init__(self, keep: float = 2.0):
+        self._items: list[tuple[int, float, float]] = []     # (ns, v, w), oldest first
+        self._keep_ns = int(keep * 1e9)
+
+    def record(self, t: Time, v: float, w: float) -> None:
+        ns = t.nanoseconds
+        self._items.append((ns, float(v), float(w)))
+        # drop what is older than `keep`, but keep the command in force at that horizon
+        while len(self._items) > 1 and self._items[1][0] < ns - self._keep_ns:
+            self._items.pop(0)
+
+    def command_at(self, ns: int) -> tuple[float, float]:
+        for t, v, w in reversed(self._items):
+            if t <= ns:
+                return v, w
+        return 0.0, 0.0
+
+    def advance(self, pose, t_from: Time, t_to: Time, step: float = 0.001):
+        a, b = t_from.nanoseconds, t_to.nanoseconds
+        if a == b:
+            return tuple(pose)
+        lo, hi = min(a, b), max(a, b)
+        points = [lo] + sorted({t for t, _, _ in self._items if lo < t < hi}) + [hi]
+        segments = list(zip(points[:-1], points[1:]))
+        if b < a:                                        # backwards in time: last segment first
+            segments.reverse()
+        for start, end in segments:
+            v, w = self.command_at(start)
+            dt = (end - start) * 1e-9
+            pose = advance_pose(pose, v, w, dt if b > a else -dt, step)
+        return tuple(pose)
+
+
+def seconds(duration: Duration) -> float:
+    return duration.nanoseconds * 1e-9
+
+
+def stamp_age(now: Time, stamp) -> Optional[float]:
+    """Age [s] of a header stamp by the node clock `now`; None for a zero (unset) stamp."""
+    if stamp.sec == 0 and stamp.nanosec == 0:
+        return None
+    return seconds(now - Time.from_msg(stamp, clock_type=now.clock_type))
+
+
+def measurement_time(node: Node, info, now: Time, timeout: float) -> Time:
+    """When a stampless message (Pose2D) was published: its DDS source timestamp, else its arrival `now`.
+
+    The source timestamp is taken when the node runs on system time (it is a system-clock instant) and is
+    plausible (not in the future, at most `timeout` old); with use_sim_time it is the arrival time.
+    """
+    if info is None or node.get_clock().ros_time_is_active:
+        return now
+    ns = info.get('source_timestamp') if isinstance(info, dict) else getattr(info, 'source_timestamp', None)
+    if not ns:
+        return now
+    sent = Time(nanoseconds=int(ns), clock_type=now.clock_type)
+    return sent if sent <= now and seconds(now - sent) <= timeout else now
+
+
+class Input:
+    """The latest accepted value of one input, when it was received and when it was measured (node clock).
+
+    `received` drives the freshness watchdog; `measured` (the header stamp or the publish time, else the
+    arrival) is the instant the value describes.
+    """
+
+    def __init__(self, label: str, topic: str):
+        self.label, self.topic = label, topic
+        self.value = None
+        self.received: Optional[Time] = None
+        self.measured: Optional[Time] = None
+
+    def put(self, value, now: Time, measured: Optional[Time] = None) -> None:
+        self.value, self.received = value, now
+        self.measured = now if measured is None else measured
+
+    def age(self, now: Time) -> Optional[float]:
+        return None if self.received is None else seconds(now - self.received)
+
+    def fresh(self, now: Time, timeout: float) -> bool:
+        age = self.age(now)
+        return age is not None and age <= timeout
+
+    def describe_stale(self, now: Time, timeout: float) -> str:
+        age = self.age(now)
+        what = 'no message yet' if age is None else f'no message for > {timeout:g} s'
+        return f'{self.label} ({self.topic}): {what}'
+
+
+# -- health --------------------------------------------------------------------------------------------
+
+class Health:
+    """The node's DiagnosticStatus on /diagnostics: at 1 Hz and whenever the level changes.
+
+    `set(level, state, message)` gives the node's main condition (logged once per change of state);
+    `reject(counter, what)` counts a rejected input and raises the level to WARN for `hold` seconds.
+    """
+
+    def __init__(self, node: Node, robot: str, state: str = 'starting', hold: float = 1.0):
+        self._node = node
+        self.name = node.get_fully_qualified_name()
+        self.robot = robot
+        self.counters = {name: 0 for name in COUNTERS}
+        self.hold = hold
+        self._base = (OK, state, '')
+        self._rejection: Optional[tuple[Time, str]] = None
+        self._published_level: Optional[int] = None
+        self._logged: set[str] = set()        # counters whose first rejection was logged
+        self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self._timer = node.create_timer(1.0, self._periodic)
+
+    @property
+    def state(self) -> str:
+        return self._base[1]
+
+    def level(self, now: Optional[Time] = None) -> int:
+        return self._effective(now)[0]
+
+    def count(self, counter: str, n: int = 1) -> None:
+        self.counters[counter] += n
+
+    def set(self, level: int, state: str, message: str = '') -> None:
+        old_level, old_state, _ = self._base
+        self._base = (level, state, message)
+        if state != old_state or level != old_level:
+            log = self._node.get_logger()
+            text = f'{state}' + (f': {message}' if message else '')
+            if level >= ERROR:
+                log.error(text)
+            elif level == WARN:
+                log.warning(text)
+            else:
+                log.info(text)
+        self._maybe_publish()
+
+    def reject(self, counter: str, what: str) -> None:
+        self.counters[counter] += 1
+        self._rejection = (self._node.get_clock().now(), what)
+        if counter not in self._logged:
+            self._logged.add(counter)
+            self._node.get_logger().warning(f'{what} (further ones are only counted in /diagnostics, '
+                                            f'{counter})')
+        self._maybe_publish()
+
+    def _effective(self, now: Optional[Time] = None) -> tuple[int, str, str]:
+        level, state, message = self._base
+        if self._rejection is not None and level < WARN:
+            now = now or self._node.get_clock().now()
+            when, what = self._rejection
+            if seconds(now - when) <= self.hold:
+                return WARN, state, what
+        return level, state, message
+
+    def _maybe_publish(self) -> None:
+        if self._effective()[0] != self._published_level:
+            self.publish()
+
+    def _periodic(self) -> None:
+        self.publish()
+
+    def status(self) -> DiagnosticStatus:
+        level, state, message = self._effective()
+        values = [KeyValue(key=k, value=str(v)) for k, v in self.counters.items()]
+        values.append(KeyValue(key='state', value=state))
+        return DiagnosticStatus(level=bytes([level]), name=self.name, message=message,
+                                hardware_id=self.robot, values=values)
+
+    def publish(self) -> None:
+        status = self.status()
+        self._published_level = status.level[0]
+        msg = DiagnosticArray()
+        msg.header.stamp = self._node.get_clock().now().to_msg()
+        msg.status = [status]
+        self._pub.publish(msg)
+
+
+# -- start protocol ------------------------------------------------------------------------------------
+
+class StartGate:
+    """The start protocol: with `wait_for_start`, hold until /formation/start and count t from its stamp.
+
+    Without it the node starts at the first `started(now)` call with a valid time (with use_sim_time that
+    is the first /clock, not the zero time before it).  A start stamp in the future (a synchronised start)
+    is honoured: `started(now)` stays False until the node clock reaches it.
+    """
+
+    def __init__(self, node: Node, wait_for_start: bool, on_start: Optional[Callable[[], None]] = None):
+        self._node = node
+        self._on_start = on_start
+        self.run_id = ''
+        self.start_time: Optional[Time] = None
+        self.wait = wait_for_start
+        self._sub = None
+        if wait_for_start:
+            self._sub = node.create_subscription(Header, START_TOPIC, self._on_start_msg, LATCHED_QOS)
+
+    def _on_start_msg(self, msg: Header) -> None:
+        if self.start_time is not None:
+            if msg.frame_id != self.run_id:
+                self._node.get_logger().warning(
+                    f"ignoring start of run '{msg.frame_id}': already started run '{self.run_id}'")
+            return
+        now = self._node.get_clock().now()
+        if msg.stamp.sec == 0 and msg.stamp.nanosec == 0:
+            self.start_time = now
+        else:
+            self.start_time = Time.from_msg(msg.stamp, clock_type=now.clock_type)
+        self.run_id = msg.frame_id
+        self._node.get_logger().info(
+            f"start of run '{self.run_id}' at t = {self.start_time.nanoseconds * 1e-9:.3f} s")
+        if self._on_start is not None:
+            self._on_start()
+
+    def started(self, now: Time) -> bool:
+        if self.start_time is None and not self.wait and now.nanoseconds > 0:
+            self.start_time = now
+            if self._on_start is not None:
+                self._on_start()
+        return self.start_time is not None and now >= self.start_time
+
+    def elapsed(self, now: Time) -> float:
+        """Scenario time t [s] since the start (call only once started)."""
+        return seconds(now - self.start_time)
+
+
+# -- the node base ----------------------------------------------------------------------------------------
+
+COMMON_PARAMS = [
+    Param('wait_for_start', False, 'hold still until /formation/start, and count time from its stamp'),
+]
+
+
+class ShellNode(Node):
+    """Node with the common parameters (`wait_for_start`, `robot`), a Health and a StartGate."""
+
+    def __init__(self, node_name: str, params: Sequence[Param], **kwargs):
+        super().__init__(node_name, **kwargs)
+        robot_default = self.get_namespace().strip('/')
+        self.p = declare_parameters(self, [
+            *COMMON_PARAMS,
+            Param('robot', robot_default, "robot name (default: the node's namespace without '/')"),
+            *params])
+        self.robot = self.p.robot
+        self.base_frame = f'{self.robot}/base_link' if self.robot else 'base_link'
+        self.health = Health(self, self.robot, 'waiting_for_start' if self.p.wait_for_start else 'starting')
+        self.gate = StartGate(self, self.p.wait_for_start)
+
+    def now(self) -> Time:
+        return self.get_clock().now()
+
+    def accept_stamp(self, stamp, now: Time, timeout: float, what: str) -> bool:
+        """False (and counted) if a header stamp is older than `timeout` by the node clock."""
+        age = stamp_age(now, stamp)
+        if age is not None and age > timeout:
+            self.health.reject('rejected_stale', f'rejected stale {what} (stamp {age:.2f} s old)')
+            return False
+        return True
+
+
+def _shutdown(node: Optional[Node]) -> None:
+    """destroy_node + try_shutdown, safe against the KeyboardInterrupt of the signal that ended spin.
+
+    rclpy's SIGINT handler shuts the context down (spin ends with ExternalShutdownException) and then
+    chains to Python's handler, whose KeyboardInterrupt lands in the main thread a little later, possibly
+    in the middle of this clean-up.  Further SIGINTs are ignored from here on, and an interrupted clean-up
+    is finished.
+    """
+    for _ in range(3):
+        try:
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+            except ValueError:            # not the main thread: nothing to ignore
+                pass
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
+            return
+        except KeyboardInterrupt:
+            continue
+
+
+def run_node(node_cls, args=None, **kwargs) -> None:
+    """The ros2/examples main: init, create, spin; SIGINT/SIGTERM end it cleanly with status 0.
+
+    A `ConfigError` from the node's constructor is logged and ends the process with status 2.
+    """
+    rclpy.init(args=args)
+    node = None
+    failed = False
+    try:
+        try:
+            node = node_cls(**kwargs)
+            rclpy.spin(node)
+        except ExternalShutdownException:
+            pass
+        except RuntimeError:
+            # rclpy's signal handler shuts the context down asynchronously: a spin that is just building
+            # its wait set (or a callback that is publishing) then fails with RCLError "context is not
+            # valid" instead of ExternalShutdownException (ros2/rclpy#398, ros2/ros2cli#854).  That is
+            # a clean shutdown too; anything else is a real error.
+            if rclpy.ok():
+                raise
+        except ConfigError as exc:
+            failed = True
+            rclpy.logging.get_logger(getattr(node_cls, 'DEFAULT_NAME', node_cls.__name__)).fatal(
+                f'cannot start: {exc}')
+    except KeyboardInterrupt:             # SIGINT, wherever it landed
+        pass
+    finally:
+        _shutdown(node)
+    if failed:
+        sys.exit(2)
+
+POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.5, 'the pose is stale when older than this [s]: publish '
+                           'v = w = 0', min=1e-3)
+
+
+class SingleRobotNode(ShellNode):
+    """Base of the section 3 nodes (stabilizer, tracker): one `pose` input with a freshness watchdog.
+
+    `control_tick(now)` returns the pose to control with (the latest measured pose moved from the instant
+    it was published to `now` with the commands sent since), or None after doing the right thing: nothing
+    before the start or while the first pose is on its way, v = w = 0 (ERROR, logged once) while the pose
+    is stale.  `on_resume(stopped_for)` is called when a fresh pose comes back after a stop.
+    """
+
+    def __init__(self, node_name: str, params: Sequence[Param], **kwargs):
+        super().__init__(node_name, [*params, POSE_TIMEOUT_PARAM], **kwargs)
+        self.pose_timeout = self.p.pose_timeout
+        self.pose = Input('pose', self.resolve_topic_name('pose'))
+        self.create_subscription(Pose2D, 'pose', self._on_pose, SENSOR_QOS)
+        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
+        self.commands = CommandHistory()
+        self.stopped_since: Optional[Time] = None
+
+    def _on_pose(self, msg, info) -> None:
+        if not is_finite_pose(msg):
+            self.health.reject('rejected_nonfinite', 'ignored a non-finite pose message')
+            return
+        now = self.get_clock().now()
+        self.pose.put((msg.x, msg.y, msg.theta), now, measurement_time(self, info, now, self.pose_timeout))
+
+    def publish_cmd(self, v: float, w: float) -> None:
+        cmd = Twist()
+        cmd.linear.x, cmd.angular.z = float(v), float(w)
+        self.commands.record(self.get_clock().now(), v, w)
+        self.cmd_pub.publish(cmd)
+
+    def stop(self, now: Time, state: str, message: str) -> None:
+        if self.stopped_since is None:
+            self.stopped_since = now
+            self.health.count('timeouts')
+        self.health.set(ERROR, state, message)
+        self.publish_cmd(0.0, 0.0)
+
+    def on_resume(self, stopped_for: float) -> None:
+        """Hook: a fresh pose is back after a stop of `stopped_for` seconds."""
+
+    def control_tick(self, now: Time):
+        if not self.gate.started(now):
+            return None
+        if not self.pose.fresh(now, self.pose_timeout):
+            if (self.stopped_since is None and self.pose.received is None
+                    and self.gate.elapsed(now) <= self.pose_timeout):
+                self.health.set(OK, 'waiting_for_inputs')
+                return None
+            self.stop(now, 'stopped', f'stale: {self.pose.describe_stale(now, self.pose_timeout)} '
+                      '-> v = w = 0')
+            return None
+        if self.stopped_since is not None:
+            self.on_resume(seconds(now - self.stopped_since))
+            self.stopped_since = None
+        self.health.set(OK, 'running')
+        # the pose now: moved from its publication with the commands sent since (see CommandHistory)
+        return self.commands.advance(self.pose.value, self.pose.measured, now)

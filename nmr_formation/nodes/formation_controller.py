@@ -1,0 +1,246 @@
+"""formation_controller: one follower's L-psi formation law (node `controller` in the follower's namespace).
+
+At `rate` it calls `FormationController.update(own_pose, parent_pose, 1/rate, ...)` on the latest inputs
+and publishes `cmd_vel` (the clipped command), `formation/error` (x = e_x, y = e_y, z = e_theta) and
+`formation/sliding` (x = s_x, y = s_y).
+
+* `feedback: state`: own pose from `odom`, parent pose and velocity from `parent/odom` (the parent's odom
+  twist is its applied velocity, as in the headless reference `nmr_formation.sim`).
+* `feedback: output`: poses from `pose`, `parent/pose`, and the observer's estimate from
+  `observer/parent_velocity` (observer_type parent_velocity) or `observer/disturbance` (extended).
+
+Both poses are taken at one instant, as every follower sees the poses at t_k in the reference: in state
+feedback both odom poses are moved from their header stamps to now (the parent's with its odom twist, the
+own with the commands this node sent since, `integrate_held`); in output feedback (Pose2D has no stamp)
+the own pose is moved to the instant the parent's pose was published (DDS source timestamps).  Without it
+the skew between the sims' publish phases, which jitters on a loaded machine, is formation error.
+
+Watchdog: an input not received within `parent_timeout` (or never) is stale; a non-finite message is
+ignored and counted, and so is a stamped message whose stamp is older than `parent_timeout`.  While any
+input is stale the node publishes v = w = 0 (ERROR diagnostics naming the stale input, logged once) and
+resumes when all are fresh again, re-initialising the ISM (s = 0) if it was stopped more than 1 s.  Before
+the start it publishes nothing; right after it, it waits up to `parent_timeout` for the first inputs.
+"""
+from __future__ import annotations
+
+import math
+
+from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
+from nav_msgs.msg import Odometry
+from rclpy.time import Time
+
+from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry
+from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS,
+                                        CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
+                                        all_finite, is_finite_odom, is_finite_pose, limit_params,
+                                        limits_from, measurement_time, pose_from_odom, rate_param, run_node,
+                                        seconds)
+
+FEEDBACKS = ('state', 'output')
+OBSERVER_TYPES = ('extended', 'parent_velocity')
+_D = FormationGains()
+ALIGN_DT = 0.001          # s, RK4 step when advancing an odom pose from its stamp to the control instant
+
+
+def geometry_params() -> list[Param]:
+    return [
+        Param('parent', '', 'name of the parent robot (for messages; the orchestrator remaps parent/*)'),
+        Param('separation', 1.0, 'desired separation L^d from the parent [m]', min=1e-6),
+        Param('bearing', math.radians(240.0), 'desired bearing psi^d, counter-clockwise from the '
+              "parent's heading [rad]"),
+        Param('offset', 0.6, 'offset d of the controlled point ahead of the axle [m]', min=1e-6),
+    ]
+
+
+PARAMS = [
+    *geometry_params(),
+    Param('law', 'ism', 'formation law', choices=LAWS),
+    Param('k', [float(v) for v in _D.k], 'K = diag(k1, k2) [1/s]', length=2),
+    Param('switching_gain', _D.a, 'switching gain a [m/s], > sup |eta|', min=0.0),
+    Param('boundary_layer', _D.boundary_layer, 'boundary layer eps [m]', min=1e-9),
+    Param('reaching_gain', _D.reaching, 'reaching gain q [1/s]; 0 = the paper\'s law', min=0.0),
+    Param('damping', _D.damping, 'delta [m] of the damped inverse of G', min=0.0),
+    Param('anti_windup_tau', _D.anti_windup_tau, 'anti-windup time constant [s]', min=1e-9),
+    Param('desai_k', [float(v) for v in _D.desai_k], '(k_L, k_psi) of the desai baseline [1/s]', length=2),
+    rate_param(100.0),
+    Param('feedback', 'state', 'state: odom of both robots; output: poses and the observer estimate',
+          choices=FEEDBACKS),
+    Param('observer_type', 'extended', 'observer whose estimate is used in output feedback',
+          choices=OBSERVER_TYPES),
+    *limit_params(),
+    Param('parent_timeout', 0.5, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3),
+]
+
+
+class FormationControllerNode(ShellNode):
+    DEFAULT_NAME = 'controller'
+
+    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+        super().__init__(node_name, PARAMS, **kwargs)
+        p = self.p
+        if any(not (k > 0.0) for k in (*p.k, *p.desai_k)):
+            raise ConfigError(f'parameters k = {p.k}, desai_k = {p.desai_k}: gains must be > 0')
+        self.output = p.feedback == 'output'
+        self.extended = self.output and p.observer_type == 'extended'
+        if self.extended and p.law != 'ism':
+            raise ConfigError(f"the extended observer estimates the body-frame term of the 'ism' law; "
+                              f"with law {p.law} use observer_type parent_velocity")
+        self.geometry = Geometry(p.separation, p.bearing, p.offset)
+        gains = FormationGains(k=tuple(p.k), a=p.switching_gain, boundary_layer=p.boundary_layer,
+                               reaching=p.reaching_gain, damping=p.damping,
+                               anti_windup_tau=p.anti_windup_tau, desai_k=tuple(p.desai_k))
+        self.controller = FormationController(self.geometry, gains, p.law, limits_from(p.v_max, p.w_max))
+        self.dt = 1.0 / p.rate
+        self.timeout = p.parent_timeout
+        parent = f'parent {p.parent}' if p.parent else 'parent'
+
+        if self.output:
+            self.own = self._input('own pose', Pose2D, 'pose', self._on_pose, with_info=True)
+            self.parent = self._input(f'{parent} pose', Pose2D, 'parent/pose', self._on_pose, with_info=True)
+            if self.extended:
+                self.estimate = self._input('observer estimate', Vector3Stamped, 'observer/disturbance',
+                                            self._on_disturbance)
+            else:
+                self.estimate = self._input('observer estimate', TwistStamped, 'observer/parent_velocity',
+                                            self._on_parent_velocity)
+            self.inputs = [self.own, self.parent, self.estimate]
+        else:
+            self.own = self._input('own odom', Odometry, 'odom', self._on_odom)
+            self.parent = self._input(f'{parent} odom', Odometry, 'parent/odom', self._on_odom)
+            self.estimate = None
+            self.inputs = [self.own, self.parent]
+
+        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
+        self.error_pub = self.create_publisher(Vector3Stamped, 'formation/error', SENSOR_QOS)
+        self.sliding_pub = self.create_publisher(Vector3Stamped, 'formation/sliding', SENSOR_QOS)
+        self.stopped_since = None
+        self.commands = CommandHistory()     # what this node sent its robot, to move its own pose in time
+        self.timer = self.create_timer(self.dt, self._tick)
+        self.get_logger().info(
+            f"{p.law} law, {p.feedback} feedback"
+            f"{' (' + p.observer_type + ' observer)' if self.output else ''}, L = {p.separation:g} m, "
+            f"psi = {math.degrees(p.bearing):g} deg, d = {p.offset:g} m, {p.rate:g} Hz")
+
+    # -- inputs ---------------------------------------------------------------------------------------
+    def _input(self, label, msg_type, topic, callback, with_info=False) -> Input:
+        inp = Input(label, self.resolve_topic_name(topic))
+        if with_info:
+            self.create_subscription(msg_type, topic, lambda msg, info, i=inp: callback(i, msg, info),
+                                     SENSOR_QOS)
+        else:
+            self.create_subscription(msg_type, topic, lambda msg, i=inp: callback(i, msg), SENSOR_QOS)
+        return inp
+
+    def _on_odom(self, inp: Input, msg: Odometry) -> None:
+        if not is_finite_odom(msg):
+            self.health.reject('rejected_nonfinite', f'ignored a non-finite {inp.label} message')
+            return
+        now = self.now()
+        if self.accept_stamp(msg.header.stamp, now, self.timeout, inp.label):
+            stamp = Time.from_msg(msg.header.stamp, clock_type=now.clock_type)
+            inp.put((pose_from_odom(msg), (msg.twist.twist.linear.x, msg.twist.twist.angular.z), stamp), now,
+                    stamp)
+
+    def _on_pose(self, inp: Input, msg: Pose2D, info=None) -> None:
+        if not is_finite_pose(msg):
+            self.health.reject('rejected_nonfinite', f'ignored a non-finite {inp.label} message')
+            return
+        now = self.now()
+        inp.put((msg.x, msg.y, msg.theta), now, measurement_time(self, info, now, self.timeout))
+
+    def _on_parent_velocity(self, inp: Input, msg: TwistStamped) -> None:
+        self._on_estimate(inp, msg.header.stamp, (msg.twist.linear.x, msg.twist.angular.z))
+
+    def _on_disturbance(self, inp: Input, msg: Vector3Stamped) -> None:
+        self._on_estimate(inp, msg.header.stamp, (msg.vector.x, msg.vector.y))
+
+    def _on_estimate(self, inp: Input, stamp, value) -> None:
+        if not all_finite(*value):
+            self.health.reject('rejected_nonfinite', f'ignored a non-finite {inp.label}')
+            return
+        now = self.now()
+        if self.accept_stamp(stamp, now, self.timeout, inp.label):
+            inp.put(value, now)
+
+    def _parent_now(self, value, now):
+        """The parent's odom pose advanced from its stamp to `now` with its twist (see the module doc)."""
+        pose, velocity, stamp = value
+        age = seconds(now - stamp)
+        if not 0.0 < age <= self.timeout:
+            return pose
+        return advance_pose(pose, velocity[0], velocity[1], age, ALIGN_DT)
+
+    def _own_at(self, pose, measured, t):
+        """The own pose moved from its measurement instant to t with the commands this node sent."""
+        if abs(seconds(t - measured)) > self.timeout:
+            return pose
+        return self.commands.advance(pose, measured, t, ALIGN_DT)
+
+    def _publish_cmd(self, v: float, w: float) -> None:
+        self.commands.record(self.now(), v, w)
+        cmd = Twist()
+        cmd.linear.x, cmd.angular.z = float(v), float(w)
+        self.cmd_pub.publish(cmd)
+
+    def _stop(self, now, state: str, message: str) -> None:
+        if self.stopped_since is None:
+            self.stopped_since = now
+            self.health.count('timeouts')
+        self.health.set(ERROR, state, message)
+        self._publish_cmd(0.0, 0.0)
+
+    def _tick(self) -> None:
+        now = self.now()
+        if not self.gate.started(now):
+            return
+        stale = [inp for inp in self.inputs if not inp.fresh(now, self.timeout)]
+        if stale:
+            if (self.stopped_since is None and all(inp.received is None for inp in stale)
+                    and self.gate.elapsed(now) <= self.timeout):
+                self.health.set(OK, 'waiting_for_inputs')       # start-up: the first messages are on the way
+                return
+            self._stop(now, 'stopped', 'stale: ' + '; '.join(
+                inp.describe_stale(now, self.timeout) for inp in stale) + ' -> v = w = 0')
+            return
+        if self.stopped_since is not None:
+            if seconds(now - self.stopped_since) > RESET_AFTER_STOP:
+                self.controller.reset()
+            self.stopped_since = None
+        if not self.output:                  # both robots now (see the module doc)
+            own_pose = self._own_at(self.own.value[0], self.own.measured, now)
+            parent_pose = self._parent_now(self.parent.value, now)
+            out = self.controller.update(own_pose, parent_pose, self.dt, parent_velocity=self.parent.value[1])
+        else:                                # both robots when the parent's pose was published
+            parent_pose = self.parent.value
+            own_pose = self._own_at(self.own.value, self.own.measured, self.parent.measured)
+            if self.extended:
+                out = self.controller.update(own_pose, parent_pose, self.dt, lumped=self.estimate.value)
+            else:
+                out = self.controller.update(own_pose, parent_pose, self.dt,
+                                             parent_velocity=self.estimate.value)
+        if not all_finite(out.v, out.w):
+            self.controller.reset()
+            self._stop(now, 'nonfinite_output', 'the law returned a non-finite command -> v = w = 0; '
+                       'integral state reset')
+            return
+        self.health.set(OK, 'running')
+        self._publish_cmd(out.v, out.w)
+        stamp = now.to_msg()
+        err = Vector3Stamped()
+        err.header.stamp = stamp
+        err.header.frame_id = self.base_frame
+        err.vector.x, err.vector.y, err.vector.z = (float(v) for v in out.error)
+        self.error_pub.publish(err)
+        sl = Vector3Stamped()
+        sl.header.stamp = stamp
+        sl.header.frame_id = self.base_frame
+        sl.vector.x, sl.vector.y = (float(v) for v in out.sliding)
+        self.sliding_pub.publish(sl)
+
+
+def main(args=None):
+    run_node(FormationControllerNode, args)
+
+
+if __name__ == '__main__':
+    main()

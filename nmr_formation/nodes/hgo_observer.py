@@ -1,0 +1,181 @@
+"""hgo_observer: a follower's high-gain observer for output feedback (node `observer`).
+
+At `rate` (timer), from the latest measured `pose` and `parent/pose` (geometry_msgs/Pose2D):
+
+* `observer_type: parent_velocity` (HGO-A): `ParentVelocityObserver.update(parent_pose, T)`, published
+  on `observer/parent_velocity` (TwistStamped, linear.x = v_i^, angular.z = w_i^);
+* `observer_type: extended` (HGO-B): `ExtendedErrorObserver.update(e, input_term(e, v_j, w_j, geometry),
+  T)` with e = `offset_point_error` of the measured poses and (v_j, w_j) the follower's own latest
+  `cmd_vel` (the input applied over the last interval), published on `observer/disturbance`
+  (Vector3Stamped, x = sigma_x^, y = sigma_y^).
+
+Sampling: the observer steps once per new parent pose, at the instant that pose was published (its DDS
+source timestamp; the arrival time with use_sim_time), with T = the time since the previous step, and for
+HGO-B the own pose is first moved to that instant with the own commands (`integrate_held`), so e is the
+error at one instant, and the known input is the own command in force over the interval.  (The sims publish on their own timers; a fixed T = 1/rate would see some poses twice
+and skip others, and the high-gain differentiator turns that into large estimate errors.)  Between parent
+poses the timer republishes the current estimate.
+
+Inputs older than `parent_timeout` are stale: the node stops publishing estimates (so the controller
+times out too; ERROR diagnostics) and re-initialises the observer when they come back.  Non-finite
+messages are ignored and counted.  An own cmd_vel older than `parent_timeout` counts as v = w = 0, which
+is what the robot's sim holds after its cmd_timeout.
+"""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
+from rclpy.time import Duration
+
+from nmr_formation.core.formation import Geometry, input_term, offset_point_error
+from nmr_formation.core.kinematics import Limits
+from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
+from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, Input, Param, ShellNode,
+                                        CommandHistory, is_finite_pose, is_finite_twist, measurement_time,
+                                        rate_param, run_node, seconds)
+from nmr_formation.nodes.formation_controller import OBSERVER_TYPES, geometry_params
+from nmr_formation.sim import observer_bounds
+
+# the reference's bounds for a scenario without limits and without observer.estimate_bound
+V_BOUND, W_BOUND, SIGMA_BOUND = observer_bounds(SimpleNamespace(limits=Limits(), observer_bound=None))
+
+PARAMS = [
+    *geometry_params(),
+    Param('observer_type', 'extended', 'extended: lumped term of the error (HGO-B); parent_velocity: the '
+          "parent's v, w (HGO-A)", choices=OBSERVER_TYPES),
+    Param('epsilon', 0.01, 'observer time scale eps [s] (poles at -1/eps)', min=1e-6),
+    rate_param(100.0, 'observer'),
+    Param('v_bound', V_BOUND, 'saturation of v_i^ [m/s] (nmr_formation.sim.observer_bounds)', min=1e-9),
+    Param('w_bound', W_BOUND, 'saturation of w_i^ [rad/s] (nmr_formation.sim.observer_bounds)', min=1e-9),
+    Param('sigma_bound', SIGMA_BOUND, 'saturation of sigma^ [m/s] (nmr_formation.sim.observer_bounds)',
+          min=1e-9),
+    Param('parent_timeout', 0.5, 'an input older than this [s] is stale: stop publishing estimates',
+          min=1e-3),
+]
+
+
+class HgoObserverNode(ShellNode):
+    DEFAULT_NAME = 'observer'
+
+    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+        super().__init__(node_name, PARAMS, **kwargs)
+        p = self.p
+        self.extended = p.observer_type == 'extended'
+        self.geometry = Geometry(p.separation, p.bearing, p.offset)
+        self.dt = 1.0 / p.rate
+        self.timeout = p.parent_timeout
+        self.observer = self._make_observer()
+        parent = f'parent {p.parent}' if p.parent else 'parent'
+        self.own = self._pose_input('own pose', 'pose')
+        self.parent = self._pose_input(f'{parent} pose', 'parent/pose')
+        # HGO-A needs only the parent's pose; HGO-B the error, i.e. both poses
+        self.inputs = [self.own, self.parent] if self.extended else [self.parent]
+        self.cmd = Input('own cmd_vel', self.resolve_topic_name('cmd_vel'))
+        self.commands = CommandHistory()       # the own cmd_vel, by publication time
+        if self.extended:
+            self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
+            self.pub = self.create_publisher(Vector3Stamped, 'observer/disturbance', SENSOR_QOS)
+        else:
+            self.pub = self.create_publisher(TwistStamped, 'observer/parent_velocity', SENSOR_QOS)
+        self.stopped = False
+        self.last_sample = None                # publish instant of the parent pose of the last update
+        self.estimate = (0.0, 0.0)
+        self.timer = self.create_timer(self.dt, self._tick)
+        self.get_logger().info(f'{p.observer_type} observer, eps = {p.epsilon:g} s, {p.rate:g} Hz')
+
+    def _make_observer(self):
+        p = self.p
+        if self.extended:
+            return ExtendedErrorObserver(p.epsilon, p.sigma_bound)
+        return ParentVelocityObserver(p.epsilon, p.v_bound, p.w_bound)
+
+    def _pose_input(self, label: str, topic: str) -> Input:
+        inp = Input(label, self.resolve_topic_name(topic))
+        self.create_subscription(Pose2D, topic, lambda msg, info, i=inp: self._on_pose(i, msg, info),
+                                 SENSOR_QOS)
+        return inp
+
+    def _on_pose(self, inp: Input, msg: Pose2D, info=None) -> None:
+        if not is_finite_pose(msg):
+            self.health.reject('rejected_nonfinite', f'ignored a non-finite {inp.label} message')
+            return
+        now = self.now()
+        inp.put((msg.x, msg.y, msg.theta), now, measurement_time(self, info, now, self.timeout))
+
+    def _on_cmd(self, msg: Twist, info) -> None:
+        if not is_finite_twist(msg):
+            self.health.reject('rejected_nonfinite', 'ignored a non-finite own cmd_vel')
+            return
+        now = self.now()
+        sent = measurement_time(self, info, now, self.timeout)
+        self.cmd.put((msg.linear.x, msg.angular.z), now, sent)
+        self.commands.record(sent, msg.linear.x, msg.angular.z)
+
+    def _tick(self) -> None:
+        now = self.now()
+        if not self.gate.started(now):
+            return
+        stale = [inp for inp in self.inputs if not inp.fresh(now, self.timeout)]
+        if stale:
+            if (not self.stopped and all(inp.received is None for inp in stale)
+                    and self.gate.elapsed(now) <= self.timeout):
+                self.health.set(OK, 'waiting_for_inputs')
+                return
+            if not self.stopped:
+                self.stopped = True
+                self.health.count('timeouts')
+            self.health.set(ERROR, 'stopped', 'stale: ' + '; '.join(
+                inp.describe_stale(now, self.timeout) for inp in stale) + ' -> no estimates')
+            return
+        if self.stopped:                       # the observer's state is out of date: start it afresh
+            self.stopped = False
+            self.observer = self._make_observer()
+            self.last_sample = None
+        self.health.set(OK, 'running')
+        # One observer step per new parent pose, at the instant it was published, with T = the time since
+        # the previous one: the sims publish on their own timers, so a fixed T = 1/rate would see some
+        # poses twice and skip others, which a high-gain differentiator turns into large errors.
+        sample = self.parent.measured
+        if self.last_sample is None or sample > self.last_sample:
+            T = self.dt if self.last_sample is None else seconds(sample - self.last_sample)
+            self.last_sample = sample
+            if self.extended:
+                self.estimate = self._extended_step(now, sample, T)
+            else:
+                self.estimate = self.observer.update(self.parent.value, T)
+        self._publish(now)                     # no new parent pose: the current estimate again
+
+    def _extended_step(self, now, sample, T):
+        """HGO-B step at the parent's sample instant: e there, and the own input over the interval."""
+        own = self.own.value
+        if not self.cmd.fresh(now, self.timeout):
+            v_j, w_j = 0.0, 0.0                # no command for a while: the sim holds v = w = 0
+        else:
+            # e at that instant: the own pose moved there with the own commands (the known input)
+            if abs(seconds(sample - self.own.measured)) <= self.timeout:
+                own = self.commands.advance(own, self.own.measured, sample)
+            # the command in force over the interval (held at its middle)
+            mid = sample - Duration(nanoseconds=int(T * 0.5e9))
+            v_j, w_j = self.commands.command_at(mid.nanoseconds)
+        e = offset_point_error(own, self.parent.value, self.geometry)
+        return self.observer.update(e, input_term(e, v_j, w_j, self.geometry), T)
+
+    def _publish(self, now) -> None:
+        a, b = (float(q) for q in self.estimate)
+        if self.extended:
+            msg = Vector3Stamped()
+            msg.vector.x, msg.vector.y = a, b
+        else:
+            msg = TwistStamped()
+            msg.twist.linear.x, msg.twist.angular.z = a, b
+        msg.header.stamp = now.to_msg()
+        msg.header.frame_id = self.base_frame
+        self.pub.publish(msg)
+
+def main(args=None):
+    run_node(HgoObserverNode, args)
+
+
+if __name__ == '__main__':
+    main()

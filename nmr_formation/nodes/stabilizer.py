@@ -1,0 +1,73 @@
+"""stabilizer: point stabilisation of one robot to the origin (paper section 3.1; node `stabilizer`).
+
+At `rate` it calls `ChainedFormSMC` on the latest `pose` (geometry_msgs/Pose2D), clips (v, w) by the
+limits and publishes `cmd_vel` and `stabilizer/error` (Vector3Stamped: x, y, x0 = wrapped heading).
+Before the start it publishes nothing; while the pose is stale (older than `pose_timeout`) it publishes
+v = w = 0 and, after a stop longer than 1 s, restarts the law (its kick logic) on the next fresh pose.
+"""
+from __future__ import annotations
+
+from geometry_msgs.msg import Vector3Stamped
+
+from nmr_formation.core.kinematics import wrap
+from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains
+from nmr_formation.nodes.common import (RESET_AFTER_STOP, SENSOR_QOS, ConfigError, Param, SingleRobotNode,
+                                        all_finite, limit_params, limits_from, rate_param, run_node)
+
+_D = StabilizerGains()
+
+PARAMS = [
+    Param('k0', _D.k0, 'heading rate gain k0 [1/s]', min=1e-9),
+    Param('eps0', _D.eps0, 'heading saturation eps0 [rad]: |w| <= k0 eps0', min=1e-9),
+    Param('lam', _D.lam, 'sliding-surface slope lambda [1/s], > k0', min=1e-9),
+    Param('a', _D.a, 'switching gain a [m/s]', min=1e-9),
+    Param('phi', _D.phi, 'boundary layer phi [m]', min=1e-9),
+    rate_param(100.0),
+    *limit_params(),
+]
+
+
+class StabilizerNode(SingleRobotNode):
+    DEFAULT_NAME = 'stabilizer'
+
+    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+        super().__init__(node_name, PARAMS, **kwargs)
+        p = self.p
+        try:
+            self.law = ChainedFormSMC(StabilizerGains(k0=p.k0, eps0=p.eps0, lam=p.lam, a=p.a, phi=p.phi))
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        self.limits = limits_from(p.v_max, p.w_max)
+        self.error_pub = self.create_publisher(Vector3Stamped, 'stabilizer/error', SENSOR_QOS)
+        self.timer = self.create_timer(1.0 / p.rate, self._tick)
+        self.get_logger().info(f'chained-form SMC to the origin at {p.rate:g} Hz')
+
+    def on_resume(self, stopped_for: float) -> None:
+        if stopped_for > RESET_AFTER_STOP:
+            self.law.reset()
+
+    def _tick(self) -> None:
+        now = self.now()
+        pose = self.control_tick(now)
+        if pose is None:
+            return
+        v, w, _s = self.law(*pose)
+        if not all_finite(v, w):
+            self.law.reset()
+            self.stop(now, 'nonfinite_output', 'the law returned a non-finite command -> v = w = 0')
+            return
+        v, w, _ = self.limits.clip(v, w)
+        self.publish_cmd(v, w)
+        msg = Vector3Stamped()
+        msg.header.stamp = now.to_msg()
+        msg.header.frame_id = 'world'
+        msg.vector.x, msg.vector.y, msg.vector.z = float(pose[0]), float(pose[1]), float(wrap(pose[2]))
+        self.error_pub.publish(msg)
+
+
+def main(args=None):
+    run_node(StabilizerNode, args)
+
+
+if __name__ == '__main__':
+    main()
