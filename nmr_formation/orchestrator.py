@@ -24,13 +24,16 @@ Shutdown (as ros2 launch does)
 Exit code
     0   the run completed (duration reached, or stopped by the user with Ctrl-C / SIGTERM: the bag and
         the summary are still written) and every node exited with 0;
-    1   a node died during the run (even when it was respawned with `respawn=True`), a node exited
-        non-zero at shutdown, the graph never became ready, or the analysis failed.
+    1   a node died during the run and was not respawned, a node exited non-zero at shutdown, the graph
+        never became ready, or the analysis failed.  With `respawn=True` a node that died and was
+        restarted (at most `max_respawns` times) is reported and kept in run.json's `restarts`, but
+        does not fail the run if the restarted process then runs to the end and exits 0.
     The CLI exits 2 for a bad scenario before anything starts.
 """
 from __future__ import annotations
 
 import contextlib
+import secrets
 import ctypes
 import json
 import math
@@ -230,11 +233,13 @@ class Stack:
             raise StackError(f'domain id {self.domain_id} out of range 1..232')
         self.env = child_env(self.domain_id)
         self.respawn, self.max_respawns = respawn, max_respawns
+        self.restart_log: list[str] = []
         self.shutdown_timeout = shutdown_timeout
         self.log = log or (lambda line: print(line, flush=True))
         self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log') for s in self.specs]
         self.bag = bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) else None
-        self.run_id = f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
+        self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
+                       f'-{os.getpid()}-{secrets.token_hex(2)}')
         self.start_ns = None
         self.context = self.node = None
         self.hurry = False
@@ -261,7 +266,7 @@ class Stack:
             if self.respawn and c.restarts < self.max_respawns:
                 c.restarts += 1
                 line = f'node {c.name} died with exit code {rc}; respawning ({c.restarts}/{self.max_respawns})'
-                self.failures.append(line)
+                self.restart_log.append(line)
                 self.log(line)
                 c.start(self.env)
             else:
@@ -582,7 +587,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
         finally:
             codes = stack.shutdown()
             stack.ros_close()
-    died = {c.name for c in stack.children if c.deaths}
+    died = {c.name for c in stack.children if c.deaths and c.popen is None}   # died and not restarted
     bad = {n: rc for n, rc in codes.items() if rc != 0 and n not in died}
     for name, rc in bad.items():
         log(f'error: node {name} exited with code {rc} (log: {stack.child(name).log_path})')

@@ -17,8 +17,9 @@ the start transient commands hundreds of m/s (576 m/s for f4 even in the headles
 shared 2-core machine the distributed loop then diverged in 2 of 2 runs (f2 or f4 at 1e4..1e9 m).  These
 tests are about faults, so they start from a settled formation; every fault comes after FAULT_AT s.
 
-A node that fails the launch-order shutdown because of one of the known races of SHUTDOWN_RACES (other
-modules' bugs, seen here) turns the exit-code check of its test into an xfail naming the race.
+Every node must exit 0 at the launch-order shutdown: the two rclpy shutdown races first seen here (a
+RuntimeError from take_message in a node, a KeyboardInterrupt inside the recorder's close()) are handled in
+nodes/common.py and nodes/recorder.py.
 
 Timing: watchdog deadlines are checked on the recording's node clock (odom header stamps; the recorder's
 log times for the unstamped cmd_vel) against the wall-clock instant of the fault (the same clock, no
@@ -247,36 +248,6 @@ def run_json(out: Path) -> dict:
     return json.loads((out / 'run.json').read_text())
 
 
-# Known shutdown races of other modules, seen on this machine: a test that fails only because of one of them
-# xfails with the diagnosis instead (see the final report of test_faults.py's author).
-SHUTDOWN_RACES = [
-    (lambda text: "RuntimeError: Unable to convert call argument '0' to Python object" in text,
-     'nodes/common.py run_node: during the launch-order shutdown rclpy take_message raises RuntimeError('
-     '"Unable to convert call argument \'0\' to Python object") while rclpy.ok() is still True; run_node '
-     're-raises it: traceback, exit 1'),
-    (lambda text: 'recorder.py' in text and 'destroy_when_not_in_use' in text
-     and text.rstrip().endswith('KeyboardInterrupt'),
-     'nodes/recorder.py main: the KeyboardInterrupt of the shutdown SIGINT lands in Recorder.close() '
-     '(destroy_subscription): traceback, bag not finalized, exit 1'),
-]
-
-
-def shutdown_races(logs_dir: Path, nodes=None) -> list[str]:
-    """'<log>: <diagnosis>' for every node log (of `nodes`, keys like 'f3_controller') with a known race."""
-    found = []
-    for log in sorted(Path(logs_dir).glob('*.log')):
-        if nodes is None or log.stem in nodes:
-            text = log.read_text(errors='replace')
-            found += [f'{log.stem}: {why}' for match, why in SHUTDOWN_RACES if 'Traceback' in text and match(text)]
-    return found
-
-
-def xfail_if_race(logs_dir: Path, nodes=None, what: str = '') -> None:
-    races = shutdown_races(logs_dir, nodes)
-    if races:
-        pytest.xfail(f'{what}: known shutdown race: ' + '; '.join(races))
-
-
 def key_of(fqn: str) -> str:
     """'/f3/controller' -> 'f3_controller' (the log file stem), '/recorder' -> 'recorder'."""
     return fqn.strip('/').replace('/', '_')
@@ -425,8 +396,6 @@ def _exit_codes_ok(run, killed):
     assert all(codes[n] == -signal.SIGKILL for n in killed), codes
     bad = {n: rc for n, rc in codes.items() if n not in killed and rc != 0}
     assert not run.leftover
-    if bad:
-        xfail_if_race(run.handle.out_dir / 'logs', {key_of(n) for n in bad}, f'exit codes {bad}')
     assert not bad, f'exit codes at the launch-order shutdown: {bad} (logs in {run.handle.out_dir / "logs"})'
 
 
@@ -677,12 +646,8 @@ def _open_with_rosbags(bag: Path) -> int:
 
 
 def assert_finalized(run: CliRun) -> None:
-    """rosbags' AnyReader opens the run's bag (a known recorder race becomes an xfail naming it)."""
-    try:
-        assert _open_with_rosbags(run.bag) > 0
-    except Exception:                # noqa: BLE001
-        xfail_if_race(run.out / 'logs', {'recorder'}, f'{run.bag.name} not finalized')
-        raise
+    """rosbags' AnyReader opens the run's bag: it was finalized."""
+    assert _open_with_rosbags(run.bag) > 0
 
 
 def test_run_names_dead_node_finalizes_and_exits_1(cli):
@@ -705,8 +670,6 @@ def test_run_names_dead_node_finalizes_and_exits_1(cli):
     assert not wait_gone(run.out, domain, 10.0, run.lifetime)
     assert_finalized(run)
     bad = {n: c for n, c in info['exit_codes'].items() if n != '/f4/controller' and c != 0}
-    if bad:
-        xfail_if_race(run.out / 'logs', {key_of(n) for n in bad}, f'exit codes {bad}')
     assert not bad, text
 
 
@@ -742,12 +705,7 @@ def test_run_respawn_rejoins(cli):
     assert not problems, '; '.join(problems)
     assert not wait_gone(run.out, domain, 10.0, run.lifetime)
     bad = {n: c for n, c in info['exit_codes'].items() if c != 0}
-    if bad:
-        xfail_if_race(run.out / 'logs', {key_of(n) for n in bad}, f'exit codes {bad}')
     assert not bad, text
-    if rc == 1 and info['failures'] and all('respawning' in f for f in info['failures']):
-        pytest.xfail('orchestrator.run exits 1 after a successful respawn (documented in orchestrator.py: '
-                     '"a node died during the run (even when it was respawned)"); the issue wants exit 0')
     assert rc == 0, text
 
 
@@ -769,8 +727,6 @@ def test_run_stopped_by_signal(cli, sig):
     assert_finalized(run)
     assert (run.out / 'summary.json').is_file()
     bad = {n: c for n, c in info['exit_codes'].items() if c != 0}
-    if bad:
-        xfail_if_race(run.out / 'logs', {key_of(n) for n in bad}, f'exit code {rc}, node exit codes {bad}')
     assert rc == 0 and info['ok'] and not bad, text
 
 
@@ -829,9 +785,6 @@ def test_two_runs_do_not_hear_each_other(cli):
             assert info['count'] <= 1.2 * 100.0 * span + 20, (k, robot, info['count'], span)
         assert not wait_gone(run.out, domains[k], 10.0, run.lifetime)
     assert run_ids['a'] != run_ids['b'], run_ids
-    for k, run in runs.items():
-        if codes[k] != 0:
-            xfail_if_race(run.out / 'logs', None, f'run {k} exit code {codes[k]}')
     assert codes == {'a': 0, 'b': 0}, {k: r.text for k, r in runs.items()}
 
 
@@ -845,7 +798,4 @@ def test_run_ids_unique_for_simultaneous_runs_of_one_scenario(tmp_path):
         ids = [Stack(scenario, tmp_path / f'out{k}', domain_id=100 + k).run_id for k in range(2)]
         if int(time.time()) == t0:
             break
-    if ids[0] == ids[1]:
-        pytest.xfail(f'orchestrator.Stack.run_id is <stem>-<feedback>-<YYYYmmdd-HHMMSS> ({ids[0]}): not unique '
-                     'for two runs of one scenario started in the same second; add e.g. the pid or a random suffix')
     assert ids[0] != ids[1]

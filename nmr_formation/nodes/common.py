@@ -28,6 +28,7 @@ from __future__ import annotations
 import math
 import signal
 import sys
+import time
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, Callable, Optional, Sequence
@@ -533,7 +534,12 @@ def run_node(node_cls, args=None, **kwargs) -> None:
             # rclpy's signal handler shuts the context down asynchronously: a spin that is just building
             # its wait set (or a callback that is publishing) then fails with RCLError "context is not
             # valid" instead of ExternalShutdownException (ros2/rclpy#398, ros2/ros2cli#854).  That is
-            # a clean shutdown too; anything else is a real error.
+            # a clean shutdown too; anything else is a real error.  The handler may not have finished
+            # shutting the context down yet (seen as "Unable to convert call argument" from take_message),
+            # so give it a moment before deciding.
+            deadline = time.monotonic() + 0.5
+            while rclpy.ok() and time.monotonic() < deadline:
+                time.sleep(0.02)
             if rclpy.ok():
                 raise
         except ConfigError as exc:

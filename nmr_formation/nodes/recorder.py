@@ -23,6 +23,7 @@ import datetime
 import functools
 import os
 import re
+import signal
 import time
 
 import rclpy
@@ -169,11 +170,12 @@ class Recorder(Node):
         if self._closed:
             return
         self._closed = True
+        # Finalize the bag first: whatever interrupts the clean-up after this, the file is complete.
+        self._bag.close()
         for timer in (self._discovery_timer, self._flush_timer):
             self.destroy_timer(timer)
         for subscription in self._recorded.values():
             self.destroy_subscription(subscription)
-        self._bag.close()
         # After rclpy shutdown the node's logger can no longer publish to /rosout, so a
         # logger of another name (not forwarded to /rosout) reports the end.
         logger = self.get_logger()
@@ -192,9 +194,16 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # A second SIGINT/SIGTERM (the orchestrator's escalation, or a parent-death signal arriving with
+        # the first) must not interrupt finalizing the bag.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if node is not None:
-            node.close()
-            node.destroy_node()
+            try:
+                node.close()
+                node.destroy_node()
+            except KeyboardInterrupt:     # raised by rclpy for a signal that arrived before SIG_IGN
+                node.close()
         rclpy.try_shutdown()
 
 
