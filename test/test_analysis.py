@@ -1,0 +1,389 @@
+"""Analysis and replay of recordings, on synthetic bags from test/bagfactory.py (no ROS stack running)."""
+import html
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import bagfactory
+from nmr_formation import cli
+from nmr_formation.analysis import (CLAIM_OF, CLAIM_RECOVERS, CLAIM_SF, AnalysisError, analyze, load_run,
+                                    summary_from_bag)
+from nmr_formation.replay import qos_from_yaml
+
+REPO = Path(__file__).resolve().parents[1]
+PY = sys.executable
+SAMPLE = 0.01          # control / publish period of config/v_formation.yaml
+
+
+def _env(domain_id=None):
+    env = dict(os.environ)
+    env['PYTHONPATH'] = os.pathsep.join([str(REPO), env.get('PYTHONPATH', '')]).rstrip(os.pathsep)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    if domain_id is not None:
+        env['ROS_DOMAIN_ID'] = str(domain_id)
+    return env
+
+
+def _listener(topics, salt):
+    """A _Listener on a domain in 200..229 where no other node is seen (others' tests share the machine)."""
+    for i in range(30):
+        dom = 200 + (os.getpid() + salt + i) % 30
+        listener = _Listener(dom, topics)
+        if listener.alone():
+            return dom, listener
+        listener.close()
+    pytest.skip('no quiet ROS domain in 200..229')
+
+
+@pytest.fixture(scope='module')
+def bags(tmp_path_factory):
+    d = tmp_path_factory.mktemp('bags')
+    sf = bagfactory.write_bag(d / 'sf.mcap', duration=6.0)
+    of = bagfactory.write_bag(d / 'of.mcap', duration=6.0, feedback='output', observer_type='parent_velocity')
+    return {'dir': d, 'sf': sf, 'of': of}
+
+
+@pytest.fixture(scope='module')
+def analysed(bags, tmp_path_factory):
+    out = tmp_path_factory.mktemp('analysis')
+    result = analyze(bags['sf'].path, out, compare=[bags['of'].path])
+    return out, result
+
+
+# ---------------------------------------------------------------------------------- numbers
+
+@pytest.mark.parametrize('which', ['sf', 'of'])
+def test_summary_reproduces_simulate(bags, which):
+    made = bags[which]
+    got = summary_from_bag(made.path)
+    want = made.sim.summary
+    assert set(got) == set(want)
+    assert got['feedback'] == want['feedback'] and got['task'] == want['task']
+    assert got['controller'] == want['controller']
+    assert got.get('observer') == want.get('observer')
+    assert list(got['followers']) == list(want['followers'])
+    for name, w in want['followers'].items():
+        g = got['followers'][name]
+        assert set(g) == set(w)
+        assert g['parent'] == w['parent']
+        for key in ('settle_5pct_s', 'settle_1cm_s'):
+            assert (g[key] is None) == (w[key] is None)
+            if w[key] is not None:
+                assert abs(g[key] - w[key]) <= SAMPLE + 1e-9, (name, key)
+        assert g['initial_error_m'] == pytest.approx(w['initial_error_m'], rel=1e-9, abs=1e-12)
+        assert g['final_error_m'] == pytest.approx(w['final_error_m'], rel=1e-3, abs=1e-9)
+        assert g['rms_error_m'] == pytest.approx(w['rms_error_m'], rel=1e-6)
+        assert g['peak_v'] == pytest.approx(w['peak_v'], rel=1e-2)
+        assert g['peak_w'] == pytest.approx(w['peak_w'], rel=1e-2)
+
+
+def test_load_run_series(bags):
+    made = bags['of']
+    run = load_run(made.path)
+    assert run.start_source == '/formation/start' and run.start_ns == made.start_ns
+    assert run.robots == [r.name for r in made.scenario.robots]
+    assert run.parents == {f.name: f.parent for f in made.scenario.followers}
+    assert run.t[0] == pytest.approx(0.0) and run.t[-1] == pytest.approx(6.0)
+    sim = made.sim.columns
+    for f in run.followers:
+        # recomputed from poses == what the controller computed (no noise)
+        np.testing.assert_allclose(run.columns[f'{f}.e_x'], sim[f'{f}.e_x'], atol=1e-9)
+        np.testing.assert_allclose(run.columns[f'{f}.s_y'], sim[f'{f}.s_y'], atol=1e-12)
+        np.testing.assert_allclose(run.columns[f'{f}.v_parent_hat'], sim[f'{f}.v_parent_hat'], atol=1e-12)
+        rec = run.recorded[f'{f}.cmd_vel']
+        assert len(rec) == len(run.t)
+        err = run.observer_errors[f]
+        assert err['type'] == 'parent_velocity'
+        assert 0 <= err['v']['max_after_1s'] < 0.1 and err['w']['rms_after_1s'] <= err['w']['max_after_1s']
+    assert run.rates['/leader/odom']['rate_hz'] == pytest.approx(100.0, rel=0.02)
+    lat = run.latencies['/f1/odom']
+    assert 0.2 <= lat['median_ms'] <= 0.8 and lat['max_ms'] < 1.0
+    assert '/f1/cmd_vel' not in run.latencies            # Twist has no header
+    assert {d['name'] for d in run.diagnostics} >= {'/leader/sim', '/f1/controller', '/f1/observer'}
+    assert not run.notes and run.complete
+
+
+def test_extended_observer_error(tmp_path):
+    made = bagfactory.write_bag(tmp_path / 'ext.mcap', duration=2.0, feedback='output', observer_type='extended')
+    run = load_run(made.path)
+    for f in run.followers:
+        e = run.observer_errors[f]['sigma']
+        assert e['samples'] > 50 and e['max_after_1s'] < 0.1 <= e['max']     # peaks early, includes eta later
+
+
+def test_bag_without_scenario_uses_recorded_errors(tmp_path):
+    made = bagfactory.write_bag(tmp_path / 'bare.mcap', duration=2.0,
+                                omit_topics=('/formation/scenario', '/formation/start'))
+    run = load_run(made.path)
+    assert run.scenario is None and run.start_source == 'first odom message'
+    assert run.leader == 'leader' and set(run.parents) == {'f1', 'f2', 'f3', 'f4'}
+    assert any('no /formation/scenario' in n for n in run.notes)
+    got = summary_from_bag(made.path)
+    for name, w in made.sim.summary['followers'].items():
+        g = got['followers'][name]
+        assert g['parent'] == '?' and math.isfinite(g['initial_error_m'])
+        # t = 0 is the first (pre-start) odom sample, two samples before the real start
+        assert abs(g['settle_1cm_s'] - (w['settle_1cm_s'] + 2 * SAMPLE)) <= SAMPLE + 1e-9
+
+
+@pytest.mark.parametrize('scenario', ['stabilization', 'tracking_circle'])
+def test_single_robot_tasks(tmp_path, scenario):
+    made = bagfactory.write_bag(tmp_path / f'{scenario}.mcap', scenario=REPO / 'config' / f'{scenario}.yaml',
+                                duration=5.0)
+    got = summary_from_bag(made.path)
+    want = made.sim.summary
+    assert got['task'] == want['task'] and 'robots' in got
+    for name, w in want['robots'].items():
+        g = got['robots'][name]
+        assert g['parent'] == w['parent']
+        assert abs(g['settle_1cm_s'] - w['settle_1cm_s']) <= SAMPLE + 1e-9
+        assert g['final_error_m'] == pytest.approx(w['final_error_m'], rel=1e-2)
+
+
+# ---------------------------------------------------------------------------------- outputs
+
+def _assert_png(path, min_kb=15):
+    import matplotlib.image as mpimg
+    path = Path(path)
+    assert path.is_file() and path.stat().st_size > min_kb * 1024, path
+    img = mpimg.imread(path)
+    rgb = img[..., :3]
+    assert rgb.shape[0] > 300 and rgb.shape[1] > 300
+    non_white = np.mean(np.any(rgb < 0.9, axis=-1))
+    assert non_white > 0.02, f'{path.name} is almost blank ({non_white:.3%} non-white)'
+    assert float(rgb.std()) > 0.05
+
+
+def test_figures(analysed, bags):
+    out, result = analysed
+    names = ['paths.png', 'inputs.png', 'sliding.png', 'compare.png'] + \
+        [f'errors_{f}.png' for f in bags['sf'].sim.summary['followers']]
+    for name in names:
+        _assert_png(out / name)
+    assert set(Path(p).name for p in result['figures'].values()) == set(names)
+
+
+def test_report_and_claims(analysed, bags):
+    out, result = analysed
+    md = (out / 'report.md').read_text()
+    page = (out / 'report.html').read_text()
+    claims = {c['claim']: c for c in result['claims']}
+    assert set(claims) == {CLAIM_SF, CLAIM_OF, CLAIM_RECOVERS}
+    # SF: max t1cm 0.91 s < 2 s; OF with HGO-A: F4 needs 1.47 s > 1.2 s; so OF does not recover SF for F4
+    assert claims[CLAIM_SF]['status'] == 'MET'
+    assert claims[CLAIM_SF]['measured'] == pytest.approx(bags['sf'].sim.summary['followers']['f4']['settle_1cm_s'],
+                                                         abs=SAMPLE)
+    assert claims[CLAIM_OF]['status'] == 'NOT MET'
+    assert claims[CLAIM_RECOVERS]['status'] == 'NOT MET'
+    for claim in claims:
+        line = next(ln for ln in md.splitlines() if claim in ln)
+        assert ('MET' in line) and any(ch.isdigit() for ch in line), line
+        assert html.escape(claim) in page
+    assert 'rule:' in md and '20%' in md
+    assert page.count('data:image/png;base64,') == len(result['figures'])
+    assert '<img src="paths.png"' not in page and 'src="data:image/png' in page
+    for heading in ('t1cm [s]', 't5% [s]', 'rms [m]', 'peak |v|', 'Observer estimation error', 'latency median'):
+        assert heading.replace('|', '\\|') in md or heading in md, heading
+    assert '/f1/observer/parent_velocity' in md and '/diagnostics' in md
+    import json
+    assert json.loads((out / 'summary.json').read_text()) == result['summary']
+
+
+def test_single_bag_claims_not_applicable(bags, tmp_path):
+    result = analyze(bags['of'].path, tmp_path)
+    status = {c['claim']: c['status'] for c in result['claims']}
+    assert status == {CLAIM_SF: 'N/A', CLAIM_OF: 'NOT MET', CLAIM_RECOVERS: 'N/A'}
+    assert not (tmp_path / 'compare.png').exists()
+
+
+def test_default_out_is_bag_directory(tmp_path):
+    made = bagfactory.write_bag(tmp_path / 'run' / 'v.mcap', duration=1.0)
+    assert cli.main(['analyze', made.path]) == 0
+    assert (tmp_path / 'run' / 'report.html').is_file() and (tmp_path / 'run' / 'summary.json').is_file()
+
+
+# ---------------------------------------------------------------------------------- bad input
+
+def _bad_files(d: Path, good: Path) -> dict:
+    data = good.read_bytes()
+    files = {'empty': b'', 'text': b'duration: 30.0\nthis is not a bag\n', 'random': os.urandom(4096),
+             'truncated': data[:1500], 'magic-only': data[:6]}
+    paths = {}
+    for name, content in files.items():
+        p = d / f'{name}.mcap'
+        p.write_bytes(content)
+        paths[name] = p
+    paths['foreign'] = Path(bagfactory.write_foreign_bag(d / 'foreign.mcap'))
+    paths['missing'] = d / 'missing.mcap'
+    return paths
+
+
+def test_bad_bags_exit_2(bags, tmp_path, capsys):
+    for name, path in _bad_files(tmp_path, Path(bags['sf'].path)).items():
+        with pytest.raises(AnalysisError):
+            load_run(path)
+        assert cli.main(['analyze', str(path), '--out', str(tmp_path / 'out')]) == 2, name
+        err = capsys.readouterr().err
+        assert err.startswith('error: ') and err.count('\n') == 1, (name, err)
+        assert 'Traceback' not in err
+
+
+def test_bad_bag_cli_subprocess(bags, tmp_path):
+    path = _bad_files(tmp_path, Path(bags['sf'].path))['random']
+    proc = subprocess.run([PY, '-m', 'nmr_formation.cli', 'analyze', str(path)], capture_output=True, text=True,
+                          env=_env(), timeout=120)
+    assert proc.returncode == 2
+    assert proc.stderr.startswith('error: ') and proc.stderr.count('\n') == 1 and 'Traceback' not in proc.stderr
+    assert 'not an MCAP file' in proc.stderr
+
+
+def test_partial_bag_still_analysed(bags, tmp_path):
+    data = Path(bags['sf'].path).read_bytes()
+    part = tmp_path / 'killed.mcap'
+    part.write_bytes(data[:len(data) * 2 // 3])        # a recorder killed mid-run: complete chunks remain
+    run = load_run(part)
+    assert not run.complete and any('no MCAP footer' in n for n in run.notes)
+    assert 0.5 < run.t[-1] < 6.0
+
+
+def test_qos_from_yaml():
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, ReliabilityPolicy
+    q = qos_from_yaml(bagfactory.LATCHED_QOS)
+    assert (q.reliability, q.durability, q.history, q.depth) == (
+        ReliabilityPolicy.RELIABLE, DurabilityPolicy.TRANSIENT_LOCAL, HistoryPolicy.KEEP_LAST, 1)
+    q = qos_from_yaml('- history: 1\n  depth: 5\n  reliability: 2\n  durability: 2\n')     # Humble-style ints
+    assert (q.reliability, q.durability, q.depth) == (ReliabilityPolicy.BEST_EFFORT, DurabilityPolicy.VOLATILE, 5)
+    for text in ('', 'not: [valid', '[]'):
+        q = qos_from_yaml(text)
+        assert (q.reliability, q.durability, q.depth) == (ReliabilityPolicy.RELIABLE, DurabilityPolicy.VOLATILE, 10)
+
+
+# ---------------------------------------------------------------------------------- replay
+
+class _Listener:
+    """Raw subscriptions in a private rclpy context; stores (received_timestamp, bytes) per topic."""
+
+    def __init__(self, domain_id, topics: dict):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from nmr_formation.bag import load_message_class
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node('replay_listener', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.received = {t: [] for t in topics}
+        for topic, (type_name, latched) in topics.items():
+            qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+            self.node.create_subscription(load_message_class(type_name), topic,
+                                          lambda data, info, t=topic: self.received[t].append(
+                                              (info['received_timestamp'], data)), qos, raw=True)
+
+    def alone(self, wait=0.6) -> bool:
+        end = time.monotonic() + wait
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=0.05)
+        return all(name == 'replay_listener' for name, _ in self.node.get_node_names_and_namespaces())
+
+    def spin_while(self, proc, timeout, until=None):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.executor.spin_once(timeout_sec=0.05)
+            if until is not None and until():
+                return True
+            if proc is not None and proc.poll() is not None:
+                end = time.monotonic() + 0.5          # drain what is still in flight
+                while time.monotonic() < end:
+                    self.executor.spin_once(timeout_sec=0.05)
+                return True
+        return False
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def test_replay_delivers_in_order_with_timing(tmp_path):
+    made = bagfactory.write_bag(tmp_path / 'short.mcap', duration=2.0, keep_records=True)
+    watched = {'/f1/odom': ('nav_msgs/msg/Odometry', False), '/leader/cmd_vel': ('geometry_msgs/msg/Twist', False),
+               '/formation/scenario': ('std_msgs/msg/String', True),
+               '/formation/markers': ('visualization_msgs/msg/MarkerArray', False),
+               '/clock': ('rosgraph_msgs/msg/Clock', False)}
+    dom, listener = _listener(watched, 1)
+    try:
+        proc = subprocess.Popen([PY, '-m', 'nmr_formation.cli', 'replay', made.path, '--domain-id', str(dom),
+                                 '--markers', '--clock', '50', '--delay', '3.0',
+                                 # only what is checked: less traffic, fewer repairs on a loaded machine
+                                 '--topics', '/f1/odom', '/leader/cmd_vel', '/formation/scenario'],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(dom))
+        assert listener.spin_while(proc, timeout=60), 'replay did not finish'
+        out, err = proc.communicate(timeout=10)
+    finally:
+        listener.close()
+    assert proc.returncode == 0, err
+    assert 'Traceback' not in err
+    from rclpy.serialization import deserialize_message
+    from nmr_formation.bag import load_message_class
+    for topic in ('/f1/odom', '/leader/cmd_vel', '/formation/scenario'):
+        recorded = [(log, data) for log, t, data, _ in made.records if t == topic]
+        got = listener.received[topic]
+        assert len(got) == len(recorded), f'{topic}: {len(got)} of {len(recorded)}'
+        cls = load_message_class(watched[topic][0])
+        # compare messages, not bytes: DDS may add CDR alignment padding to the serialized payload
+        for (_, a), (_, b) in zip(got, recorded):
+            assert deserialize_message(a, cls) == deserialize_message(b, cls), topic
+        if len(recorded) > 10:
+            rec = np.array([log for log, _ in recorded], dtype=float)
+            act = np.array([ts for ts, _ in got], dtype=float)
+            # offsets against the recording, up to the constant transport delay (the median): a reference on
+            # the first message alone would shift everything when that one is repaired late by reliable QoS
+            delay = act - rec
+            offset_err = (delay - np.median(delay)) / 1e6          # ms
+            assert np.median(np.abs(offset_err)) < 20.0, (topic, np.median(np.abs(offset_err)))
+    assert len(listener.received['/clock']) >= 20
+    assert len(listener.received['/formation/markers']) >= 5
+    from visualization_msgs.msg import Marker, MarkerArray
+    last = deserialize_message(listener.received['/formation/markers'][-1][1], MarkerArray)
+    kinds = {(m.ns, m.type) for m in last.markers}
+    assert {('robots', Marker.ARROW), ('trails', Marker.LINE_STRIP), ('edges', Marker.LINE_LIST)} <= kinds
+    assert all(m.header.frame_id == 'world' for m in last.markers)
+    edges = next(m for m in last.markers if m.ns == 'edges')
+    assert len(edges.points) == 2 * len(made.scenario.followers)
+
+
+def test_replay_ctrl_c_exits_0(tmp_path):
+    made = bagfactory.write_bag(tmp_path / 'loop.mcap', duration=1.0)
+    dom, listener = _listener({'/leader/odom': ('nav_msgs/msg/Odometry', False)}, 2)
+    try:
+        proc = subprocess.Popen([PY, '-m', 'nmr_formation.cli', 'replay', made.path, '--domain-id', str(dom),
+                                 '--loop', '--rate', '2', '--start-offset', '0.5', '--delay', '1.0'],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(dom))
+        n_pass = made.counts['/leader/odom']
+        assert listener.spin_while(proc, 60, until=lambda: len(listener.received['/leader/odom']) > n_pass), \
+            'the loop did not come around'
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        listener.close()
+    assert proc.returncode == 0, err
+    assert 'Traceback' not in err and 'stopped' in err
+
+
+def test_replay_bad_input_exit_2(bags, tmp_path, capsys):
+    bad = tmp_path / 'x.mcap'
+    bad.write_text('nope')
+    for argv in (['replay', str(bad)], ['replay', bags['sf'].path, '--topics', '/nope'],
+                 ['replay', bags['sf'].path, '--rate', '0'], ['replay', bags['sf'].path, '--start-offset', '99']):
+        assert cli.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.startswith('error: ') and err.count('\n') == 1, err
