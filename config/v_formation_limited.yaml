@@ -22,8 +22,8 @@ controller:
   anti_windup_tau: 0.05     # s, used only when limits clip the command
   rate: 100.0               # Hz
 observer:                   # used when feedback: output
-  type: extended            # extended (HGO on the error, poses only) | parent_velocity (HGO on the parent)
-  epsilon: 0.01             # s, observer time scale (poles at -1/epsilon)
+  type: parent_velocity     # the distributed stack's choice: robust to the 10-30 ms jitter of 15 processes
+  epsilon: 0.04             # s (the extended HGO at 0.01 diverges in the ROS run; see docs/control.md)
 limits: {v_max: 1.5, w_max: 3.0}   # m/s, rad/s; anti-windup engages while clipped
 disturbance: {type: paper, robots: followers}
 noise: {position_std: 0.0, heading_std: 0.0, seed: 1}   # m, deg

@@ -51,7 +51,7 @@ from .scenario import Scenario
 
 SHUTDOWN_TIMEOUT = 5.0        # s per stage (SIGINT, SIGTERM) of the shutdown
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
-START_LEAD = 0.3              # s: the start stamp lies this far ahead of its publication, so that every node
+START_LEAD = 1.0              # s: the start stamp lies this far ahead of its publication, so that every node
                               # has it (and has finished its own discovery) before the instant comes
 END_MARGIN = 0.25             # s run past `duration` so the bag covers the sample at t = duration
 MAX_RESPAWNS = 3
