@@ -25,11 +25,14 @@ install: $(VENV)/.deps
 
 venv: install
 
+DEMO := config/v_formation_limited.yaml
 demo: install
-	$(PY) -m nmr_formation.cli run config/v_formation.yaml --feedback state --out $(OUT)/v_formation_state
-	$(PY) -m nmr_formation.cli run config/v_formation.yaml --feedback output --out $(OUT)/v_formation_output
-	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation.mcap \
-		--compare $(OUT)/v_formation_state/v_formation.mcap --out $(OUT)/v_formation_compare
+	$(PY) -m nmr_formation.cli sim config/v_formation.yaml --feedback state --out $(OUT)/sim_paper_state
+	$(PY) -m nmr_formation.cli sim config/v_formation.yaml --feedback output --out $(OUT)/sim_paper_output
+	$(PY) -m nmr_formation.cli run $(DEMO) --feedback state --out $(OUT)/v_formation_state
+	$(PY) -m nmr_formation.cli run $(DEMO) --feedback output --out $(OUT)/v_formation_output
+	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation_limited.mcap \
+		--compare $(OUT)/v_formation_state/v_formation_limited.mcap --out $(OUT)/v_formation_compare
 
 test: install
 	$(PY) -m pytest -q -p no:cacheprovider

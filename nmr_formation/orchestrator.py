@@ -545,7 +545,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s: {len(stack.specs)} processes, '
         f'logs in {out_dir / "logs"}')
     completed = False
-    ready_s = since_cmd = None
+    ready_s = since_cmd = ran_s = None
     stop_reason = None
     with _Signals(lambda: stack) as sig:
         try:
@@ -576,6 +576,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
                     completed, stop_reason = True, 'duration'
                     break
             prog.end()
+            ran_s = stack.elapsed()
             executor.remove_node(stack.node)
             if sig.reason is not None and not stack.any_dead():
                 completed = True              # a user stop still finalizes
@@ -593,7 +594,9 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
         log(f'error: node {name} exited with code {rc} (log: {stack.child(name).log_path})')
     ok = completed and not stack.failures and not bad
     _write_run_json(stack, out_dir, ready_s, since_cmd, stop_reason, codes, ok)
-    if stack.start_ns is not None:
+    if stack.start_ns is not None and ran_s is not None and ran_s <= 0.0:
+        log('stopped before the start instant: the bag holds no motion, so there is no summary or analysis')
+    elif stack.start_ns is not None:
         ok = _finalize(stack, out_dir, log) and ok
     log(f'run {"completed" if ok else "FAILED"} in {time.monotonic() - t0:.1f} s; bag: {stack.bag}')
     return 0 if ok else 1
