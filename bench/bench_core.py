@@ -4,7 +4,8 @@ Prints:
   1. wall time of the 30 s paper V formation at a 1 ms plant step (state and output feedback);
   2. each follower's 1 cm settle time, state and output feedback (targets <= 1.0 s and <= 1.5 s);
   3. the same under |v| <= 1.5 m/s, |w| <= 3 rad/s with anti-windup (target <= 6.5 s);
-  4. a batch of 200 randomised V formations (initial positions +-2 m around the paper's, headings +-180
+  4. the effect of a 10 ms pose -> command latency (what the distributed run has), with and without limits;
+  5. a batch of 200 randomised V formations (initial positions +-2 m around the paper's, headings +-180
      deg), on all cores: the fraction that converged to 1 cm and the worst settle time.
 Run: make bench   (or: python bench/bench_core.py [--batch N] [--seed S])
 """
@@ -83,6 +84,10 @@ def main() -> int:
         r = simulate(dataclasses.replace(lim, feedback=fb))
         print(f'[limits] |v|<=1.5, |w|<=3, anti-windup, {fb:6}: {settle_row(r.summary)}  worst '
               f'{worst(r.summary):.2f} (target <= 6.5)')
+    for name, scn in (('unlimited', base), ('limited', lim)):
+        r = simulate(dataclasses.replace(scn, latency=0.01))
+        print(f'[latency] {name} V formation with a 10 ms pose->command delay (simulation.latency), state '
+              f'feedback: {settle_row(r.summary)}')
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=os.cpu_count()) as pool:
         results = list(pool.map(random_case, range(args.seed, args.seed + args.batch), chunksize=4))
