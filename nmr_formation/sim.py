@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.formation import FormationController, input_term
+from .core.formation import FormationController, input_term, offset_point_error
 from .core.kinematics import DISTURBANCES, MeasurementNoise, integrate_held
 from .core.metrics import build_summary
 from .core.observer import ExtendedErrorObserver, ParentVelocityObserver
@@ -117,7 +117,6 @@ def _simulate_formation(scn: Scenario) -> SimResult:
                 out = ctl.update(measured[j], measured[i], T, parent_velocity=(applied[i, 0], applied[i, 1]))
             elif scn.observer_type == 'extended':
                 obs = observers[f.name]
-                from .core.formation import offset_point_error
                 e = offset_point_error(measured[j], measured[i], f.geometry)
                 sigma = obs.update(e, input_term(e, applied[j, 0], applied[j, 1], f.geometry), T)
                 out = ctl.update(measured[j], measured[i], T, lumped=sigma)
