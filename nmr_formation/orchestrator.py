@@ -99,8 +99,21 @@ def pick_domain_id(seed: int | None = None) -> int:
     raise StackError('no free ROS domain id in 1..232')
 
 
+# Fast DDS over UDP on loopback only, no shared-memory transport: a node that is frozen (SIGSTOP, a debugger,
+# a hung process) while it holds a lock on a shared-memory port otherwise stalls every participant of the
+# domain, i.e. the whole fleet (seen here: 1.2 s without a single message on any topic).  A user setting
+# wins over this default.
+TRANSPORT_ENV = {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
+
+
+def use_fleet_transport(env) -> None:
+    for key, value in TRANSPORT_ENV.items():
+        env.setdefault(key, value)
+
+
 def child_env(domain_id: int, base: dict | None = None) -> dict:
     env = dict(os.environ if base is None else base)
+    use_fleet_transport(env)
     env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1',
                RCUTILS_COLORIZED_OUTPUT='0')
     env.pop('ROS_LOCALHOST_ONLY', None)
@@ -288,6 +301,7 @@ class Stack:
         from std_msgs.msg import Header, String
         os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         os.environ.pop('ROS_LOCALHOST_ONLY', None)
+        use_fleet_transport(os.environ)
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(node_name, context=self.context)

@@ -13,6 +13,7 @@ for path in (str(ROOT), str(ROOT / 'test')):
 # Whatever ROS test in this process talks to DDS: only on this machine, never on the shared domain 0.
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.pop('ROS_LOCALHOST_ONLY', None)
+os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')     # as the orchestrator's children use
 
 
 @pytest.fixture
