@@ -521,6 +521,7 @@ def run_node(node_cls, args=None, **kwargs) -> None:
 
     A `ConfigError` from the node's constructor is logged and ends the process with status 2.
     """
+    quiet_interrupts()
     rclpy.init(args=args)
     node = None
     failed = False
@@ -549,9 +550,39 @@ def run_node(node_cls, args=None, **kwargs) -> None:
     except KeyboardInterrupt:             # SIGINT, wherever it landed
         pass
     finally:
+        arm_exit_watchdog(2 if failed else 0)
         _shutdown(node)
     if failed:
         sys.exit(2)
+
+
+def quiet_interrupts() -> None:
+    """Let SIGINT end spin only through rclpy's own handler (ExternalShutdownException).
+
+    rclpy's handler chains to the Python handler that was installed before `rclpy.init`.  Python's default
+    one raises KeyboardInterrupt asynchronously in the main thread, possibly inside executor code that holds
+    a lock, after which destroy_node can block for ever (seen: an observer that ignored SIGINT and SIGTERM
+    until SIGKILL).  A no-op Python handler removes that hazard.
+    """
+    try:
+        signal.signal(signal.SIGINT, lambda signum, frame: None)
+    except ValueError:                    # not the main thread (composed in someone else's process)
+        pass
+
+
+def arm_exit_watchdog(code: int, seconds_: float = 3.0) -> None:
+    """Last resort: if the clean-up after spin hangs in the middleware, leave anyway (logged), so that a
+    stopped node never has to be SIGKILLed.  Everything that must be saved is saved before this point."""
+    import os
+    import threading
+
+    def expire():
+        sys.stderr.write(f'[WARN] clean-up did not finish within {seconds_:g} s: exiting anyway\n')
+        sys.stderr.flush()
+        os._exit(code)
+    timer = threading.Timer(seconds_, expire)
+    timer.daemon = True
+    timer.start()
 
 POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.5, 'the pose is stale when older than this [s]: publish '
                            'v = w = 0', min=1e-3)

@@ -186,6 +186,8 @@ class Recorder(Node):
 
 
 def main(args=None):
+    from .common import arm_exit_watchdog, quiet_interrupts
+    quiet_interrupts()
     rclpy.init(args=args)
     node = None
     try:
@@ -200,7 +202,8 @@ def main(args=None):
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
         if node is not None:
             try:
-                node.close()
+                node.close()              # the bag is final from here on
+                arm_exit_watchdog(0)
                 node.destroy_node()
             except KeyboardInterrupt:     # raised by rclpy for a signal that arrived before SIG_IGN
                 node.close()
