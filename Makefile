@@ -39,7 +39,8 @@ test: install
 
 bench: install
 	$(PY) bench/bench_core.py
-	@for b in bench/bench_stack.py bench/bench_analysis.py; do [ -f $$b ] && $(PY) $$b || true; done
+	$(PY) bench/bench_stack.py --feedback both --duration 8
+	$(PY) bench/bench_analysis.py
 
 clean:
 	rm -rf $(OUT) build *.egg-info .pytest_cache
