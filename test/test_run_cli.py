@@ -103,13 +103,21 @@ def test_run_agrees_with_sim_state_feedback(cli_run):
 
 
 def test_run_agrees_with_sim_output_feedback(cli_run):
-    """Output feedback: every follower converges (reaches 5 % of its initial error) and ends within 1 cm.
-    Settle times are printed, not asserted: process stalls of tens of ms on this 2-core machine
-    (15 processes) give late excursions that reset them (README, "The distributed run")."""
+    """Output feedback: every follower converges (reaches 5 % of its initial error) and holds the formation
+    at the end: median error over the last second below 5 mm.  Settle times are printed, not asserted:
+    process stalls of tens of ms on this 2-core machine (15 processes) give short excursions of 1-3 cm that
+    reset them, and can fall on the last sample (README, "The distributed run")."""
+    import numpy as np
+    from nmr_formation.analysis import load_run
     reference, got = _agreement(cli_run, 'output')
+    _, out = cli_run('output')
+    run = load_run(str(out / 'v_formation_limited.mcap'))
+    last = run.t >= run.t[-1] - 1.0
     problems = [f"{n}: never within 5 %" for n in reference if got[n]['settle_5pct_s'] is None]
-    problems += [f"{n}: final error {got[n]['final_error_m']:.3g} m" for n in reference
-                 if not got[n]['final_error_m'] < 0.01]
+    for n in reference:
+        err = np.hypot(run.columns[f'{n}.e_x'][last], run.columns[f'{n}.e_y'][last])
+        if not np.nanmedian(err) < 0.005:
+            problems.append(f'{n}: median error over the last second {np.nanmedian(err):.4f} m')
     assert not problems, '; '.join(problems)
 
 

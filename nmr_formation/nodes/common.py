@@ -494,7 +494,7 @@ class ShellNode(Node):
         return True
 
 
-def _shutdown(node: Optional[Node]) -> None:
+def _shutdown(node: Optional[Node], exit_code: int = 0) -> None:
     """destroy_node + try_shutdown, safe against the KeyboardInterrupt of the signal that ended spin.
 
     rclpy's SIGINT handler shuts the context down (spin ends with ExternalShutdownException) and then
@@ -502,12 +502,18 @@ def _shutdown(node: Optional[Node]) -> None:
     in the middle of this clean-up.  Further SIGINTs are ignored from here on, and an interrupted clean-up
     is finished.
     """
+    armed = False
     for _ in range(3):
         try:
             try:
                 signal.signal(signal.SIGINT, signal.SIG_IGN)
             except ValueError:            # not the main thread: nothing to ignore
                 pass
+            if node is not None and hasattr(node, 'close'):
+                node.close()              # e.g. the recorder: finalize what it writes first
+            if not armed:
+                arm_exit_watchdog(exit_code)
+                armed = True
             if node is not None:
                 node.destroy_node()
             rclpy.try_shutdown()
@@ -550,8 +556,7 @@ def run_node(node_cls, args=None, **kwargs) -> None:
     except KeyboardInterrupt:             # SIGINT, wherever it landed
         pass
     finally:
-        arm_exit_watchdog(2 if failed else 0)
-        _shutdown(node)
+        _shutdown(node, 2 if failed else 0)
     if failed:
         sys.exit(2)
 

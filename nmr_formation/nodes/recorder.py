@@ -23,7 +23,6 @@ import datetime
 import functools
 import os
 import re
-import signal
 import time
 
 import rclpy
@@ -186,28 +185,10 @@ class Recorder(Node):
 
 
 def main(args=None):
-    from .common import arm_exit_watchdog, quiet_interrupts
-    quiet_interrupts()
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Recorder()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        # A second SIGINT/SIGTERM (the orchestrator's escalation, or a parent-death signal arriving with
-        # the first) must not interrupt finalizing the bag.
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        if node is not None:
-            try:
-                node.close()              # the bag is final from here on
-                arm_exit_watchdog(0)
-                node.destroy_node()
-            except KeyboardInterrupt:     # raised by rclpy for a signal that arrived before SIG_IGN
-                node.close()
-        rclpy.try_shutdown()
+    """`ros2 run nmr_formation recorder`: the shared node main (clean exit 0 on SIGINT/SIGTERM); the bag is
+    finalized by `close()` before the node is destroyed."""
+    from .common import run_node
+    run_node(Recorder, args)
 
 
 if __name__ == '__main__':
