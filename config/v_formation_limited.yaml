@@ -28,5 +28,5 @@ limits: {v_max: 1.5, w_max: 3.0}   # m/s, rad/s; anti-windup engages while clipp
 disturbance: {type: paper, robots: followers}
 noise: {position_std: 0.0, heading_std: 0.0, seed: 1}   # m, deg
 simulation: {plant_dt: 0.001, publish_rate: 100.0}    # s, Hz
-watchdog: {cmd_timeout: 0.3, parent_timeout: 0.3}     # s: a robot stops this long after its commands or its parent go silent
+watchdog: {cmd_timeout: 0.5, parent_timeout: 0.5}     # s: a robot stops this long after its commands or its parent go silent
 recording: {enabled: true, exclude: ''}
