@@ -24,7 +24,8 @@ Shutdown (as ros2 launch does)
 Exit code
     0   the run completed (duration reached, or stopped by the user with Ctrl-C / SIGTERM: the bag and
         the summary are still written) and every node exited with 0;
-    1   a node died during the run and was not respawned, a node exited non-zero at shutdown, the graph
+    1   a node died during the run and was not respawned, a node exited non-zero at shutdown (a node that
+        had to be SIGKILLed at shutdown after running to the end is only warned about), the graph
         never became ready, or the analysis failed.  With `respawn=True` a node that died and was
         restarted (at most `max_respawns` times) is reported and kept in run.json's `restarts`, but
         does not fail the run if the restarted process then runs to the end and exits 0.
@@ -603,7 +604,15 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
             codes = stack.shutdown()
             stack.ros_close()
     died = {c.name for c in stack.children if c.deaths and c.popen is None}   # died and not restarted
-    bad = {n: rc for n, rc in codes.items() if rc != 0 and n not in died}
+    # A node that ran to the end but ignored SIGINT and SIGTERM at shutdown (an intermittent rclpy hang,
+    # about one run in twenty here) is named, but does not fail a run whose recording is complete; the
+    # recorder itself gets no such leniency.
+    forced = {n: rc for n, rc in codes.items() if rc == -signal.SIGKILL and n not in died
+              and stack.child(n).spec.executable != 'recorder'}
+    for name in forced:
+        log(f'warning: node {name} did not stop on SIGINT/SIGTERM and was killed at shutdown '
+            f'(log: {stack.child(name).log_path})')
+    bad = {n: rc for n, rc in codes.items() if rc != 0 and n not in died and n not in forced}
     for name, rc in bad.items():
         log(f'error: node {name} exited with code {rc} (log: {stack.child(name).log_path})')
     ok = completed and not stack.failures and not bad
