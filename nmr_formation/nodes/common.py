@@ -562,17 +562,32 @@ def run_node(node_cls, args=None, **kwargs) -> None:
 
 
 def quiet_interrupts() -> None:
-    """Let SIGINT end spin only through rclpy's own handler (ExternalShutdownException).
+    """Let SIGINT/SIGTERM end spin only through rclpy's own handler (ExternalShutdownException), and make
+    sure a stop signal always ends the process.
 
     rclpy's handler chains to the Python handler that was installed before `rclpy.init`.  Python's default
     one raises KeyboardInterrupt asynchronously in the main thread, possibly inside executor code that holds
-    a lock, after which destroy_node can block for ever (seen: an observer that ignored SIGINT and SIGTERM
-    until SIGKILL).  A no-op Python handler removes that hazard.
+    a lock, after which destroy_node can block for ever; a no-op handler removes that hazard.  Independently
+    of the main thread, the first stop signal also arms `arm_exit_watchdog`: seen here about once in twenty
+    runs, a node that got SIGINT and SIGTERM and still did not exit (the orchestrator had to SIGKILL it).
+    The signal reaches a watcher thread through `signal.set_wakeup_fd`, which Python's C-level handler
+    writes to from the signal itself, whatever the main thread is doing.
     """
+    import os
+    import threading
     try:
-        signal.signal(signal.SIGINT, lambda signum, frame: None)
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda signum, frame: None)
+        read_fd, write_fd = os.pipe()
+        os.set_blocking(write_fd, False)
+        signal.set_wakeup_fd(write_fd)
     except ValueError:                    # not the main thread (composed in someone else's process)
-        pass
+        return
+
+    def watch():
+        os.read(read_fd, 1)               # the first stop signal
+        arm_exit_watchdog(0, 4.0)         # a clean shutdown takes well under a second
+    threading.Thread(target=watch, name='stop-watchdog', daemon=True).start()
 
 
 def arm_exit_watchdog(code: int, seconds_: float = 3.0) -> None:
