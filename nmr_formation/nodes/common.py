@@ -485,6 +485,14 @@ class ShellNode(Node):
     def now(self) -> Time:
         return self.get_clock().now()
 
+    def accept_pose(self, inp: 'Input', msg, info, timeout: float) -> None:
+        """A Pose2D for `inp`: refused and counted when non-finite, else stored with its measurement time."""
+        if not is_finite_pose(msg):
+            self.health.reject('rejected_nonfinite', f'ignored a non-finite {inp.label} message')
+            return
+        now = self.now()
+        inp.put((msg.x, msg.y, msg.theta), now, measurement_time(self, info, now, timeout))
+
     def accept_stamp(self, stamp, now: Time, timeout: float, what: str) -> bool:
         """False (and counted) if a header stamp is older than `timeout` by the node clock."""
         age = stamp_age(now, stamp)
@@ -627,11 +635,7 @@ class SingleRobotNode(ShellNode):
         self.stopped_since: Optional[Time] = None
 
     def _on_pose(self, msg, info) -> None:
-        if not is_finite_pose(msg):
-            self.health.reject('rejected_nonfinite', 'ignored a non-finite pose message')
-            return
-        now = self.get_clock().now()
-        self.pose.put((msg.x, msg.y, msg.theta), now, measurement_time(self, info, now, self.pose_timeout))
+        self.accept_pose(self.pose, msg, info, self.pose_timeout)
 
     def publish_cmd(self, v: float, w: float) -> None:
         cmd = Twist()

@@ -32,8 +32,8 @@ from rclpy.time import Time
 from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry
 from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS,
                                         CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
-                                        all_finite, is_finite_odom, is_finite_pose, limit_params,
-                                        limits_from, measurement_time, pose_from_odom, rate_param, run_node,
+                                        all_finite, is_finite_odom, limit_params,
+                                        limits_from, pose_from_odom, rate_param, run_node,
                                         seconds)
 
 FEEDBACKS = ('state', 'output')
@@ -142,11 +142,7 @@ class FormationControllerNode(ShellNode):
                     stamp)
 
     def _on_pose(self, inp: Input, msg: Pose2D, info=None) -> None:
-        if not is_finite_pose(msg):
-            self.health.reject('rejected_nonfinite', f'ignored a non-finite {inp.label} message')
-            return
-        now = self.now()
-        inp.put((msg.x, msg.y, msg.theta), now, measurement_time(self, info, now, self.timeout))
+        self.accept_pose(inp, msg, info, self.timeout)
 
     def _on_parent_velocity(self, inp: Input, msg: TwistStamped) -> None:
         self._on_estimate(inp, msg.header.stamp, (msg.twist.linear.x, msg.twist.angular.z))

@@ -32,7 +32,7 @@ from nmr_formation.core.formation import Geometry, input_term, offset_point_erro
 from nmr_formation.core.kinematics import Limits
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
 from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, Input, Param, ShellNode,
-                                        CommandHistory, is_finite_pose, is_finite_twist, measurement_time,
+                                        CommandHistory, is_finite_twist, measurement_time,
                                         rate_param, run_node, seconds)
 from nmr_formation.nodes.formation_controller import OBSERVER_TYPES, geometry_params
 from nmr_formation.sim import observer_bounds
@@ -97,11 +97,7 @@ class HgoObserverNode(ShellNode):
         return inp
 
     def _on_pose(self, inp: Input, msg: Pose2D, info=None) -> None:
-        if not is_finite_pose(msg):
-            self.health.reject('rejected_nonfinite', f'ignored a non-finite {inp.label} message')
-            return
-        now = self.now()
-        inp.put((msg.x, msg.y, msg.theta), now, measurement_time(self, info, now, self.timeout))
+        self.accept_pose(inp, msg, info, self.timeout)
 
     def _on_cmd(self, msg: Twist, info) -> None:
         if not is_finite_twist(msg):
