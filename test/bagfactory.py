@@ -25,6 +25,8 @@ import numpy as np
 import yaml
 from rclpy.serialization import serialize_message
 
+from nmr_formation.analysis import (T_DIAG, T_HEADER, T_ODOM, T_POSE2D as T_POSE, T_STRING, T_TWIST, T_TWIST_ST,
+                                    T_VEC)
 from nmr_formation.bag import DEFAULT_QOS_PROFILES, BagWriter, qos_profiles_yaml
 from nmr_formation.scenario import parse_scenario
 from nmr_formation.sim import simulate
@@ -35,14 +37,6 @@ START_NS = 1_700_000_000_000_000_000
 LATCHED_QOS = qos_profiles_yaml([{'history': 'keep_last', 'depth': 1, 'reliability': 'reliable',
                                   'durability': 'transient_local'}])
 
-T_ODOM = 'nav_msgs/msg/Odometry'
-T_POSE = 'geometry_msgs/msg/Pose2D'
-T_TWIST = 'geometry_msgs/msg/Twist'
-T_TWIST_ST = 'geometry_msgs/msg/TwistStamped'
-T_VEC = 'geometry_msgs/msg/Vector3Stamped'
-T_STRING = 'std_msgs/msg/String'
-T_HEADER = 'std_msgs/msg/Header'
-T_DIAG = 'diagnostic_msgs/msg/DiagnosticArray'
 
 
 @dataclass
