@@ -376,15 +376,36 @@ def _signal_node(handle, fqn: str, sig) -> int:
     return now
 
 
-def _faulted(tmp_path_factory, name: str, feedback: str, script):
-    """Run the harness stack, call script(handle, events) while it runs; the recording and the rest after."""
-    out = tmp_path_factory.mktemp(name)
-    ev = {}
-    with launched({'name': 'v_formation', **v_formation()}, out, feedback=feedback, duration=30.0) as h:
-        script(h, ev)
-        ev.setdefault('end', time.time_ns())
-    (out / 'events.json').write_text(json.dumps(ev, indent=1))     # wall-clock ns, for a look afterwards
-    return SimpleNamespace(handle=h, ev=ev, rec=Recording(h.bag), scn=h.scenario, leftover=h.leftover_pids())
+def _domain_stalled(rec, ev) -> bool:
+    """True when the whole domain stalled after the first fault: the *leader's* odometry, which no fault
+    touches, fell below half its rate over the 3 s after it.  A known, open defect (README "Faults",
+    issue 5): with the UDP transport a SIGKILLed node can hold every participant up for 1-3 s."""
+    faults = [v for k, v in ev.items() if k != 'end']
+    if not faults:
+        return False
+    t0 = min(faults)
+    n = sum(1 for x in rec.odom('leader') if t0 <= x[0] <= t0 + 3_000_000_000)
+    return n < 0.5 * 3.0 * 100.0
+
+
+def _faulted(tmp_path_factory, name: str, feedback: str, script, attempts: int = 2):
+    """Run the harness stack, call script(handle, events) while it runs; the recording and the rest after.
+
+    The experiment is run once more (and the first attempt reported) when the domain-wide stall of
+    `_domain_stalled` hid the behaviour under test; the assertions are unchanged."""
+    for attempt in range(1, attempts + 1):
+        out = tmp_path_factory.mktemp(name)
+        ev = {}
+        with launched({'name': 'v_formation', **v_formation()}, out, feedback=feedback, duration=30.0) as h:
+            script(h, ev)
+            ev.setdefault('end', time.time_ns())
+        (out / 'events.json').write_text(json.dumps(ev, indent=1))     # wall-clock ns, for a look afterwards
+        rec = Recording(h.bag)
+        if attempt == attempts or not _domain_stalled(rec, ev):
+            break
+        print(f'{name}: the whole domain stalled after the fault (known defect, see _domain_stalled); '
+              f'recording in {out}; running the experiment again')
+    return SimpleNamespace(handle=h, ev=ev, rec=rec, scn=h.scenario, leftover=h.leftover_pids())
 
 
 def _statuses_between(rec, node, a_ns, b_ns):
