@@ -5,6 +5,7 @@ post-shutdown tests (at the end) stop it the way `nmr-formation run` does and lo
 processes and the bag.  Timing is only checked within generous bands: the machine is shared.
 """
 import math
+import time
 
 import pytest
 from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
@@ -89,18 +90,30 @@ def test_formation_converges(stack):
     """
     stack.wait_until(CONVERGED_AFTER, timeout=60.0)
     n = int(stack.scenario.control_rate)           # ~1 s of messages
-    boxes = {f.name: stack.subscribe(f'/{f.name}/formation/error', Vector3Stamped, depth=2 * n)
-             for f in stack.scenario.followers}
-    try:
-        for name, box in boxes.items():
-            assert box.wait(n, timeout=30.0), f'{name}: only {len(box.items)} error messages in 30 s'
-        for name, box in boxes.items():
-            err = sorted(math.hypot(m.vector.x, m.vector.y) for m in box.messages)
-            p90, median = err[int(0.9 * (len(err) - 1))], err[len(err) // 2]
-            assert p90 < 0.01 and median < 0.005, \
-                f'{name}: |e| median {median:.4f} m, p90 {p90:.4f} m, max {err[-1]:.4f} m at t > {CONVERGED_AFTER} s'
-    finally:
-        stack.unsubscribe_all()
+    for window in (1, 2):
+        # A window in which the whole domain stalled (the leader's odometry, which nothing here disturbs,
+        # below half its rate: the open DDS defect of README "Faults") is measured once more, later.
+        boxes = {f.name: stack.subscribe(f'/{f.name}/formation/error', Vector3Stamped, depth=2 * n)
+                 for f in stack.scenario.followers}
+        leader = stack.subscribe(f'/{stack.scenario.leader.name}/odom', Odometry, depth=10 * n)
+        t0 = time.monotonic()
+        try:
+            for name, box in boxes.items():
+                assert box.wait(n, timeout=30.0), f'{name}: only {len(box.items)} error messages in 30 s'
+            span = time.monotonic() - t0
+            stalled = len(leader.messages) < 0.5 * stack.scenario.publish_rate * span
+            if stalled and window == 1:
+                print(f'domain stall in the first window ({len(leader.messages)} leader odom in {span:.2f} s): '
+                      'measuring again')
+                continue
+            for name, box in boxes.items():
+                err = sorted(math.hypot(m.vector.x, m.vector.y) for m in box.messages)
+                p90, median = err[int(0.9 * (len(err) - 1))], err[len(err) // 2]
+                assert p90 < 0.01 and median < 0.005, \
+                    f'{name}: |e| median {median:.4f} m, p90 {p90:.4f} m, max {err[-1]:.4f} m at t > {CONVERGED_AFTER} s'
+            break
+        finally:
+            stack.unsubscribe_all()
 
 
 def test_runs_to_duration(stack):
