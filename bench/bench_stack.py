@@ -6,17 +6,12 @@ Prints, per feedback mode, from one `nmr-formation run` started as a subprocess 
 
 (a) time from the command to "all nodes up and all pairs matched": measured outside (bench clock from
     Popen to the `ready:` line) and inside (the orchestrator's own figure, from its process start).
-(b) pose -> controller -> cmd_vel -> applied latency, per follower, median and p90 over the run:
-    - which input the controller used for each update is identified exactly, by recomputing the recorded
-      `formation/error` (e_x, e_y, e_theta) from the candidate own/parent inputs in the bag
-      (core.formation.offset_point_error; exact without measurement noise);
-    - `pose->publish`: source timestamp of the cmd_vel minus the stamp of the own pose it was computed
-      from (odom header stamp in state feedback, the pose message's source timestamp in output feedback);
-    - `->applied`, bracketed: lower bound = the cmd_vel's reception time at the recorder (a sibling
-      subscriber of the sim on the same machine), upper bound = stamp of the first odom of the follower
-      whose twist equals that command (the sim publishes the applied v, w at `publish_rate`);
+(b) pose -> controller -> cmd_vel -> applied latency, per follower, median and p90 over the run, from the
+    recording (see `latency`): the controller stamps `formation/error` with the own measurement it used
+    (odom header stamp in state feedback, the Pose2D's source timestamp in output feedback), the sim
+    stamps `cmd_vel_out` with the instant the plant switched to the command;
     compared with a bare rclpy round trip measured during the same run: this process pings (std_msgs/Header)
-    a second process that echoes it back, both at 50 Hz; one way = RTT / 2.
+    a second process that echoes it back, both at 50 Hz.
 (c) messages lost between the publishers and the recording on the reliable topics: per topic, messages with
     a source timestamp inside the run's window counted by an independent raw subscriber in this process
     versus the bag; and the sibling check (pose vs odom of one sim, cmd_vel vs formation/error vs
@@ -42,7 +37,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from nmr_formation.bag import bag_info, read_bag  # noqa: E402
-from nmr_formation.core.formation import offset_point_error  # noqa: E402
 from nmr_formation.launch_plan import plan  # noqa: E402
 from nmr_formation.orchestrator import child_env, pick_domain_id  # noqa: E402
 from nmr_formation.scenario import load_scenario  # noqa: E402
@@ -192,66 +186,43 @@ def load(bag, topics):
     return out
 
 
-def _pose(msg):
-    if hasattr(msg, 'theta'):
-        return msg.x, msg.y, msg.theta
-    from nmr_formation.nodes.common import pose_from_odom
-    return pose_from_odom(msg)
-
-
 def latency(scn, bag) -> dict:
-    """Per follower: lists of pose->publish, ->applied (lower bound) and ->applied (upper bound) [s]."""
-    kind = 'odom' if scn.feedback == 'state' else 'pose'
-    names = [r.name for r in scn.robots]
-    topics = [f'/{n}/{kind}' for n in names] + [f'/{n}/odom' for n in names]
-    topics += [f'/{f.name}/{t}' for f in scn.followers for t in ('cmd_vel', 'formation/error')]
-    data = load(bag, sorted(set(topics)))
+    """Per follower: lists of measurement -> cmd_vel published and measurement -> applied [s].
+
+    The controller stamps `formation/error` with the own measurement its update used and publishes it right
+    after the `cmd_vel` of that update; the sim stamps `cmd_vel_out` with the instant the plant switched to
+    a command.  So, per update: t_meas = error stamp; the cmd_vel = the last one published before the
+    error (within 50 ms: the same update; the process may be preempted between); applied = the first cmd_vel_out at or after that publication carrying the same
+    (clipped) v, w.
+    """
+    topics = [f'/{f.name}/{t}' for f in scn.followers for t in ('cmd_vel', 'formation/error', 'cmd_vel_out')]
+    data = load(bag, topics)
     out = {}
     for f in scn.followers:
-        own = data[f'/{f.name}/{kind}']
-        par = data[f'/{f.parent}/{kind}']
-        # when an input was sent: header stamp for odom, source timestamp for Pose2D
-        own_t = np.array([(s if s is not None else p) for s, p, _, _ in own])
-        par_t = np.array([(s if s is not None else p) for s, p, _, _ in par])
-        own_rx = np.array([lg for _, _, lg, _ in own])
-        par_rx = np.array([lg for _, _, lg, _ in par])
         cmds = data[f'/{f.name}/cmd_vel']
         cmd_pub = np.array([p for _, p, _, _ in cmds])
-        odom = data[f'/{f.name}/odom']
-        odom_t = np.array([s for s, _, _, _ in odom])
-        res = {'pose_to_publish': [], 'to_applied_lower': [], 'to_applied_upper': [], 'unmatched': 0}
-        for _, e_pub, _, e in data[f'/{f.name}/formation/error']:
-            target = np.array([e.vector.x, e.vector.y, e.vector.z])
-            # candidates: inputs received by the recorder (a proxy) from 100 ms before to 20 ms after the update
-            oi = np.flatnonzero((own_rx <= e_pub + 20e6) & (own_rx >= e_pub - 100e6))
-            pi = np.flatnonzero((par_rx <= e_pub + 20e6) & (par_rx >= e_pub - 100e6))
-            best, best_err = None, math.inf
-            for i in oi[::-1]:
-                for j in pi[::-1]:
-                    err = offset_point_error(_pose(own[i][3]), _pose(par[j][3]), f.geometry)
-                    d = max(abs(err[0] - target[0]), abs(err[1] - target[1]),
-                            abs(math.remainder(err[2] - target[2], 2 * math.pi)))
-                    if d < best_err:
-                        best, best_err = (i, j), d
-                if best_err < 1e-9:
-                    break
-            if best is None or best_err > 1e-6:
+        applied = data[f'/{f.name}/cmd_vel_out']
+        app_t = np.array([s for s, _, _, _ in applied])
+        res = {'pose_to_publish': [], 'to_applied': [], 'transit': [], 'unmatched': 0}
+        for t_meas, e_pub, _, _ in data[f'/{f.name}/formation/error']:
+            k = int(np.searchsorted(cmd_pub, e_pub, side='right')) - 1
+            if k < 0 or e_pub - cmd_pub[k] > 50e6:
                 res['unmatched'] += 1
                 continue
-            k = int(np.argmin(np.abs(cmd_pub - e_pub)))
-            if abs(cmd_pub[k] - e_pub) > 5e6:
+            c_pub, c = cmd_pub[k], cmds[k][3]
+            a = int(np.searchsorted(app_t, c_pub, side='left'))
+            hit = None
+            for j in range(a, min(a + 5, len(applied))):
+                tw = applied[j][3].twist
+                if abs(tw.linear.x - c.linear.x) <= 1e-9 and abs(tw.angular.z - c.angular.z) <= 1e-9:
+                    hit = app_t[j]
+                    break
+            if hit is None:
                 res['unmatched'] += 1
                 continue
-            t_pose = own_t[best[0]]
-            _, c_pub, c_rx, c = cmds[k]
-            res['pose_to_publish'].append((c_pub - t_pose) * 1e-9)
-            res['to_applied_lower'].append((c_rx - t_pose) * 1e-9)
-            after = np.flatnonzero(odom_t >= c_pub)
-            for a in after[:20]:
-                tw = odom[a][3].twist.twist
-                if abs(tw.linear.x - c.linear.x) < 1e-12 and abs(tw.angular.z - c.angular.z) < 1e-12:
-                    res['to_applied_upper'].append((odom_t[a] - t_pose) * 1e-9)
-                    break
+            res['pose_to_publish'].append((c_pub - t_meas) * 1e-9)
+            res['to_applied'].append((hit - t_meas) * 1e-9)
+            res['transit'].append((hit - c_pub) * 1e-9)
         out[f.name] = res
     return out
 
@@ -338,7 +309,7 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
 def _topic_types(specs) -> dict:
     kinds = {'pose': 'geometry_msgs/msg/Pose2D', 'odom': 'nav_msgs/msg/Odometry',
              'cmd_vel': 'geometry_msgs/msg/Twist', 'reference': 'geometry_msgs/msg/TwistStamped',
-             'formation/error': 'geometry_msgs/msg/Vector3Stamped',
+             'formation/error': 'geometry_msgs/msg/Vector3Stamped', 'cmd_vel_out': 'geometry_msgs/msg/TwistStamped',
              'formation/sliding': 'geometry_msgs/msg/Vector3Stamped',
              'observer/disturbance': 'geometry_msgs/msg/Vector3Stamped',
              'observer/parent_velocity': 'geometry_msgs/msg/TwistStamped'}
@@ -370,18 +341,22 @@ def report(r: dict) -> None:
     print(f"(a) command -> all nodes matched: {r['ready_external_s']:.2f} s (bench clock, Popen to 'ready:'); "
           f"orchestrator says {r['ready_internal_s']:.2f} s since its process start "
           f"({r['ready_orchestrator_s']:.2f} s after its run() began)")
-    print('(b) latency, over all control updates of the run:')
-    allp, alllo, allhi = [], [], []
+    print('(b) latency, over all control updates of the run (own measurement stamp -> ...):')
+    allp, alla, allt = [], [], []
     for name, res in r['latency'].items():
         allp += res['pose_to_publish']
-        alllo += res['to_applied_lower']
-        allhi += res['to_applied_upper']
-        print(f"    {name}: pose->cmd_vel published {fmt_ms(res['pose_to_publish'])}; unmatched {res['unmatched']}")
-    print(f'    all  pose -> cmd_vel published        {fmt_ms(allp)}')
-    print(f'    all  pose -> applied, lower bound     {fmt_ms(alllo)}  (cmd_vel received by the recorder)')
-    print(f'    all  pose -> applied, upper bound     {fmt_ms(allhi)}  (first odom showing the command)')
+        alla += res['to_applied']
+        allt += res['transit']
+        print(f"    {name}: -> applied {fmt_ms(res['to_applied'])}; unmatched {res['unmatched']}")
+    print(f'    all  pose -> cmd_vel published   {fmt_ms(allp)}')
+    print(f'    all  cmd_vel published -> applied {fmt_ms(allt)}')
+    print(f'    all  pose -> applied in the sim  {fmt_ms(alla)}')
     rtt = np.array(r['rtt'])
-    print(f'    bare rclpy ping-pong (2 processes, same run): RTT {fmt_ms(rtt)}; one way ~ {fmt_ms(rtt / 2)}')
+    print(f'    bare rclpy ping-pong (2 processes, same run): RTT {fmt_ms(rtt)}')
+    if len(alla) and len(rtt):
+        ratio = pct(alla, 50) / pct(rtt, 50)
+        print(f'    median pose -> applied / median bare RTT = {ratio:.2f} (target <= 2): '
+              f"{'met' if ratio <= 2.0 else 'NOT met'}")
     print('(c) messages lost on the way to the bag (source timestamps in [t0 + 0.5 s, t_end - 0.5 s]):')
     lost = [(t, a, b) for t, a, b in r['loss_rows'] if a is not None and a != b]
     total_bag = sum(b for _, _, b in r['loss_rows'])

@@ -116,7 +116,8 @@ def _sim(scn: Scenario, index: int, robot) -> NodeSpec:
               'noise_seed': int(scn.noise_seed) + index,       # independent noise per robot
               'cmd_timeout': float(scn.cmd_timeout)}
     return NodeSpec('robot_sim', 'sim', ns, robot.name, params,
-                    publishes=[f'{ns}/pose', f'{ns}/odom'], subscribes=[f'{ns}/cmd_vel'])
+                    publishes=[f'{ns}/pose', f'{ns}/odom', f'{ns}/cmd_vel_out'],
+                    subscribes=[f'{ns}/cmd_vel'])
 
 
 def _reference(scn: Scenario, robot) -> NodeSpec:
@@ -143,7 +144,7 @@ def _controller(scn: Scenario, robot) -> NodeSpec:
               'desai_k': [float(v) for v in g.desai_k], 'rate': float(scn.control_rate),
               'feedback': scn.feedback, 'observer_type': scn.observer_type,
               'v_max': _f(scn.limits.v_max), 'w_max': _f(scn.limits.w_max),
-              'parent_timeout': float(scn.parent_timeout)}
+              'parent_timeout': float(scn.parent_timeout), 'pose_rate': float(scn.publish_rate)}
     if scn.feedback == 'state':
         remaps = [('parent/odom', f'{parent}/odom')]
         subs = [(f'{ns}/odom', f'{ns}/sim'), (f'{parent}/odom', f'{parent}/sim')]
@@ -166,7 +167,7 @@ def _observer(scn: Scenario, robot) -> NodeSpec:
               'epsilon': float(scn.observer_eps), 'rate': float(scn.control_rate),
               'separation': float(geo.separation), 'bearing': float(geo.bearing), 'offset': float(geo.offset),
               'v_bound': float(v_b), 'w_bound': float(w_b), 'sigma_bound': float(s_b),
-              'parent_timeout': float(scn.parent_timeout)}
+              'parent_timeout': float(scn.parent_timeout), 'pose_rate': float(scn.publish_rate)}
     subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim')]
     if scn.observer_type == 'extended':
         subs.append((f'{ns}/cmd_vel', f'{ns}/controller'))
@@ -182,13 +183,14 @@ def _single(scn: Scenario, robot) -> NodeSpec:
     if scn.task == 'stabilization':
         g = scn.stabilizer_gains
         params = {**_common(robot.name), **{k: float(getattr(g, k)) for k in ('k0', 'eps0', 'lam', 'a', 'phi')},
-                  'rate': float(scn.control_rate)}
+                  'rate': float(scn.control_rate), 'pose_rate': float(scn.publish_rate)}
         return NodeSpec('stabilizer', 'stabilizer', ns, robot.name, params,
                         publishes=[f'{ns}/cmd_vel', f'{ns}/stabilizer/error'], subscribes=[f'{ns}/pose'])
     g = scn.tracker_gains
     kind, tparams = _trajectory_params(scn.trajectory)
     params = {**_common(robot.name), **{k: float(getattr(g, k)) for k in ('k1', 'k2', 'phi', 'd_min')},
-              'rate': float(scn.control_rate), 'reference_pose': [float(v) for v in scn.reference_pose],
+              'rate': float(scn.control_rate), 'pose_rate': float(scn.publish_rate),
+              'reference_pose': [float(v) for v in scn.reference_pose],
               'trajectory': kind, 'trajectory_params': tparams}
     return NodeSpec('tracker', 'tracker', ns, robot.name, params,
                     publishes=[f'{ns}/cmd_vel', f'{ns}/reference/pose', f'{ns}/tracking/error',

@@ -330,6 +330,14 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
     if plant_dt > 1.0 / control_rate:
         raise ScenarioError('simulation.plant_dt', f'{plant_dt} s is longer than the control period '
                             f'{1.0 / control_rate:g} s; use a plant step at most the control period')
+    steps = round(1.0 / (publish_rate * plant_dt))
+    if steps < 1 or abs(steps * plant_dt - 1.0 / publish_rate) > 1e-9:
+        raise ScenarioError('simulation.publish_rate', f'the sample period 1/{publish_rate:g} Hz is not a whole '
+                            f'number of plant steps of {plant_dt:g} s; choose a rate that divides 1/plant_dt')
+    if task == 'formation' and publish_rate < control_rate * (1 - 1e-9):
+        raise ScenarioError('simulation.publish_rate', f'{publish_rate:g} Hz is below controller.rate '
+                            f'{control_rate:g} Hz; a follower updates on each of its own measurements, so '
+                            f'publish at least at the control rate')
     if duration * control_rate < 2:
         raise ScenarioError('duration', f'{duration} s holds fewer than two control periods; make it longer')
     s = sections['stabilizer']

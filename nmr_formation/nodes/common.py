@@ -26,6 +26,7 @@ time comes from `self.get_clock()`, so `use_sim_time` works.
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import time
@@ -279,19 +280,55 @@ def stamp_age(now: Time, stamp) -> Optional[float]:
     return seconds(now - Time.from_msg(stamp, clock_type=now.clock_type))
 
 
-def measurement_time(node: Node, info, now: Time, timeout: float) -> Time:
-    """When a stampless message (Pose2D) was published: its DDS source timestamp, else its arrival `now`.
+def measurement_time(node: Node, info, now: Time, timeout: float, grid=None) -> Time:
+    """When a stampless message (Pose2D) was measured: from its DDS source timestamp, else its arrival.
 
     The source timestamp is taken when the node runs on system time (it is a system-clock instant) and is
-    plausible (not in the future, at most `timeout` old); with use_sim_time it is the arrival time.
+    plausible (not in the future, at most `timeout` old); with use_sim_time it is the arrival time.  With
+    `grid` = (start, period), the sample grid the sims measure on (`robot_sim`: the pose published after
+    t_k = start + k period is the pose at t_k), the instant is snapped down to the grid, so a publication
+    delayed by less than a period (a preempted process) is still dated exactly.
     """
     if info is None or node.get_clock().ros_time_is_active:
-        return now
-    ns = info.get('source_timestamp') if isinstance(info, dict) else getattr(info, 'source_timestamp', None)
-    if not ns:
-        return now
-    sent = Time(nanoseconds=int(ns), clock_type=now.clock_type)
-    return sent if sent <= now and seconds(now - sent) <= timeout else now
+        sent = now
+    else:
+        ns = info.get('source_timestamp') if isinstance(info, dict) else getattr(info, 'source_timestamp', None)
+        sent = Time(nanoseconds=int(ns), clock_type=now.clock_type) if ns else now
+        if not (sent <= now and seconds(now - sent) <= timeout):
+            sent = now
+    if grid is None or grid[0] is None or sent < grid[0]:
+        return sent
+    start, period_ns = grid[0], grid[1]
+    k = (sent.nanoseconds - start.nanoseconds) // period_ns
+    return Time(nanoseconds=start.nanoseconds + k * period_ns, clock_type=now.clock_type)
+
+
+MAX_MISDATED = 3          # misdated poses refused in a row; the next is taken (the robot really jumped)
+MISDATED_FRACTION = 0.5   # of the motion over one sample period (see `misdated`)
+MISDATED_FLOOR = 0.002    # m
+
+
+def misdated(pose, predicted, speed: float, period: float) -> bool:
+    """True if a Pose2D is implausibly far from where the robot was predicted at its date.
+
+    A pose published by a sim preempted for more than a period between measuring and publishing is
+    dated (by `measurement_time`) j >= 1 periods after its true instant, so it lies about j * speed *
+    period behind the prediction; a correctly dated one lies within the prediction's own error (a few
+    tenths of a mm at 100 Hz).  The test is |pose - predicted| > MISDATED_FRACTION * speed * period +
+    MISDATED_FLOOR: the floor keeps it quiet at low speed, where a misdating is harmless anyway.
+    """
+    d = math.hypot(pose[0] - predicted[0], pose[1] - predicted[1])
+    return d > MISDATED_FRACTION * abs(speed) * period + MISDATED_FLOOR
+
+
+def sample_period_ns(rate: float) -> int:
+    """The sample period 1/rate in whole ns (the grid of `measurement_time`)."""
+    return int(round(1e9 / rate))
+
+
+def pose_rate_param() -> 'Param':
+    return Param('pose_rate', 0.0, "rate [Hz] of the sims' sample grid (their publish_rate): a Pose2D is "
+                 'dated by snapping its publication time down to it; 0.0 = use the publication time', min=0.0)
 
 
 class Input:
@@ -306,6 +343,7 @@ class Input:
         self.value = None
         self.received: Optional[Time] = None
         self.measured: Optional[Time] = None
+        self.misdated_in_row = 0
 
     def put(self, value, now: Time, measured: Optional[Time] = None) -> None:
         self.value, self.received = value, now
@@ -354,7 +392,7 @@ class Health:
         return self._effective(now)[0]
 
     def count(self, counter: str, n: int = 1) -> None:
-        self.counters[counter] += n
+        self.counters[counter] = self.counters.get(counter, 0) + n
 
     def set(self, level: int, state: str, message: str = '') -> None:
         old_level, old_state, _ = self._base
@@ -371,7 +409,7 @@ class Health:
         self._maybe_publish()
 
     def reject(self, counter: str, what: str) -> None:
-        self.counters[counter] += 1
+        self.counters[counter] = self.counters.get(counter, 0) + 1
         self._rejection = (self._node.get_clock().now(), what)
         if counter not in self._logged:
             self._logged.add(counter)
@@ -480,18 +518,42 @@ class ShellNode(Node):
         self.robot = self.p.robot
         self.base_frame = f'{self.robot}/base_link' if self.robot else 'base_link'
         self.health = Health(self, self.robot, 'waiting_for_start' if self.p.wait_for_start else 'starting')
-        self.gate = StartGate(self, self.p.wait_for_start)
+        self.gate = StartGate(self, self.p.wait_for_start, on_start=self.on_start)
+        rate = getattr(self.p, 'pose_rate', 0.0)
+        self.pose_period_ns = sample_period_ns(rate) if rate > 0.0 else None
+
+    def on_start(self) -> None:
+        """Hook: the start instant became known (`self.gate.start_time`, possibly still in the future)."""
 
     def now(self) -> Time:
         return self.get_clock().now()
 
-    def accept_pose(self, inp: 'Input', msg, info, timeout: float) -> None:
-        """A Pose2D for `inp`: refused and counted when non-finite, else stored with its measurement time."""
+    def accept_pose(self, inp: 'Input', msg, info, timeout: float, predict=None) -> bool:
+        """A Pose2D for `inp`: refused and counted when non-finite, else stored with its measurement time.
+
+        With the sims' sample grid known (`pose_rate`) and `predict(t) -> (pose, speed)`, the robot's
+        predicted pose at t from the previous sample and its speed, a pose that is `misdated` is refused
+        and counted (`rejected_misdated`), unless MAX_MISDATED were refused in a row.
+        """
         if not is_finite_pose(msg):
             self.health.reject('rejected_nonfinite', f'ignored a non-finite {inp.label} message')
-            return
+            return False
         now = self.now()
-        inp.put((msg.x, msg.y, msg.theta), now, measurement_time(self, info, now, timeout))
+        pose = (msg.x, msg.y, msg.theta)
+        grid = None if self.pose_period_ns is None else (self.gate.start_time, self.pose_period_ns)
+        measured = measurement_time(self, info, now, timeout, grid)
+        if (predict is not None and grid is not None and grid[0] is not None and inp.measured is not None
+                and inp.measured >= grid[0] and measured > inp.measured):
+            predicted = predict(measured)
+            if predicted is not None and misdated(pose, predicted[0], predicted[1], self.pose_period_ns * 1e-9):
+                inp.misdated_in_row += 1
+                if inp.misdated_in_row <= MAX_MISDATED:
+                    self.health.reject('rejected_misdated', f'ignored a {inp.label} published too late to '
+                                       'be dated (more than a sample period)')
+                    return False
+            inp.misdated_in_row = 0
+        inp.put(pose, now, measured)
+        return True
 
     def accept_stamp(self, stamp, now: Time, timeout: float, what: str) -> bool:
         """False (and counted) if a header stamp is older than `timeout` by the node clock."""
@@ -626,7 +688,7 @@ class SingleRobotNode(ShellNode):
     """
 
     def __init__(self, node_name: str, params: Sequence[Param], **kwargs):
-        super().__init__(node_name, [*params, POSE_TIMEOUT_PARAM], **kwargs)
+        super().__init__(node_name, [*params, POSE_TIMEOUT_PARAM, pose_rate_param()], **kwargs)
         self.pose_timeout = self.p.pose_timeout
         self.pose = Input('pose', self.resolve_topic_name('pose'))
         self.create_subscription(Pose2D, 'pose', self._on_pose, SENSOR_QOS)

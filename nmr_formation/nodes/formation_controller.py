@@ -1,8 +1,19 @@
 """formation_controller: one follower's L-psi formation law (node `controller` in the follower's namespace).
 
-At `rate` it calls `FormationController.update(own_pose, parent_pose, 1/rate, ...)` on the latest inputs
-and publishes `cmd_vel` (the clipped command), `formation/error` (x = e_x, y = e_y, z = e_theta) and
-`formation/sliding` (x = s_x, y = s_y).
+On every new measurement of its own robot (`odom` or `pose`, which its sim publishes at the control rate)
+it calls `FormationController.update(own_pose, parent_pose, 1/rate, ...)` on the latest inputs and
+publishes `cmd_vel` (the clipped command), `formation/error` (x = e_x, y = e_y, z = e_theta) and
+`formation/sliding` (x = s_x, y = s_y); both are stamped with the instant of the own measurement the update
+used, as ROS stamps derived data (so a recording shows exactly which measurement each command answers).
+Updating on arrival, not on a free-running timer, keeps the sampling wait (up to one period) out of the
+pose -> cmd_vel latency.
+Own measurements faster than `rate` are thinned by their measurement stamps: an update takes the first
+measurement at least 1/rate - T/2 after the one last used, T the own measurement period (a running
+estimate), so a sim publishing at k x rate gives updates at rate, and the jitter of the sim's timer or a
+burst of late arrivals does not add or drop updates.  The law integrates with 1/rate, so the sim must
+publish at least at the control rate (the scenario validation requires it).
+A timer at `rate` stays as the watchdog: while the own input is stale (the own robot silent) it runs the
+update, which stops the robot.
 
 * `feedback: state`: own pose from `odom`, parent pose and velocity from `parent/odom` (the parent's odom
   twist is its applied velocity, as in the headless reference `nmr_formation.sim`).
@@ -11,8 +22,10 @@ and publishes `cmd_vel` (the clipped command), `formation/error` (x = e_x, y = e
 
 Both poses are taken at one instant, as every follower sees the poses at t_k in the reference: in state
 feedback both odom poses are moved from their header stamps to now (the parent's with its odom twist, the
-own with the commands this node sent since, `integrate_held`); in output feedback (Pose2D has no stamp)
-the own pose is moved to the instant the parent's pose was published (DDS source timestamps).  Without it
+own with the commands this node sent since, `integrate_held`); in output feedback with the parent_velocity
+observer likewise, the parent's pose (Pose2D has no stamp: from its DDS source timestamp) moved with the
+estimated v, w; with the extended observer, whose estimate is a term of the error dynamics, the own pose
+is moved to the instant the parent's pose was published instead.  Without it
 the skew between the sims' publish phases, which jitters on a loaded machine, is formation error.
 
 Watchdog: an input not received within `parent_timeout` (or never) is stale; a non-finite message is
@@ -30,15 +43,15 @@ from nav_msgs.msg import Odometry
 from rclpy.time import Time
 
 from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry
-from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS,
-                                        CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
-                                        all_finite, is_finite_odom, limit_params,
-                                        limits_from, pose_from_odom, rate_param, run_node,
-                                        seconds)
+from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS, CommandHistory,
+                                        ConfigError, Input, Param, ShellNode, advance_pose, all_finite,
+                                        is_finite_odom, limit_params, limits_from, pose_from_odom,
+                                        pose_rate_param, rate_param, run_node, seconds)
 
 FEEDBACKS = ('state', 'output')
 OBSERVER_TYPES = ('extended', 'parent_velocity')
 _D = FormationGains()
+MISDATED_WARMUP = 1.0     # s after the start before parent poses are checked against the estimate
 ALIGN_DT = 0.001          # s, RK4 step when advancing an odom pose from its stamp to the control instant
 
 
@@ -68,6 +81,7 @@ PARAMS = [
     Param('observer_type', 'extended', 'observer whose estimate is used in output feedback',
           choices=OBSERVER_TYPES),
     *limit_params(),
+    pose_rate_param(),
     Param('parent_timeout', 0.5, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3),
 ]
 
@@ -115,6 +129,9 @@ class FormationControllerNode(ShellNode):
         self.sliding_pub = self.create_publisher(Vector3Stamped, 'formation/sliding', SENSOR_QOS)
         self.stopped_since = None
         self.commands = CommandHistory()     # what this node sent its robot, to move its own pose in time
+        self.last_used = None                # measurement stamp of the own input the last update used
+        self.last_own = None                 # measurement stamp of the previous own input
+        self.own_period = self.dt            # running estimate of the own measurement period [s]
         self.timer = self.create_timer(self.dt, self._tick)
         self.get_logger().info(
             f"{p.law} law, {p.feedback} feedback"
@@ -140,9 +157,38 @@ class FormationControllerNode(ShellNode):
             stamp = Time.from_msg(msg.header.stamp, clock_type=now.clock_type)
             inp.put((pose_from_odom(msg), (msg.twist.twist.linear.x, msg.twist.twist.angular.z), stamp), now,
                     stamp)
+            self._triggered(inp, now)
 
     def _on_pose(self, inp: Input, msg: Pose2D, info=None) -> None:
-        self.accept_pose(inp, msg, info, self.timeout)
+        if self.accept_pose(inp, msg, info, self.timeout, self._predictor(inp)):
+            self._triggered(inp, self.own.received)
+
+    def _predictor(self, inp: Input):
+        """t -> (pose at t, speed) from the previous sample, to refuse a misdated Pose2D
+        (`ShellNode.accept_pose`): the own robot with the commands sent, the parent with the estimated
+        v, w (parent_velocity observer; none with the extended one)."""
+        if inp.value is None or not self.gate.started(self.now()):
+            return None
+        if inp is self.own:
+            v = self.commands.command_at(inp.measured.nanoseconds)[0]
+            return lambda t: (self.commands.advance(inp.value, inp.measured, t), v)
+        if self.extended or self.estimate.value is None or self.gate.elapsed(self.now()) < MISDATED_WARMUP:
+            return None                      # (the estimate is still converging in the first second)
+        v, w = self.estimate.value
+        return lambda t: (advance_pose(inp.value, v, w, seconds(t - inp.measured), ALIGN_DT), v)
+
+    def _triggered(self, inp: Input, now: Time) -> None:
+        """A new own measurement: update now if it is due (see the module doc)."""
+        if inp is not self.own:
+            return
+        if self.last_own is not None:
+            gap = seconds(inp.measured - self.last_own)
+            if 0.0 < gap < 2.0 * self.dt:
+                self.own_period += 0.05 * (gap - self.own_period)
+        self.last_own = inp.measured
+        if self.last_used is None or (seconds(inp.measured - self.last_used)
+                                      >= self.dt - 0.5 * min(self.own_period, self.dt)):
+            self._update(now)
 
     def _on_parent_velocity(self, inp: Input, msg: TwistStamped) -> None:
         self._on_estimate(inp, msg.header.stamp, (msg.twist.linear.x, msg.twist.angular.z))
@@ -156,7 +202,7 @@ class FormationControllerNode(ShellNode):
             return
         now = self.now()
         if self.accept_stamp(stamp, now, self.timeout, inp.label):
-            inp.put(value, now)
+            inp.put(value, now, Time.from_msg(stamp, clock_type=now.clock_type))
 
     def _parent_now(self, value, now):
         """The parent's odom pose advanced from its stamp to `now` with its twist (see the module doc)."""
@@ -186,7 +232,12 @@ class FormationControllerNode(ShellNode):
         self._publish_cmd(0.0, 0.0)
 
     def _tick(self) -> None:
+        """Watchdog timer: while the own input is stale no measurement triggers an update, so run it here."""
         now = self.now()
+        if not self.own.fresh(now, self.timeout):
+            self._update(now)
+
+    def _update(self, now: Time) -> None:
         if not self.gate.started(now):
             return
         stale = [inp for inp in self.inputs if not inp.fresh(now, self.timeout)]
@@ -206,22 +257,23 @@ class FormationControllerNode(ShellNode):
             own_pose = self._own_at(self.own.value[0], self.own.measured, now)
             parent_pose = self._parent_now(self.parent.value, now)
             out = self.controller.update(own_pose, parent_pose, self.dt, parent_velocity=self.parent.value[1])
-        else:                                # both robots when the parent's pose was published
-            parent_pose = self.parent.value
+        elif self.extended:                  # both robots when the parent's pose was published
             own_pose = self._own_at(self.own.value, self.own.measured, self.parent.measured)
-            if self.extended:
-                out = self.controller.update(own_pose, parent_pose, self.dt, lumped=self.estimate.value)
-            else:
-                out = self.controller.update(own_pose, parent_pose, self.dt,
-                                             parent_velocity=self.estimate.value)
+            out = self.controller.update(own_pose, self.parent.value, self.dt, lumped=self.estimate.value)
+        else:                                # both robots now, the parent moved with the estimated v, w
+            own_pose = self._own_at(self.own.value, self.own.measured, now)
+            velocity = self.estimate.value
+            parent_pose = self._parent_now((self.parent.value, velocity, self.parent.measured), now)
+            out = self.controller.update(own_pose, parent_pose, self.dt, parent_velocity=velocity)
         if not all_finite(out.v, out.w):
             self.controller.reset()
             self._stop(now, 'nonfinite_output', 'the law returned a non-finite command -> v = w = 0; '
                        'integral state reset')
             return
         self.health.set(OK, 'running')
+        self.last_used = self.own.measured
         self._publish_cmd(out.v, out.w)
-        stamp = now.to_msg()
+        stamp = self.own.measured.to_msg()          # the measurement this command answers
         err = Vector3Stamped()
         err.header.stamp = stamp
         err.header.frame_id = self.base_frame

@@ -1,6 +1,6 @@
 """hgo_observer: a follower's high-gain observer for output feedback (node `observer`).
 
-At `rate` (timer), from the latest measured `pose` and `parent/pose` (geometry_msgs/Pose2D):
+On every new parent pose, from the latest measured `pose` and `parent/pose` (geometry_msgs/Pose2D):
 
 * `observer_type: parent_velocity` (HGO-A): `ParentVelocityObserver.update(parent_pose, T)`, published
   on `observer/parent_velocity` (TwistStamped, linear.x = v_i^, angular.z = w_i^);
@@ -9,12 +9,14 @@ At `rate` (timer), from the latest measured `pose` and `parent/pose` (geometry_m
   `cmd_vel` (the input applied over the last interval), published on `observer/disturbance`
   (Vector3Stamped, x = sigma_x^, y = sigma_y^).
 
-Sampling: the observer steps once per new parent pose, at the instant that pose was published (its DDS
-source timestamp; the arrival time with use_sim_time), with T = the time since the previous step, and for
-HGO-B the own pose is first moved to that instant with the own commands (`integrate_held`), so e is the
-error at one instant, and the known input is the own command in force over the interval.  (The sims publish on their own timers; a fixed T = 1/rate would see some poses twice
-and skip others, and the high-gain differentiator turns that into large estimate errors.)  Between parent
-poses the timer republishes the current estimate.
+Sampling: the observer steps on the arrival of each new parent pose, at the instant that pose was
+published (its DDS source timestamp; the arrival time with use_sim_time), with T = the time since the
+previous step, and publishes the estimate at once, stamped with that instant (the measurement it
+describes).  For HGO-B the own pose is first moved to that instant with the own commands
+(`integrate_held`), so e is the error at one instant, and the known input is the own command in force over
+the interval.  (The sims publish on their own timers; a fixed T = 1/rate would see some poses twice and
+skip others, and the high-gain differentiator turns that into large estimate errors; a timer-driven step
+would add up to one period of delay.)  The timer at `rate` is the watchdog.
 
 Inputs older than `parent_timeout` are stale: the node stops publishing estimates (so the controller
 times out too; ERROR diagnostics) and re-initialises the observer when they come back.  Non-finite
@@ -31,11 +33,13 @@ from rclpy.time import Duration
 from nmr_formation.core.formation import Geometry, input_term, offset_point_error
 from nmr_formation.core.kinematics import Limits
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
-from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, Input, Param, ShellNode,
-                                        CommandHistory, is_finite_twist, measurement_time,
-                                        rate_param, run_node, seconds)
+from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, CommandHistory, Input, Param,
+                                        ShellNode, advance_pose, is_finite_twist, measurement_time,
+                                        pose_rate_param, rate_param, run_node, seconds)
 from nmr_formation.nodes.formation_controller import OBSERVER_TYPES, geometry_params
 from nmr_formation.sim import observer_bounds
+
+WARMUP_SAMPLES = 100     # parent poses before the misdating check (about 1 s: the estimate has converged)
 
 # the reference's bounds for a scenario without limits and without observer.estimate_bound
 V_BOUND, W_BOUND, SIGMA_BOUND = observer_bounds(SimpleNamespace(limits=Limits(), observer_bound=None))
@@ -50,6 +54,7 @@ PARAMS = [
     Param('w_bound', W_BOUND, 'saturation of w_i^ [rad/s] (nmr_formation.sim.observer_bounds)', min=1e-9),
     Param('sigma_bound', SIGMA_BOUND, 'saturation of sigma^ [m/s] (nmr_formation.sim.observer_bounds)',
           min=1e-9),
+    pose_rate_param(),
     Param('parent_timeout', 0.5, 'an input older than this [s] is stale: stop publishing estimates',
           min=1e-3),
 ]
@@ -80,6 +85,7 @@ class HgoObserverNode(ShellNode):
             self.pub = self.create_publisher(TwistStamped, 'observer/parent_velocity', SENSOR_QOS)
         self.stopped = False
         self.last_sample = None                # publish instant of the parent pose of the last update
+        self.samples = 0                       # steps since the observer was (re)started
         self.estimate = (0.0, 0.0)
         self.timer = self.create_timer(self.dt, self._tick)
         self.get_logger().info(f'{p.observer_type} observer, eps = {p.epsilon:g} s, {p.rate:g} Hz')
@@ -97,7 +103,16 @@ class HgoObserverNode(ShellNode):
         return inp
 
     def _on_pose(self, inp: Input, msg: Pose2D, info=None) -> None:
-        self.accept_pose(inp, msg, info, self.timeout)
+        if self.accept_pose(inp, msg, info, self.timeout, self._predictor(inp)) and inp is self.parent:
+            self._step(inp.received)
+
+    def _predictor(self, inp: Input):
+        """t -> (parent pose at t, speed) from the estimate, once it has converged (WARMUP_SAMPLES), to
+        refuse a misdated parent pose (`ShellNode.accept_pose`); none for the extended observer."""
+        if inp is not self.parent or self.extended or self.samples < WARMUP_SAMPLES or inp.value is None:
+            return None
+        v, w = self.estimate
+        return lambda t: (advance_pose(inp.value, v, w, seconds(t - inp.measured)), v)
 
     def _on_cmd(self, msg: Twist, info) -> None:
         if not is_finite_twist(msg):
@@ -109,7 +124,12 @@ class HgoObserverNode(ShellNode):
         self.commands.record(sent, msg.linear.x, msg.angular.z)
 
     def _tick(self) -> None:
+        """Watchdog: while an input is stale no parent pose triggers a step, so look here."""
         now = self.now()
+        if not all(inp.fresh(now, self.timeout) for inp in self.inputs):
+            self._step(now)
+
+    def _step(self, now) -> None:
         if not self.gate.started(now):
             return
         stale = [inp for inp in self.inputs if not inp.fresh(now, self.timeout)]
@@ -128,19 +148,20 @@ class HgoObserverNode(ShellNode):
             self.stopped = False
             self.observer = self._make_observer()
             self.last_sample = None
+            self.samples = 0
         self.health.set(OK, 'running')
-        # One observer step per new parent pose, at the instant it was published, with T = the time since
-        # the previous one: the sims publish on their own timers, so a fixed T = 1/rate would see some
-        # poses twice and skip others, which a high-gain differentiator turns into large errors.
+        # One observer step per new parent pose, at the instant it was published (see the module doc).
         sample = self.parent.measured
-        if self.last_sample is None or sample > self.last_sample:
-            T = self.dt if self.last_sample is None else seconds(sample - self.last_sample)
-            self.last_sample = sample
-            if self.extended:
-                self.estimate = self._extended_step(now, sample, T)
-            else:
-                self.estimate = self.observer.update(self.parent.value, T)
-        self._publish(now)                     # no new parent pose: the current estimate again
+        if self.last_sample is not None and sample <= self.last_sample:
+            return                             # not a new parent pose (the watchdog's look)
+        T = self.dt if self.last_sample is None else seconds(sample - self.last_sample)
+        self.last_sample = sample
+        self.samples += 1
+        if self.extended:
+            self.estimate = self._extended_step(now, sample, T)
+        else:
+            self.estimate = self.observer.update(self.parent.value, T)
+        self._publish(sample)
 
     def _extended_step(self, now, sample, T):
         """HGO-B step at the parent's sample instant: e there, and the own input over the interval."""
@@ -157,7 +178,7 @@ class HgoObserverNode(ShellNode):
         e = offset_point_error(own, self.parent.value, self.geometry)
         return self.observer.update(e, input_term(e, v_j, w_j, self.geometry), T)
 
-    def _publish(self, now) -> None:
+    def _publish(self, sample) -> None:
         a, b = (float(q) for q in self.estimate)
         if self.extended:
             msg = Vector3Stamped()
@@ -165,7 +186,7 @@ class HgoObserverNode(ShellNode):
         else:
             msg = TwistStamped()
             msg.twist.linear.x, msg.twist.angular.z = a, b
-        msg.header.stamp = now.to_msg()
+        msg.header.stamp = sample.to_msg()    # the instant of the parent pose the estimate is for
         msg.header.frame_id = self.base_frame
         self.pub.publish(msg)
 

@@ -2,12 +2,31 @@
 
 Subscribes `cmd_vel` (geometry_msgs/Twist); publishes `pose` (geometry_msgs/Pose2D, with measurement
 noise if any) and `odom` (nav_msgs/Odometry: ground truth, frame_id `world`, child_frame_id
-`<robot>/base_link`, twist = the applied, clipped v, w in the body frame) at `publish_rate`.
+`<robot>/base_link`, twist = the applied, clipped v, w in the body frame) at `publish_rate`; and, on every
+change of the applied command, `cmd_vel_out` (geometry_msgs/TwistStamped, as ros2_control's
+diff_drive_controller publishes its limited velocity): the clipped v, w and the instant the plant switched
+to them (a cmd_vel's arrival, or the watchdog's deadline), so a recording shows when each command acted.
 
 The plant is `nmr_formation.core.kinematics.integrate_held` with fixed steps of `plant_dt`: on every
 publish tick and on every cmd_vel the state advances to the current time in whole plant steps with the
-held command, then the command switches.  The slip disturbance, if any, is evaluated on scenario time
-(seconds since the start).  Watchdog: without a cmd_vel for `cmd_timeout` the robot holds v = w = 0 (it
+held command, then the command switches.
+
+Sampling: from the start the sim measures on a common grid t_k = t_start + k / publish_rate (a whole
+number of plant steps), as the headless reference samples every robot at the same t_k: the state at each
+t_k is kept as the integration passes it, and the publish timer, re-phased at the start to fire just after
+each t_k, publishes that sample: `odom` stamped t_k, and `pose` (Pose2D has no stamp) right away, so its
+DDS source timestamp falls within [t_k, t_k + period) and receivers snap it down to t_k (their
+`pose_rate` parameter; `nodes.common.measurement_time`).  A sim preempted between measuring and
+publishing (tens of ms on a loaded VM) thus still sends a correctly dated sample unless the delay exceeds
+a period; dating it by its publication time instead would make the pose older than its date, which a
+high-gain observer or the controller's time alignment turns into a velocity spike or a false error.
+A timer whose ticks keep coming more than a quarter period after t_k (its first call was late, as at a
+busy start) is re-phased.  Right before publishing, the clock is read again: if half a period has passed since t_k (the process was
+held up), the latest sample is taken instead; a pose still sent a period or more after its t_k (preempted
+inside the publish call) is counted as `late_samples` in the diagnostics.
+Before the start it publishes the initial pose, stamped now, at `publish_rate`.
+
+Watchdog: without a cmd_vel for `cmd_timeout` the robot holds v = w = 0 (it
 stops, as a real base does) from exactly that instant, with WARN diagnostics, until the next cmd_vel.
 A cmd_vel with a non-finite field is ignored and counted.
 """
@@ -16,16 +35,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from geometry_msgs.msg import Pose2D, Twist
+from geometry_msgs.msg import Pose2D, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.time import Duration, Time
 
 from nmr_formation.core.kinematics import DISTURBANCES, MeasurementNoise, integrate_held, wrap
-from nmr_formation.nodes.common import (COMMAND_QOS, OK, SENSOR_QOS, WARN, Param, ShellNode,
+from nmr_formation.nodes.common import (COMMAND_QOS, OK, SENSOR_QOS, WARN, ConfigError, Param, ShellNode,
                                         is_finite_twist, limit_params, limits_from, quaternion_from_yaw,
-                                        run_node)
+                                        run_node, sample_period_ns)
 
-MAX_STEPS_PER_CALL = 20000   # plant steps integrated per integrate_held call (bounds memory after a pause)
+MAX_STEPS_PER_CALL = 20000
+PHASE_TOLERANCE = 0.25     # of a period: a publish tick later than this after its t_k is late ...
+PHASE_PATIENCE = 10        # ... and this many late ticks in a row re-align the timer   # plant steps integrated per integrate_held call (bounds memory after a pause)
 
 PARAMS = [
     Param('initial_pose', [0.0, 0.0, 0.0], 'initial pose [x m, y m, theta rad]', length=3),
@@ -57,8 +78,18 @@ class RobotSim(ShellNode):
         self.cmd = (0.0, 0.0)                                    # applied (clipped) v, w
         self.last_cmd_time: Time | None = None
         self.timed_out = False
+        self.period_ns = sample_period_ns(p.publish_rate)
+        self.steps_per_sample = int(round(self.period_ns * 1e-9 / self.plant_dt))
+        if self.steps_per_sample < 1 or abs(self.steps_per_sample * self.plant_dt - self.period_ns * 1e-9) > 1e-9:
+            raise ConfigError(f'parameters publish_rate = {p.publish_rate:g} Hz, plant_dt = {self.plant_dt:g} s: '
+                              'the sample period must be a whole number of plant steps')
+        self.sample = None                                       # (k, state (3,)) at the latest t_k passed
+        self.health.count('late_samples', 0)                    # listed in the diagnostics from the start
+        self.last_published_k = None
+        self.late_ticks = 0
         self.pose_pub = self.create_publisher(Pose2D, 'pose', SENSOR_QOS)
         self.odom_pub = self.create_publisher(Odometry, 'odom', SENSOR_QOS)
+        self.applied_pub = self.create_publisher(TwistStamped, 'cmd_vel_out', SENSOR_QOS)
         self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
         self.timer = self.create_timer(1.0 / p.publish_rate, self._tick)
         self.get_logger().info(
@@ -67,15 +98,21 @@ class RobotSim(ShellNode):
 
     # -- plant ------------------------------------------------------------------------------------------
     def _advance_to(self, t: float) -> None:
-        """Integrate with the held command up to the last whole plant step at or before scenario time t."""
+        """Integrate with the held command up to the last whole plant step at or before scenario time t,
+        keeping the state at the last sample instant t_k passed."""
+        if self.sample is None:
+            self.sample = (0, self.state[0].copy())             # t_0 = the start
         target = int(math.floor(t / self.plant_dt + 1e-9))
         disturbed = np.array([True])
         v, w = np.array([self.cmd[0]]), np.array([self.cmd[1]])
         while self.steps < target:
-            n = min(target - self.steps, MAX_STEPS_PER_CALL)
+            next_sample = (self.steps // self.steps_per_sample + 1) * self.steps_per_sample
+            n = min(target, next_sample, self.steps + MAX_STEPS_PER_CALL) - self.steps
             self.state = integrate_held(self.state, v, w, self.steps * self.plant_dt, n * self.plant_dt,
                                         self.plant_dt, self.disturbance, disturbed)
             self.steps += n
+            if self.steps % self.steps_per_sample == 0:
+                self.sample = (self.steps // self.steps_per_sample, self.state[0].copy())
 
     def _watchdog(self, now: Time) -> None:
         """Switch to v = w = 0 at the instant cmd_timeout expires (advancing the plant to it first)."""
@@ -89,6 +126,7 @@ class RobotSim(ShellNode):
             return
         self._advance_to(self.gate.elapsed(deadline))
         self.cmd = (0.0, 0.0)
+        self._publish_applied(deadline)
         self.timed_out = True
         self.health.count('timeouts')
         what = 'no cmd_vel received' if self.last_cmd_time is None else 'no cmd_vel'
@@ -104,24 +142,74 @@ class RobotSim(ShellNode):
             self._watchdog(now)
             self._advance_to(self.gate.elapsed(now))
         self.cmd = self.limits.clip(msg.linear.x, msg.angular.z)[:2]
+        self._publish_applied(now)
         self.last_cmd_time = now
         if self.timed_out:
             self.timed_out = False
             self.health.set(OK, 'running', 'cmd_vel resumed')
 
+    def on_start(self) -> None:
+        self._align_timer()
+
+    def _align_timer(self) -> None:
+        """Re-phase the publish timer to fire just after each sample instant t_k (see the module doc)."""
+        self.late_ticks = 0
+        now = self.now()
+        start = self.gate.start_time
+        k = max(0, -(-(now.nanoseconds - start.nanoseconds) // self.period_ns))    # ceil
+        delay = (start.nanoseconds + k * self.period_ns - now.nanoseconds) * 1e-9
+        self._replace_timer(max(delay, 1e-4), self._first_sample)
+
+    def _first_sample(self) -> None:
+        self._replace_timer(self.period_ns * 1e-9, self._tick)
+        self._tick()
+
+    def _replace_timer(self, period: float, callback) -> None:
+        old, self.timer = self.timer, self.create_timer(period, callback)
+        old.cancel()
+        self.destroy_timer(old)
+
     def _tick(self) -> None:
         now = self.now()
-        if self.gate.started(now):
-            if self.health.state == 'waiting_for_start' or self.health.state == 'starting':
-                self.health.set(OK, 'running')
+        if not self.gate.started(now):
+            self._publish(self.state[0], now)                   # before the start: the initial pose
+            return
+        if self.health.state == 'waiting_for_start' or self.health.state == 'starting':
+            self.health.set(OK, 'running')
+        # the timer keeps the phase of its first call: if that was late (a busy start), align it again
+        phase = (now.nanoseconds - self.gate.start_time.nanoseconds) % self.period_ns
+        self.late_ticks = self.late_ticks + 1 if phase > self.period_ns * PHASE_TOLERANCE else 0
+        if self.late_ticks >= PHASE_PATIENCE:
+            self._align_timer()
+        for _ in range(2):
             self._watchdog(now)
             self._advance_to(self.gate.elapsed(now))
-        self._publish(now)
+            k, state = self.sample
+            if k == self.last_published_k:
+                return                                          # a second tick in one period
+            t_k = self.gate.start_time.nanoseconds + k * self.period_ns
+            check = self.now()
+            if check.nanoseconds - t_k < self.period_ns // 2:
+                break                                           # published now, it is dated right
+            now = check                   # held up since the clock was read: take the latest sample
+        self.last_published_k = k
+        self._publish(state, Time(nanoseconds=t_k, clock_type=now.clock_type))
+        if self.now().nanoseconds - t_k >= self.period_ns:
+            # preempted while publishing: receivers may date this pose a period (or more) late
+            self.health.count('late_samples')
 
     # -- output ---------------------------------------------------------------------------------------
-    def _publish(self, now: Time) -> None:
-        x, y, th = self.state[0]
-        stamp = now.to_msg()
+    def _publish_applied(self, when: Time) -> None:
+        out = TwistStamped()
+        out.header.stamp = when.to_msg()
+        out.header.frame_id = self.base_frame
+        out.twist.linear.x, out.twist.angular.z = float(self.cmd[0]), float(self.cmd[1])
+        self.applied_pub.publish(out)
+
+    def _publish(self, state, when: Time) -> None:
+        """pose and odom of `state`, the pose at instant `when`."""
+        x, y, th = state
+        stamp = when.to_msg()
         mx, my, mth = self.noise.apply((x, y, th))
         self.pose_pub.publish(Pose2D(x=float(mx), y=float(my), theta=float(wrap(mth))))
         odom = Odometry()
