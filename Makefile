@@ -25,14 +25,14 @@ install: $(VENV)/.deps
 
 venv: install
 
-DEMO := config/v_formation_limited.yaml
+DEMO := config/v_formation.yaml
 demo: install
-	$(PY) -m nmr_formation.cli sim config/v_formation.yaml --feedback state --out $(OUT)/sim_paper_state
-	$(PY) -m nmr_formation.cli sim config/v_formation.yaml --feedback output --out $(OUT)/sim_paper_output
+	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback state --out $(OUT)/sim_paper_state
+	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback output --out $(OUT)/sim_paper_output
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback state --out $(OUT)/v_formation_state
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback output --out $(OUT)/v_formation_output
-	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation_limited.mcap \
-		--compare $(OUT)/v_formation_state/v_formation_limited.mcap --out $(OUT)/v_formation_compare
+	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation.mcap \
+		--compare $(OUT)/v_formation_state/v_formation.mcap --out $(OUT)/v_formation_compare
 
 test: install
 	$(PY) -m pytest -q -p no:cacheprovider
@@ -41,6 +41,8 @@ bench: install
 	$(PY) bench/bench_core.py
 	$(PY) bench/bench_stack.py --feedback both --duration 8
 	$(PY) bench/bench_analysis.py
+	$(PY) bench/bench_agreement.py --scenario config/v_formation.yaml
+	$(PY) bench/bench_agreement.py --scenario config/v_formation_paper.yaml
 
 clean:
 	rm -rf $(OUT) build *.egg-info .pytest_cache

@@ -26,8 +26,8 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'
 from nmr_formation.scenario import load_scenario  # noqa: E402
 from nmr_formation.sim import simulate  # noqa: E402
 
-V = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'config', 'v_formation.yaml')
-LIMITED = os.path.join(os.path.dirname(V), 'v_formation_limited.yaml')
+V = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'config', 'v_formation_paper.yaml')
+LIMITED = os.path.join(os.path.dirname(V), 'v_formation.yaml')
 
 
 def settle_row(summary) -> str:

@@ -41,7 +41,7 @@ from nmr_formation.launch_plan import plan  # noqa: E402
 from nmr_formation.orchestrator import child_env, pick_domain_id  # noqa: E402
 from nmr_formation.scenario import load_scenario  # noqa: E402
 
-SCENARIO = ROOT / 'config' / 'v_formation_limited.yaml'
+SCENARIO = ROOT / 'config' / 'v_formation.yaml'
 PING_RATE = 50.0
 EDGE = 0.5          # s trimmed at both ends of the loss-count window
 
@@ -297,7 +297,7 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
             pong.kill()
     text = ''.join(lines)
     run = json.loads((out / 'run.json').read_text())
-    bag = out / 'v_formation_limited.mcap'
+    bag = out / 'v_formation.mcap'
     lat = latency(scn, bag)
     rows, siblings = losses(scn, bag, observer.stamps if count else {}, run['start_ns'])
     return {'feedback': feedback, 'rc': proc.returncode, 'output': text, 'ready_external_s': ready_ext,

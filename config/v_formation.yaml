@@ -1,7 +1,11 @@
-# The paper's V formation (Yousuf 2019, section 4.4.2), with the errata of docs/control.md applied:
-# L = (0.3, 0.5, 100 deg), d = 0.6 m, a = 0.11, k1 = k2 = 8, no k3 term, 480 deg == 120 deg.
+# The V formation of the fleet: the paper's section 4.4.2 case (errata of docs/control.md applied) on robots
+# with actuator limits |v| <= 1.5 m/s, |w| <= 3 rad/s (anti-windup engages while clipped).  This is the main
+# scenario: `make demo` runs it distributed, and the distributed run is checked against the headless
+# reference on it.  The paper's unlimited case, whose transient commands up to ~600 m/s, is
+# config/v_formation_paper.yaml (headless figures and claims; see README "Which scenario runs distributed").
 # Digraph: leader -> f1, leader -> f2, f1 -> f3, f2 -> f4.  Angles in degrees, everything else SI.
-duration: 30.0              # s
+# Past t ~ 22 s the right arm would need more than 1.5 m/s in the left turn, so the run stops at 20 s.
+duration: 20.0              # s: with |v| <= 1.5 m/s the V is feasible until t ~ 22 s (docs/control.md)
 feedback: state             # state | output
 leader:
   name: leader
@@ -23,11 +27,11 @@ controller:
   anti_windup_tau: 0.05     # s, used only when limits clip the command
   rate: 100.0               # Hz
 observer:                   # used when feedback: output
-  type: extended            # extended (HGO on the error, poses only) | parent_velocity (HGO on the parent)
-  epsilon: 0.01             # s, observer time scale (poles at -1/epsilon)
-limits: {v_max: null, w_max: null}   # null = unlimited [m/s, rad/s]
+  type: parent_velocity     # the distributed stack's choice: robust to the 10-30 ms jitter of 15 processes
+  epsilon: 0.04             # s (the extended HGO at 0.01 diverges in the ROS run; see docs/control.md)
+limits: {v_max: 1.5, w_max: 3.0}   # m/s, rad/s; anti-windup engages while clipped
 disturbance: {type: paper, robots: followers}
 noise: {position_std: 0.0, heading_std: 0.0, seed: 1}   # m, deg
 simulation: {plant_dt: 0.001, publish_rate: 100.0}    # s, Hz
-watchdog: {cmd_timeout: 0.5, parent_timeout: 0.5}     # s: a robot stops this long after its commands or its parent go silent
+watchdog: {cmd_timeout: 0.35, parent_timeout: 0.35}   # s: a robot stops within 0.5 s of its commands or its parent going silent
 recording: {enabled: true, exclude: ''}

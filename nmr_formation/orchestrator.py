@@ -201,6 +201,10 @@ def stop_processes(children, timeout: float = SHUTDOWN_TIMEOUT, hurry=lambda: Fa
             return
         if sig != signal.SIGINT and log:
             log(f'sending {sig.name} to {", ".join(c.name for c in alive)}')
+        if sig == signal.SIGKILL:         # first a stack dump into their logs (nodes.common.quiet_interrupts)
+            for c in alive:
+                c.signal(signal.SIGQUIT)
+            time.sleep(0.3)
         for c in alive:
             c.signal(sig)
         deadline = time.monotonic() + (timeout if sig != signal.SIGKILL else 10.0)

@@ -60,7 +60,7 @@ SECTION_DEFAULTS = {
     'disturbance': {'type': 'paper', 'robots': 'followers'},
     'noise': {'position_std': 0.0, 'heading_std': 0.0, 'seed': 1},
     'simulation': {'plant_dt': 0.001, 'publish_rate': 100.0, 'latency': 0.0},
-    'watchdog': {'cmd_timeout': 0.5, 'parent_timeout': 0.5},
+    'watchdog': {'cmd_timeout': 0.35, 'parent_timeout': 0.35},
     'recording': {'enabled': True, 'exclude': ''},
 }
 ROBOT_KEYS = ['name', 'pose']

@@ -32,7 +32,7 @@ from nmr_formation.scenario import parse_scenario
 from nmr_formation.sim import simulate
 
 REPO = Path(__file__).resolve().parents[1]
-DEFAULT_SCENARIO = REPO / 'config' / 'v_formation.yaml'
+DEFAULT_SCENARIO = REPO / 'config' / 'v_formation_paper.yaml'
 START_NS = 1_700_000_000_000_000_000
 LATCHED_QOS = qos_profiles_yaml([{'history': 'keep_last', 'depth': 1, 'reliability': 'reliable',
                                   'durability': 'transient_local'}])

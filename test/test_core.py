@@ -17,7 +17,7 @@ from nmr_formation.core.trajectories import FigureEight, PaperSine
 from nmr_formation.scenario import load_scenario
 from nmr_formation.sim import simulate
 
-V = 'config/v_formation.yaml'
+V = 'config/v_formation_paper.yaml'
 RNG = np.random.default_rng(7)
 
 
@@ -259,7 +259,7 @@ def test_desai_baseline_runs_on_the_same_scenario():
 
 
 def test_actuator_limits_with_antiwindup():
-    r = simulate(load_scenario('config/v_formation_limited.yaml'))
+    r = simulate(load_scenario('config/v_formation.yaml'))
     for name, f in r.summary['followers'].items():
         assert f['peak_v'] <= 1.5 + 1e-9 and f['peak_w'] <= 3.0 + 1e-9
         assert f['settle_1cm_s'] is not None and f['settle_1cm_s'] <= 6.5, name

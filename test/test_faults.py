@@ -11,11 +11,10 @@
 * item 4, orchestrator faults: SIGINT / SIGTERM / SIGKILL to `nmr-formation run`.
 * item 5, isolation: two `nmr-formation run` at once.
 
-Scenario: config/v_formation.yaml with short durations and the followers starting *in their formation
-slots* (their desired pose w.r.t. their parent's initial pose, e(0) = 0).  With the paper's initial poses
-the start transient commands hundreds of m/s (576 m/s for f4 even in the headless `sim`); on the loaded,
-shared 2-core machine the distributed loop then diverged in 2 of 2 runs (f2 or f4 at 1e4..1e9 m).  These
-tests are about faults, so they start from a settled formation; every fault comes after FAULT_AT s.
+Scenario: config/v_formation.yaml (the fleet's V formation, |v| <= 1.5 m/s, |w| <= 3 rad/s) with short
+durations and the followers starting *in their formation slots* (their desired pose w.r.t. their parent's
+initial pose, e(0) = 0): these tests are about faults, so they start from a settled formation (the
+limited transient takes 4-6 s); every fault comes after FAULT_AT s.
 
 Every node must exit 0 at the launch-order shutdown: the two rclpy shutdown races first seen here (a
 RuntimeError from take_message in a node, a KeyboardInterrupt inside the recorder's close()) are handled in
@@ -23,8 +22,11 @@ nodes/common.py and nodes/recorder.py.
 
 Timing: watchdog deadlines are checked on the recording's node clock (odom header stamps; the recorder's
 log times for the unstamped cmd_vel) against the wall-clock instant of the fault (the same clock, no
-use_sim_time), with SLACK s of slack.  A robot "stops" when its odom twist is v = w = 0 for good (its
-position then moves only by the paper's slip disturbance, <= 1.1 cm/s, which acts on stopped robots too).
+use_sim_time): a robot that depends on a SIGKILLed node must stop within STOP_WITHIN = 0.5 s of the kill;
+the SIGSTOP cases allow SLACK s beyond the timeout.  A robot "stops" at the stamp of the `cmd_vel_out`
+from which on its sim applies v = w = 0 for good, and its odometry then shows v = w = 0 (its position
+then moves only by the paper's slip disturbance, <= 1.1 cm/s, which acts on stopped robots too).  Each
+measured stop delay is printed (`pytest -s -k "dead or respawn" test/test_faults.py` shows them).
 "Keeps formation" is judged like test_stack.py: p90 of |e| < 1 cm and median < 5 mm (not the maximum:
 a 20 ms stall of any process is a 2 cm transient at 1 m/s).
 """
@@ -54,7 +56,8 @@ from nmr_formation.scenario import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / 'config' / 'v_formation.yaml'
 FAULT_AT = 3.0               # s of scenario time before the first fault (the formation has settled)
-SLACK = 0.5                  # s beyond a watchdog timeout for the stop to show
+SLACK = 0.5                  # s beyond a watchdog timeout for the stop to show (SIGSTOP cases)
+STOP_WITHIN = 0.5            # s: robots that depend on a SIGKILLed node stop within this (the issue's figure)
 ERR_P90, ERR_MEDIAN = 0.01, 0.005     # m: "keeps formation"
 SLIP = 0.02                  # m/s: a stopped follower still drifts with the paper's slip disturbance (<= 0.011)
 CLI_TIMEOUT = 240.0          # s of wall time for one `nmr-formation run`
@@ -281,6 +284,11 @@ class Recording:
                  m.msg.pose.pose.position.x, m.msg.pose.pose.position.y)
                 for m in self.topics.get(f'/{robot}/odom', [])]
 
+    def applied(self, robot: str) -> list[tuple]:
+        """(stamp ns, v, w) of /<robot>/cmd_vel_out: the command the sim applied, stamped when it did."""
+        return [(ns_of(m.msg.header.stamp), m.msg.twist.linear.x, m.msg.twist.angular.z)
+                for m in self.topics.get(f'/{robot}/cmd_vel_out', [])]
+
     def cmds(self, robot: str) -> list[tuple]:
         """(log time ns, v, w) of /<robot>/cmd_vel (unstamped: the recorder's reception time)."""
         return [(m.log_time_ns, m.msg.linear.x, m.msg.angular.z) for m in self.topics.get(f'/{robot}/cmd_vel', [])]
@@ -321,27 +329,37 @@ def _still(sample) -> bool:
     return sample[1] == 0.0 and sample[2] == 0.0
 
 
-def stops_after(series: list[tuple], fault_ns: int, deadline_s: float, until_ns: int | None = None,
+def stops_after(rec: 'Recording', robot: str, fault_ns: int, deadline_s: float, until_ns: int | None = None,
                 what: str = '') -> int:
-    """A robot (odom samples (ns, v, w, x, y)) that moved in the 2 s before the fault stands still within
-    deadline_s of it, for good: every later sample (up to until_ns) has v = w = 0 and a position that changes
-    only by the slip drift.  Returns the stamp of the first sample of the final stop.
+    """A robot that moved in the 2 s before the fault stands still within deadline_s of it, for good.
+
+    The instant it stopped is the stamp of the sim's `cmd_vel_out` from which on every applied command (up
+    to until_ns) is v = w = 0: the plant's own record, which holds even when the sim process was held up
+    and published no odometry meanwhile (the sim integrates the interval afterwards, with the watchdog's
+    stop at its deadline).  Every odometry sample from a period after that instant has v = w = 0 and a
+    position that changes only by the slip drift.  Returns the stop instant.
 
     On the loaded machine a robot may also be stopped now and then by its own watchdogs before the fault;
     what counts is the last time it moved.
     """
+    series, applied = rec.odom(robot), rec.applied(robot)
     before = [x for x in series if fault_ns - 2_000_000_000 <= x[0] <= fault_ns]
     assert any(not _still(x) for x in before), f'{what}: not moving in the 2 s before the fault'
-    after = [x for x in series if x[0] > fault_ns and (until_ns is None or x[0] <= until_ns)]
-    moving = [i for i, x in enumerate(after) if not _still(x)]
+    after = [a for a in applied if a[0] > fault_ns and (until_ns is None or a[0] <= until_ns)]
+    moving = [i for i, a in enumerate(after) if not _still(a)]
     rest = after[moving[-1] + 1:] if moving else after
-    assert len(rest) >= 20, f'{what}: {len(rest)} standing-still samples after the fault ({len(after)} in all)'
-    first = rest[0]
-    delay = (first[0] - fault_ns) * 1e-9
+    assert rest, f'{what}: no v = w = 0 applied after the fault ({len(after)} applied commands)'
+    stop_ns = rest[0][0]
+    delay = (stop_ns - fault_ns) * 1e-9
+    print(f'[stop delay] {what}: stopped {delay:.3f} s after the fault (allowed {deadline_s:g} s)')
     assert delay <= deadline_s, f'{what}: stopped for good {delay:.3f} s after the fault, allowed {deadline_s:g} s'
-    drift = [x for x in rest if math.hypot(x[3] - first[3], x[4] - first[4]) > SLIP * (x[0] - first[0]) * 1e-9 + 1e-3]
+    still = [x for x in series if x[0] > stop_ns + 10_000_000 and (until_ns is None or x[0] <= until_ns)]
+    assert len(still) >= 20, f'{what}: {len(still)} odometry samples after the stop'
+    assert all(_still(x) for x in still), f'{what}: odometry shows motion after the stop'
+    first = still[0]
+    drift = [x for x in still if math.hypot(x[3] - first[3], x[4] - first[4]) > SLIP * (x[0] - first[0]) * 1e-9 + 1e-3]
     assert not drift, f'{what}: moved while v = w = 0: {drift[:3]}'
-    return first[0]
+    return stop_ns
 
 
 def zero_cmds_after(cmds: list[tuple], fault_ns: int, deadline_s: float, until_ns: int | None = None,
@@ -432,7 +450,7 @@ def _bad_data_script(h, ev):
     T+2          SIGSTOP /f1/sim (f3's parent falls silent) and /f4/controller (f4's sim gets no cmd_vel);
                  non-finite /f1/odom at 20 Hz meanwhile
     T+3.2        SIGCONT both
-    T+7          end
+    T+10         end (with |v| <= 1.5 m/s the frozen robots need a few s to catch up)
     """
     from nav_msgs.msg import Odometry
 
@@ -471,7 +489,7 @@ def _bad_data_script(h, ev):
     finally:
         for fqn in paused:
             ev['thaw'] = _signal_node(h, fqn, signal.SIGCONT)
-    _sleep_until(h, FAULT_AT + 7.0)
+    _sleep_until(h, FAULT_AT + 10.0)
     ev['end'] = time.time_ns()
     h.node.destroy_publisher(pub)
 
@@ -517,7 +535,7 @@ def test_silent_parent_zero_cmd_then_resume(bad_data):
     assert resumed is not None and (resumed[0] - thaw) * 1e-9 < 5.0, 'f3 controller did not resume'
     assert any(v['state'] == 'running' for ns, st, v in s.rec.statuses('/f3/controller') if ns > resumed[0])
     problems = keeps_formation(s.rec, ['f1', 'f3'], s.ev['end'] - 1_000_000_000, s.ev['end'])
-    assert not problems, 'back in formation 3.8 s after the parent came back: ' + '; '.join(problems)
+    assert not problems, 'back in formation 6.8 s after the parent came back: ' + '; '.join(problems)
 
 
 def test_sim_without_cmd_vel_stops_robot(bad_data):
@@ -525,12 +543,12 @@ def test_sim_without_cmd_vel_stops_robot(bad_data):
     s = bad_data
     freeze, thaw = s.ev['freeze'], s.ev['thaw']
     odom = s.rec.odom('f4')
-    stops_after(odom, freeze, s.scn.cmd_timeout + SLACK, until_ns=thaw, what='f4 odom')
+    stops_after(s.rec, 'f4', freeze, s.scn.cmd_timeout + SLACK, until_ns=thaw, what='f4 odom')
     assert any(v['state'] == 'cmd_timeout' and st.level[0] == WARN and 'cmd_vel' in st.message
                for st, v in _statuses_between(s.rec, '/f4/sim', freeze, thaw + 500_000_000))
     assert any(not _still(o) for o in odom if o[0] > thaw), 'f4 did not move again'
     problems = keeps_formation(s.rec, ['f4'], s.ev['end'] - 1_000_000_000, s.ev['end'])
-    assert not problems, 'back in formation 3.8 s after its controller went on: ' + '; '.join(problems)
+    assert not problems, 'back in formation 6.8 s after its controller went on: ' + '; '.join(problems)
 
 
 def test_diagnostics_recorded_with_the_rest(bad_data):
@@ -568,10 +586,10 @@ def state_faults(tmp_path_factory):
 
 
 def test_dead_leaf_controller_stops_its_robot(state_faults):
-    """SIGKILL of f4/controller: f4's sim gets no cmd_vel and holds v = w = 0 within cmd_timeout + SLACK."""
+    """SIGKILL of f4/controller: f4's sim gets no cmd_vel and holds v = w = 0 within STOP_WITHIN."""
     s = state_faults
     kill = s.ev['kill_controller']
-    stops_after(s.rec.odom('f4'), kill, s.scn.cmd_timeout + SLACK, what='f4 odom')
+    stops_after(s.rec, 'f4', kill, STOP_WITHIN, what='f4')
     assert any(st.level[0] == WARN and v['state'] == 'cmd_timeout'
                for st, v in _statuses_between(s.rec, '/f4/sim', kill, s.ev['end'])), \
         'no WARN cmd_timeout diagnostics of /f4/sim after the kill'
@@ -593,9 +611,9 @@ def test_dead_parent_sim_stops_children(state_faults):
     f1's controller (own odom gone) commands v = w = 0 too; f2 keeps formation."""
     s = state_faults
     kill = s.ev['kill_sim']
-    deadline = s.scn.parent_timeout + SLACK
+    deadline = STOP_WITHIN
     zero_cmds_after(s.rec.cmds('f3'), kill, deadline, what='f3 cmd_vel')
-    stops_after(s.rec.odom('f3'), kill, deadline, what='f3 odom')
+    stops_after(s.rec, 'f3', kill, deadline, what='f3')
     diag = _statuses_between(s.rec, '/f3/controller', kill, s.ev['end'])
     assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f1/odom' in st.message
                and int(v['timeouts']) >= 1 for st, v in diag), [(st.message, v) for st, v in diag][-3:]
@@ -629,11 +647,11 @@ def test_dead_observer_stops_follower(observer_fault):
     """
     s = observer_fault
     kill = s.ev['kill_observer']
-    deadline = s.scn.parent_timeout + SLACK
+    deadline = STOP_WITHIN
     zero_cmds_after(s.rec.cmds('f3'), kill, deadline, what='f3 cmd_vel')
-    stops_after(s.rec.odom('f3'), kill, deadline, what='f3 odom')
+    stops_after(s.rec, 'f3', kill, deadline, what='f3')
     diag = _statuses_between(s.rec, '/f3/controller', kill, s.ev['end'])
-    assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f3/observer/disturbance' in st.message
+    assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f3/observer/' in st.message
                for st, v in diag), [(st.message, v) for st, v in diag][-3:]
     assert not s.rec.statuses('/f3/observer') or max(ns for ns, _, _ in s.rec.statuses('/f3/observer')) < kill
 
@@ -713,11 +731,11 @@ def test_run_respawn_rejoins(cli):
     assert info['stop_reason'] == 'duration', info
     assert (run.out / 'logs' / 'f4_controller.log').read_text().count(' start #') == 2
     rec = Recording(run.bag)
-    odom = rec.odom('f4')
-    zero = next(o[0] for o in odom if o[0] > kill and o[1] == 0.0 and o[2] == 0.0)
-    resumed = next((o[0] for o in odom if o[0] > zero and (o[1] != 0.0 or o[2] != 0.0)), None)
+    applied = rec.applied('f4')               # the sim's record: (stamp, v, w) when each command acted
+    zero = next(a[0] for a in applied if a[0] > kill and _still(a))
+    resumed = next((a[0] for a in applied if a[0] > zero and not _still(a)), None)
     assert resumed is not None, 'f4 never moved again after the respawn'
-    stopped = stops_after(odom, kill, run.scenario.cmd_timeout + SLACK, until_ns=resumed - 1, what='f4 odom')
+    stopped = stops_after(rec, 'f4', kill, STOP_WITHIN, until_ns=resumed - 1, what='f4')
     end = rec.start_ns + int(duration * 1e9)
     problems = keeps_formation(rec, ['f4'], end - int(1.5e9), end)
     assert not problems, (f'f4 stopped at t = {rec.t(stopped):.2f} s, moving again (respawned controller) from '

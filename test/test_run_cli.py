@@ -18,7 +18,7 @@ from nmr_formation.scenario import load_scenario
 from nmr_formation.sim import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIO = ROOT / 'config' / 'v_formation_limited.yaml'
+SCENARIO = ROOT / 'config' / 'v_formation.yaml'
 DURATION = 10.0
 SETTLE_TOLERANCE = 0.20      # run's settle_1cm_s within 20 % of the headless one
 
@@ -59,7 +59,7 @@ def test_run_state_end_to_end(cli_run):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert 'ROS_DOMAIN_ID=' in proc.stdout
     assert 'ready:' in proc.stdout
-    bag = out / 'v_formation_limited.mcap'
+    bag = out / 'v_formation.mcap'
     assert bag.is_file()
     info = bag_info(bag)
     assert info['/formation/start']['count'] == 1
@@ -83,7 +83,7 @@ def _agreement(cli_run, feedback, out=None):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     scn = load_scenario(SCENARIO).with_overrides(feedback=feedback, duration=DURATION)
     reference = simulate(scn).summary['followers']
-    summary, source = summary_of_run(out / 'v_formation_limited.mcap', scn)
+    summary, source = summary_of_run(out / 'v_formation.mcap', scn)
     print(f'{feedback} feedback, run vs headless ({source}):')
     for name, ref in reference.items():
         got = summary['followers'][name]
@@ -125,7 +125,7 @@ def test_run_agrees_with_sim_output_feedback(cli_run):
     from nmr_formation.analysis import load_run
     reference, got = _agreement(cli_run, 'output')
     _, out = cli_run('output')
-    run = load_run(str(out / 'v_formation_limited.mcap'))
+    run = load_run(str(out / 'v_formation.mcap'))
     last = run.t >= run.t[-1] - 1.0
     problems = [f"{n}: never within 5 %" for n in reference if got[n]['settle_5pct_s'] is None]
     for n in reference:

@@ -1,4 +1,4 @@
-"""launch_testing-style tests of the whole stack on config/v_formation_limited.yaml (14 s of scenario time).
+"""launch_testing-style tests of the whole stack on config/v_formation.yaml (14 s of scenario time).
 
 One stack per feedback mode (module-scoped): the active tests run while it runs, in file order; the
 post-shutdown tests (at the end) stop it the way `nmr-formation run` does and look at exit codes, left-over
@@ -14,7 +14,7 @@ from nav_msgs.msg import Odometry
 from launch_harness import launched
 from nmr_formation.bag import bag_info
 
-SCENARIO = 'config/v_formation_limited.yaml'
+SCENARIO = 'config/v_formation.yaml'
 DURATION = 14.0
 CONVERGED_AFTER = 11.0       # s of scenario time; headless settles to 1 cm by 6.2 s, ROS OF (f4) by ~9.5 s
 RATE_FRACTION = 0.5          # measured rate must exceed this fraction of the configured one

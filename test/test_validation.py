@@ -142,7 +142,7 @@ def test_missing_file(tmp_path, capsys):
 
 
 def test_valid_configs_pass(capsys):
-    for name in ('v_formation', 'v_formation_limited', 'stabilization', 'tracking_circle'):
+    for name in ('v_formation', 'v_formation_paper', 'stabilization', 'tracking_circle'):
         code, out, _ = run_cli(['check', str(ROOT / 'config' / f'{name}.yaml')], capsys)
         assert code == 0 and 'ok' in out
 

@@ -658,6 +658,11 @@ def quiet_interrupts() -> None:
         os.read(read_fd, 1)               # the first stop signal
         arm_exit_watchdog(0, 4.0)         # a clean shutdown takes well under a second
     threading.Thread(target=watch, name='stop-watchdog', daemon=True).start()
+    # If even that does not run (a call that never returns while holding the GIL), the orchestrator sends
+    # SIGQUIT before its SIGKILL: faulthandler's C-level handler writes every thread's Python stack to the
+    # node's log, GIL or not, the evidence for the root cause of such a hang (as a JVM's thread dump).
+    import faulthandler
+    faulthandler.register(signal.SIGQUIT, file=sys.stderr, all_threads=True, chain=False)
 
 
 def arm_exit_watchdog(code: int, seconds_: float = 3.0) -> None:
@@ -674,7 +679,7 @@ def arm_exit_watchdog(code: int, seconds_: float = 3.0) -> None:
     timer.daemon = True
     timer.start()
 
-POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.5, 'the pose is stale when older than this [s]: publish '
+POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.35, 'the pose is stale when older than this [s]: publish '
                            'v = w = 0', min=1e-3)
 
 

@@ -82,7 +82,7 @@ PARAMS = [
           choices=OBSERVER_TYPES),
     *limit_params(),
     pose_rate_param(),
-    Param('parent_timeout', 0.5, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3),
+    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3),
 ]
 
 

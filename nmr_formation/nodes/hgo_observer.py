@@ -55,7 +55,7 @@ PARAMS = [
     Param('sigma_bound', SIGMA_BOUND, 'saturation of sigma^ [m/s] (nmr_formation.sim.observer_bounds)',
           min=1e-9),
     pose_rate_param(),
-    Param('parent_timeout', 0.5, 'an input older than this [s] is stale: stop publishing estimates',
+    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: stop publishing estimates',
           min=1e-3),
 ]
 

@@ -57,7 +57,7 @@ PARAMS = [
     Param('noise_position_std', 0.0, 'std of the noise on the published pose position [m]', min=0.0),
     Param('noise_heading_std', 0.0, 'std of the noise on the published pose heading [rad]', min=0.0),
     Param('noise_seed', 0, 'seed of the measurement noise', min=0, max=2**31 - 1),
-    Param('cmd_timeout', 0.5, 'stop (hold v = w = 0) when no cmd_vel arrives within this [s]',
+    Param('cmd_timeout', 0.35, 'stop (hold v = w = 0) when no cmd_vel arrives within this [s]',
           min=1e-3),
 ]
 
