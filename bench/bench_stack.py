@@ -7,9 +7,8 @@ Prints, per feedback mode, from one `nmr-formation run` started as a subprocess 
 (a) time from the command to "all nodes up and all pairs matched": measured outside (bench clock from
     Popen to the `ready:` line) and inside (the orchestrator's own figure, from its process start).
 (b) pose -> controller -> cmd_vel -> applied latency, per follower, median and p90 over the run, from the
-    recording (see `latency`): the controller stamps `formation/error` with the own measurement it used
-    (odom header stamp in state feedback, the Pose2D's source timestamp in output feedback), the sim
-    stamps `cmd_vel_out` with the instant the plant switched to the command;
+    recording (see `latency`): from the publication of the own measurement to the instant the sim applied
+    the command it produced (and, separately, from the sample instant t_k);
     compared with a bare rclpy round trip measured during the same run: this process pings (std_msgs/Header)
     a second process that echoes it back, both at 50 Hz.
 (c) messages lost between the publishers and the recording on the reliable topics: per topic, messages with
@@ -187,15 +186,21 @@ def load(bag, topics):
 
 
 def latency(scn, bag) -> dict:
-    """Per follower: lists of measurement -> cmd_vel published and measurement -> applied [s].
+    """Per follower: lists of latencies [s] of each control update.
 
-    The controller stamps `formation/error` with the own measurement its update used and publishes it right
-    after the `cmd_vel` of that update; the sim stamps `cmd_vel_out` with the instant the plant switched to
-    a command.  So, per update: t_meas = error stamp; the cmd_vel = the last one published before the
-    error (within 50 ms: the same update; the process may be preempted between); applied = the first cmd_vel_out at or after that publication carrying the same
-    (clipped) v, w.
+    The controller stamps `formation/error` with the own measurement its update used (the sample instant
+    t_k) and publishes it right after the `cmd_vel` of that update; the sim stamps `odom` with t_k and
+    publishes `pose` just before it, and stamps `cmd_vel_out` with the instant the plant switched to a
+    command.  So, per update: t_k = error stamp; the measurement's publication = the source timestamp of
+    the odom stamped t_k (state feedback) or of the pose published just before it (output feedback); the
+    cmd_vel = the last one published before the error (within 50 ms: the same update; the process may be
+    preempted between); applied = the first cmd_vel_out at or after that publication carrying the same
+    (clipped) v, w.  `publish_to_applied` (measurement published -> command applied) is the figure that
+    compares with a bare round trip; `sample_to_applied` adds the sim's wait between t_k and publishing.
     """
-    topics = [f'/{f.name}/{t}' for f in scn.followers for t in ('cmd_vel', 'formation/error', 'cmd_vel_out')]
+    kind = 'odom' if scn.feedback == 'state' else 'pose'
+    topics = [f'/{f.name}/{t}' for f in scn.followers
+              for t in ('cmd_vel', 'formation/error', 'cmd_vel_out', 'odom', 'pose')]
     data = load(bag, topics)
     out = {}
     for f in scn.followers:
@@ -203,12 +208,21 @@ def latency(scn, bag) -> dict:
         cmd_pub = np.array([p for _, p, _, _ in cmds])
         applied = data[f'/{f.name}/cmd_vel_out']
         app_t = np.array([s for s, _, _, _ in applied])
-        res = {'pose_to_publish': [], 'to_applied': [], 'transit': [], 'unmatched': 0}
+        odom_pub = {s: p for s, p, _, _ in data[f'/{f.name}/odom']}
+        pose_pub = np.array([p for _, p, _, _ in data[f'/{f.name}/pose']])
+        res = {'pose_to_publish': [], 'to_applied': [], 'publish_to_applied': [], 'transit': [], 'unmatched': 0}
         for t_meas, e_pub, _, _ in data[f'/{f.name}/formation/error']:
             k = int(np.searchsorted(cmd_pub, e_pub, side='right')) - 1
-            if k < 0 or e_pub - cmd_pub[k] > 50e6:
+            if k < 0 or e_pub - cmd_pub[k] > 50e6 or t_meas not in odom_pub:
                 res['unmatched'] += 1
                 continue
+            sent = odom_pub[t_meas]
+            if kind == 'pose':
+                i = int(np.searchsorted(pose_pub, sent, side='right')) - 1
+                if i < 0 or sent - pose_pub[i] > 20e6:
+                    res['unmatched'] += 1
+                    continue
+                sent = pose_pub[i]
             c_pub, c = cmd_pub[k], cmds[k][3]
             a = int(np.searchsorted(app_t, c_pub, side='left'))
             hit = None
@@ -220,8 +234,9 @@ def latency(scn, bag) -> dict:
             if hit is None:
                 res['unmatched'] += 1
                 continue
-            res['pose_to_publish'].append((c_pub - t_meas) * 1e-9)
+            res['pose_to_publish'].append((c_pub - sent) * 1e-9)
             res['to_applied'].append((hit - t_meas) * 1e-9)
+            res['publish_to_applied'].append((hit - sent) * 1e-9)
             res['transit'].append((hit - c_pub) * 1e-9)
         out[f.name] = res
     return out
@@ -341,21 +356,23 @@ def report(r: dict) -> None:
     print(f"(a) command -> all nodes matched: {r['ready_external_s']:.2f} s (bench clock, Popen to 'ready:'); "
           f"orchestrator says {r['ready_internal_s']:.2f} s since its process start "
           f"({r['ready_orchestrator_s']:.2f} s after its run() began)")
-    print('(b) latency, over all control updates of the run (own measurement stamp -> ...):')
-    allp, alla, allt = [], [], []
+    print('(b) latency, over all control updates of the run:')
+    allp, alla, allt, alls = [], [], [], []
     for name, res in r['latency'].items():
         allp += res['pose_to_publish']
-        alla += res['to_applied']
+        alla += res['publish_to_applied']
         allt += res['transit']
-        print(f"    {name}: -> applied {fmt_ms(res['to_applied'])}; unmatched {res['unmatched']}")
-    print(f'    all  pose -> cmd_vel published   {fmt_ms(allp)}')
-    print(f'    all  cmd_vel published -> applied {fmt_ms(allt)}')
-    print(f'    all  pose -> applied in the sim  {fmt_ms(alla)}')
+        alls += res['to_applied']
+        print(f"    {name}: pose published -> applied {fmt_ms(res['publish_to_applied'])}; unmatched {res['unmatched']}")
+    print(f'    all  pose published -> cmd_vel published  {fmt_ms(allp)}')
+    print(f'    all  cmd_vel published -> applied         {fmt_ms(allt)}')
+    print(f'    all  pose published -> applied in the sim {fmt_ms(alla)}')
+    print(f'    all  sample instant t_k -> applied        {fmt_ms(alls)}  (+ the sim\'s wait from t_k to publishing)')
     rtt = np.array(r['rtt'])
     print(f'    bare rclpy ping-pong (2 processes, same run): RTT {fmt_ms(rtt)}')
     if len(alla) and len(rtt):
         ratio = pct(alla, 50) / pct(rtt, 50)
-        print(f'    median pose -> applied / median bare RTT = {ratio:.2f} (target <= 2): '
+        print(f'    median pose published -> applied / median bare RTT = {ratio:.2f} (target <= 2): '
               f"{'met' if ratio <= 2.0 else 'NOT met'}")
     print('(c) messages lost on the way to the bag (source timestamps in [t0 + 0.5 s, t_end - 0.5 s]):')
     lost = [(t, a, b) for t, a, b in r['loss_rows'] if a is not None and a != b]

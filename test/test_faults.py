@@ -611,13 +611,14 @@ def test_dead_parent_sim_stops_children(state_faults):
     f1's controller (own odom gone) commands v = w = 0 too; f2 keeps formation."""
     s = state_faults
     kill = s.ev['kill_sim']
-    deadline = STOP_WITHIN
-    zero_cmds_after(s.rec.cmds('f3'), kill, deadline, what='f3 cmd_vel')
-    stops_after(s.rec, 'f3', kill, deadline, what='f3')
+    # the robot stops within STOP_WITHIN (its sim's record); the zero commands that make it stop are seen
+    # by the recorder when they arrive, which a stall of the domain can delay (SLACK)
+    zero_cmds_after(s.rec.cmds('f3'), kill, s.scn.parent_timeout + SLACK, what='f3 cmd_vel')
+    stops_after(s.rec, 'f3', kill, STOP_WITHIN, what='f3')
     diag = _statuses_between(s.rec, '/f3/controller', kill, s.ev['end'])
     assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f1/odom' in st.message
                and int(v['timeouts']) >= 1 for st, v in diag), [(st.message, v) for st, v in diag][-3:]
-    zero_cmds_after(s.rec.cmds('f1'), kill, deadline, what='f1 cmd_vel')
+    zero_cmds_after(s.rec.cmds('f1'), kill, s.scn.parent_timeout + SLACK, what='f1 cmd_vel')
     problems = keeps_formation(s.rec, ['f2'], kill, s.ev['end'])
     assert not problems, '; '.join(problems)
 
@@ -647,9 +648,10 @@ def test_dead_observer_stops_follower(observer_fault):
     """
     s = observer_fault
     kill = s.ev['kill_observer']
-    deadline = STOP_WITHIN
-    zero_cmds_after(s.rec.cmds('f3'), kill, deadline, what='f3 cmd_vel')
-    stops_after(s.rec, 'f3', kill, deadline, what='f3')
+    # the robot stops within STOP_WITHIN (its sim's record); the zero commands that make it stop are seen
+    # by the recorder when they arrive, which a stall of the domain can delay (SLACK)
+    zero_cmds_after(s.rec.cmds('f3'), kill, s.scn.parent_timeout + SLACK, what='f3 cmd_vel')
+    stops_after(s.rec, 'f3', kill, STOP_WITHIN, what='f3')
     diag = _statuses_between(s.rec, '/f3/controller', kill, s.ev['end'])
     assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f3/observer/' in st.message
                for st, v in diag), [(st.message, v) for st, v in diag][-3:]

@@ -92,6 +92,7 @@ CASES = {
                                  'leader.trajectory.r', 'unknown key'),
     'unknown_controller_type': (section('controller', 'type', 'pid'), 'controller.type', 'ism'),
     'extended_observer_with_desai': (mutate(lambda d: (d.__setitem__('feedback', 'output'),
+                                                       d['observer'].__setitem__('type', 'extended'),
                                                        d['controller'].__setitem__('type', 'desai'))),
                                      'observer.type', 'parent_velocity'),
     'plant_step_longer_than_control': (section('simulation', 'plant_dt', 0.5), 'simulation.plant_dt', 'control period'),

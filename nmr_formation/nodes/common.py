@@ -68,6 +68,7 @@ LEVEL_NAMES = {OK: 'OK', WARN: 'WARN', ERROR: 'ERROR'}
 
 COUNTERS = ('rejected_nonfinite', 'rejected_stale', 'timeouts')
 
+WATCHDOG_PERIOD = 0.02   # s: nodes that run on message arrival look for stale inputs this often
 RESET_AFTER_STOP = 1.0   # s: a controller stopped longer than this re-initialises its ISM (s = 0)
 
 

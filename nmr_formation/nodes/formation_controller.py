@@ -12,8 +12,8 @@ measurement at least 1/rate - T/2 after the one last used, T the own measurement
 estimate), so a sim publishing at k x rate gives updates at rate, and the jitter of the sim's timer or a
 burst of late arrivals does not add or drop updates.  The law integrates with 1/rate, so the sim must
 publish at least at the control rate (the scenario validation requires it).
-A timer at `rate` stays as the watchdog: while the own input is stale (the own robot silent) it runs the
-update, which stops the robot.
+A timer every WATCHDOG_PERIOD (20 ms) stays as the watchdog: while the own input is stale (the own robot
+silent) it runs the update, which stops the robot.
 
 * `feedback: state`: own pose from `odom`, parent pose and velocity from `parent/odom` (the parent's odom
   twist is its applied velocity, as in the headless reference `nmr_formation.sim`).
@@ -43,8 +43,8 @@ from nav_msgs.msg import Odometry
 from rclpy.time import Time
 
 from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry
-from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS, CommandHistory,
-                                        ConfigError, Input, Param, ShellNode, advance_pose, all_finite,
+from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS, WATCHDOG_PERIOD,
+                                        CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose, all_finite,
                                         is_finite_odom, limit_params, limits_from, pose_from_odom,
                                         pose_rate_param, rate_param, run_node, seconds)
 
@@ -132,7 +132,7 @@ class FormationControllerNode(ShellNode):
         self.last_used = None                # measurement stamp of the own input the last update used
         self.last_own = None                 # measurement stamp of the previous own input
         self.own_period = self.dt            # running estimate of the own measurement period [s]
-        self.timer = self.create_timer(self.dt, self._tick)
+        self.timer = self.create_timer(WATCHDOG_PERIOD, self._tick)
         self.get_logger().info(
             f"{p.law} law, {p.feedback} feedback"
             f"{' (' + p.observer_type + ' observer)' if self.output else ''}, L = {p.separation:g} m, "

@@ -16,7 +16,7 @@ describes).  For HGO-B the own pose is first moved to that instant with the own 
 (`integrate_held`), so e is the error at one instant, and the known input is the own command in force over
 the interval.  (The sims publish on their own timers; a fixed T = 1/rate would see some poses twice and
 skip others, and the high-gain differentiator turns that into large estimate errors; a timer-driven step
-would add up to one period of delay.)  The timer at `rate` is the watchdog.
+would add up to one period of delay.)  A timer every WATCHDOG_PERIOD (20 ms) is the watchdog.
 
 Inputs older than `parent_timeout` are stale: the node stops publishing estimates (so the controller
 times out too; ERROR diagnostics) and re-initialises the observer when they come back.  Non-finite
@@ -33,8 +33,8 @@ from rclpy.time import Duration
 from nmr_formation.core.formation import Geometry, input_term, offset_point_error
 from nmr_formation.core.kinematics import Limits
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
-from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, CommandHistory, Input, Param,
-                                        ShellNode, advance_pose, is_finite_twist, measurement_time,
+from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, WATCHDOG_PERIOD, CommandHistory,
+                                        Input, Param, ShellNode, advance_pose, is_finite_twist, measurement_time,
                                         pose_rate_param, rate_param, run_node, seconds)
 from nmr_formation.nodes.formation_controller import OBSERVER_TYPES, geometry_params
 from nmr_formation.sim import observer_bounds
@@ -87,7 +87,7 @@ class HgoObserverNode(ShellNode):
         self.last_sample = None                # publish instant of the parent pose of the last update
         self.samples = 0                       # steps since the observer was (re)started
         self.estimate = (0.0, 0.0)
-        self.timer = self.create_timer(self.dt, self._tick)
+        self.timer = self.create_timer(WATCHDOG_PERIOD, self._tick)
         self.get_logger().info(f'{p.observer_type} observer, eps = {p.epsilon:g} s, {p.rate:g} Hz')
 
     def _make_observer(self):
