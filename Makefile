@@ -40,6 +40,7 @@ test: install
 bench: install
 	$(PY) bench/bench_core.py
 	$(PY) bench/bench_stack.py --feedback both --duration 8
+	$(PY) bench/bench_timing.py out/bench_stack/state/v_formation.mcap out/bench_stack/output/v_formation.mcap
 	$(PY) bench/bench_analysis.py
 	$(PY) bench/bench_agreement.py --scenario config/v_formation.yaml
 	$(PY) bench/bench_agreement.py --scenario config/v_formation_paper.yaml

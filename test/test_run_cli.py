@@ -119,8 +119,8 @@ def _agrees(cli_run, feedback, tmp_path):
 def test_run_agrees_with_sim_state_feedback(cli_run, tmp_path):
     """Every follower's settle_1cm_s within 20 % of the headless reference's, final error < 1 cm.
 
-    Typically within 10 %.  On this shared 2-core VM, which now and then stalls every process for
-    20-140 ms, a stall during the transient can delay one follower by more (seen: f4 +31 % in one of
+    Typically within 10 %.  On this shared 2-core VM, which now and then stalls every process for tens
+    of ms (bench/bench_timing.py), a stall during the transient can delay one follower by more (seen: f4 +31 % in one of
     five runs), so a disagreeing run is repeated, up to ATTEMPTS runs; every run is printed."""
     _agrees(cli_run, 'state', tmp_path)
 

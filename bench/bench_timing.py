@@ -1,0 +1,98 @@
+"""Timing figures of the machine and of recorded runs (docs/control.md section 6).
+
+    PYTHONPATH=. .venv/bin/python bench/bench_timing.py [--probe 12] [BAG.mcap ...]
+
+(a) Stall probe: a Python loop that sleeps 1 ms, alone, for --probe seconds; prints every gap > 20 ms.
+    On a VM that steals the CPU now and then, these are the stalls every process of a run also sees.
+(b) For each recording: per robot, how long after its sample instant t_k each pose went out (the source
+    timestamp of the Pose2D published just before the odometry stamped t_k), and how many went out a period
+    or more late (those a receiver would date a period late: `nodes.common.measurement_time`); and the
+    counters `late_samples` (sims) and `rejected_misdated` (controllers, observers) from the last
+    /diagnostics of each node.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from nmr_formation.bag import read_bag  # noqa: E402
+
+
+def probe(seconds: float) -> None:
+    t0 = time.monotonic()
+    last, gaps, n = t0, [], 0
+    while time.monotonic() - t0 < seconds:
+        time.sleep(0.001)
+        now = time.monotonic()
+        if now - last > 0.020:
+            gaps.append((now - t0, (now - last) * 1e3))
+        last, n = now, n + 1
+    print(f'(a) stall probe, {seconds:g} s of 1 ms sleeps ({n} wake-ups): {len(gaps)} gaps > 20 ms'
+          + (f', longest {max(g for _, g in gaps):.1f} ms' if gaps else ''))
+    for t, g in gaps[:20]:
+        print(f'      t = {t:6.2f} s: {g:6.1f} ms')
+
+
+def pose_dating(bag: Path) -> None:
+    start, period = None, None
+    pose_pub, odom = {}, {}
+    diag = {}
+    for m in read_bag(bag):
+        if m.topic == '/formation/start':
+            start = m.msg.stamp.sec * 1_000_000_000 + m.msg.stamp.nanosec
+        elif m.topic.endswith('/pose') and m.topic.count('/') == 2:
+            pose_pub.setdefault(m.topic.split('/')[1], []).append(m.publish_time_ns)
+        elif m.topic.endswith('/odom'):
+            st = m.msg.header.stamp.sec * 1_000_000_000 + m.msg.header.stamp.nanosec
+            odom.setdefault(m.topic.split('/')[1], []).append((m.publish_time_ns, st))
+        elif m.topic == '/diagnostics':
+            for s in m.msg.status:
+                diag[s.name] = {kv.key: kv.value for kv in s.values}
+    print(f'(b) {bag}:')
+    if start is None:
+        print('    no /formation/start: not a recorded run')
+        return
+    total = late = 0
+    for robot in sorted(odom):
+        samples = np.array([o for o in odom[robot] if o[1] >= start])
+        pubs = np.array(sorted(pose_pub.get(robot, [])))
+        if not len(samples) or not len(pubs):
+            continue
+        if period is None and len(samples) > 2:
+            period = int(np.median(np.diff(samples[:, 1])))
+        idx = np.searchsorted(pubs, samples[:, 0], side='right') - 1
+        ok = idx >= 0
+        delay = (pubs[idx[ok]] - samples[ok, 1]) * 1e-6          # ms after t_k
+        n_late = int((delay >= period * 1e-6).sum())
+        total, late = total + len(delay), late + n_late
+        print(f'    {robot:8} {len(delay):6d} samples: pose out {np.median(delay):5.2f} ms after t_k (median), '
+              f'p99 {np.percentile(delay, 99):6.2f} ms, max {delay.max():7.1f} ms; a period or more late: {n_late}')
+    if total:
+        print(f'    all: {late} of {total} poses ({100.0 * late / total:.2f} %) a period or more late')
+    for name in sorted(diag):
+        counters = {k: v for k, v in diag[name].items() if k in ('late_samples', 'rejected_misdated')}
+        if counters:
+            print(f'    {name:18} ' + ', '.join(f'{k} {v}' for k, v in counters.items()))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    p.add_argument('bags', nargs='*', type=Path)
+    p.add_argument('--probe', type=float, default=12.0, help='seconds of stall probe (0 = none)')
+    args = p.parse_args(argv)
+    if args.probe > 0:
+        probe(args.probe)
+    for bag in args.bags:
+        pose_dating(bag)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
