@@ -266,7 +266,9 @@ class Stack:
 
     # processes
     def launch(self) -> None:
-        for c in self.children:
+        """Start every child; the recorder first: it has the most endpoints to discover and is the slowest
+        to come up, so starting it first shortens the wait for the whole graph (measured: `bench_stack`)."""
+        for c in sorted(self.children, key=lambda c: c.spec.executable != "recorder"):
             c.start(self.env)
 
     def child(self, fqn: str) -> Child:
@@ -568,8 +570,8 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     stop_reason = None
     with _Signals(lambda: stack) as sig:
         try:
+            stack.ros_init()          # first: its discovery then overlaps the children's start-up
             stack.launch()
-            stack.ros_init()
             stack.wait_ready(ready_timeout, should_stop=lambda: sig.reason is not None)
             ready_s = time.monotonic() - t0
             since_cmd = None if age0 is None else age0 + ready_s

@@ -248,6 +248,11 @@ class CommandHistory:
         while len(self._items) > 1 and self._items[1][0] < ns - self._keep_ns:
             self._items.pop(0)
 
+    def speed_spread(self, a_ns: int, b_ns: int) -> float:
+        """max - min of the commanded v in force at some instant of [a, b]."""
+        vs = [self.command_at(a_ns)[0]] + [v for t, v, _ in self._items if a_ns < t <= b_ns]
+        return max(vs) - min(vs)
+
     def command_at(self, ns: int) -> tuple[float, float]:
         for t, v, w in reversed(self._items):
             if t <= ns:
@@ -309,17 +314,18 @@ MISDATED_FRACTION = 0.5   # of the motion over one sample period (see `misdated`
 MISDATED_FLOOR = 0.002    # m
 
 
-def misdated(pose, predicted, speed: float, period: float) -> bool:
+def misdated(pose, predicted, speed: float, period: float, slack: float = 0.0) -> bool:
     """True if a Pose2D is implausibly far from where the robot was predicted at its date.
 
     A pose published by a sim preempted for more than a period between measuring and publishing is
     dated (by `measurement_time`) j >= 1 periods after its true instant, so it lies about j * speed *
     period behind the prediction; a correctly dated one lies within the prediction's own error (a few
     tenths of a mm at 100 Hz).  The test is |pose - predicted| > MISDATED_FRACTION * speed * period +
-    MISDATED_FLOOR: the floor keeps it quiet at low speed, where a misdating is harmless anyway.
+    MISDATED_FLOOR + slack: the floor keeps it quiet at low speed, where a misdating is harmless anyway, and
+    `slack` is what the predictor knows it may be off by (e.g. a command that took effect a little later).
     """
     d = math.hypot(pose[0] - predicted[0], pose[1] - predicted[1])
-    return d > MISDATED_FRACTION * abs(speed) * period + MISDATED_FLOOR
+    return d > MISDATED_FRACTION * abs(speed) * period + MISDATED_FLOOR + slack
 
 
 def sample_period_ns(rate: float) -> int:
@@ -532,8 +538,9 @@ class ShellNode(Node):
     def accept_pose(self, inp: 'Input', msg, info, timeout: float, predict=None) -> bool:
         """A Pose2D for `inp`: refused and counted when non-finite, else stored with its measurement time.
 
-        With the sims' sample grid known (`pose_rate`) and `predict(t) -> (pose, speed)`, the robot's
-        predicted pose at t from the previous sample and its speed, a pose that is `misdated` is refused
+        With the sims' sample grid known (`pose_rate`) and `predict(t) -> (pose, speed[, slack])`, the
+        robot's predicted pose at t from the previous sample, its speed and the prediction's own error
+        bound, a pose that is `misdated` is refused
         and counted (`rejected_misdated`), unless MAX_MISDATED were refused in a row.
         """
         if not is_finite_pose(msg):
@@ -546,7 +553,8 @@ class ShellNode(Node):
         if (predict is not None and grid is not None and grid[0] is not None and inp.measured is not None
                 and inp.measured >= grid[0] and measured > inp.measured):
             predicted = predict(measured)
-            if predicted is not None and misdated(pose, predicted[0], predicted[1], self.pose_period_ns * 1e-9):
+            if predicted is not None and misdated(pose, predicted[0], predicted[1], self.pose_period_ns * 1e-9,
+                                                  *predicted[2:]):
                 inp.misdated_in_row += 1
                 if inp.misdated_in_row <= MAX_MISDATED:
                     self.health.reject('rejected_misdated', f'ignored a {inp.label} published too late to '

@@ -170,8 +170,15 @@ class FormationControllerNode(ShellNode):
         if inp.value is None or not self.gate.started(self.now()):
             return None
         if inp is self.own:
+            # the sim applies a command some ms after it was sent: a change of v within the interval
+            # (and the period before it) may shift the pose by up to |dv| * period
             v = self.commands.command_at(inp.measured.nanoseconds)[0]
-            return lambda t: (self.commands.advance(inp.value, inp.measured, t), v)
+            period = self.pose_period_ns
+
+            def own_at(t):
+                spread = self.commands.speed_spread(inp.measured.nanoseconds - period, t.nanoseconds)
+                return self.commands.advance(inp.value, inp.measured, t), v, spread * period * 1e-9
+            return own_at
         if self.extended or self.estimate.value is None or self.gate.elapsed(self.now()) < MISDATED_WARMUP:
             return None                      # (the estimate is still converging in the first second)
         v, w = self.estimate.value

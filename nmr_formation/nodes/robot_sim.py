@@ -87,6 +87,7 @@ class RobotSim(ShellNode):
         self.health.count('late_samples', 0)                    # listed in the diagnostics from the start
         self.last_published_k = None
         self.late_ticks = 0
+        self.align_timer = None
         self.pose_pub = self.create_publisher(Pose2D, 'pose', SENSOR_QOS)
         self.odom_pub = self.create_publisher(Odometry, 'odom', SENSOR_QOS)
         self.applied_pub = self.create_publisher(TwistStamped, 'cmd_vel_out', SENSOR_QOS)
@@ -152,22 +153,25 @@ class RobotSim(ShellNode):
         self._align_timer()
 
     def _align_timer(self) -> None:
-        """Re-phase the publish timer to fire just after each sample instant t_k (see the module doc)."""
+        """Re-phase the publish timer to fire just after each sample instant t_k (see the module doc): a
+        one-shot timer at the next t_k replaces it then; until then the old one keeps publishing (before
+        the start: the initial pose, which the other nodes' watchdogs expect)."""
         self.late_ticks = 0
+        if self.align_timer is not None:
+            return                                              # already on its way
         now = self.now()
         start = self.gate.start_time
         k = max(0, -(-(now.nanoseconds - start.nanoseconds) // self.period_ns))    # ceil
         delay = (start.nanoseconds + k * self.period_ns - now.nanoseconds) * 1e-9
-        self._replace_timer(max(delay, 1e-4), self._first_sample)
+        self.align_timer = self.create_timer(max(delay, 1e-4), self._first_sample)
 
     def _first_sample(self) -> None:
-        self._replace_timer(self.period_ns * 1e-9, self._tick)
+        for t in (self.align_timer, self.timer):
+            t.cancel()
+            self.destroy_timer(t)
+        self.align_timer = None
+        self.timer = self.create_timer(self.period_ns * 1e-9, self._tick)
         self._tick()
-
-    def _replace_timer(self, period: float, callback) -> None:
-        old, self.timer = self.timer, self.create_timer(period, callback)
-        old.cancel()
-        self.destroy_timer(old)
 
     def _tick(self) -> None:
         now = self.now()
