@@ -11,8 +11,10 @@
 * item 4, orchestrator faults: SIGINT / SIGTERM / SIGKILL to `nmr-formation run`.
 * item 5, isolation: two `nmr-formation run` at once.
 
-Scenario: config/v_formation.yaml (the fleet's V formation, |v| <= 1.5 m/s, |w| <= 3 rad/s) with short
-durations and the followers starting *in their formation slots* (their desired pose w.r.t. their parent's
+Scenario: config/v_formation.yaml (the fleet's V formation) with twice its actuator limits (FAULT_LIMITS:
+|v| <= 3 m/s, |w| <= 6 rad/s, so that a robot stopped for seconds by a fault catches up within the run; at
+1.5 m/s it closes only 0.5 m/s on a slot moving at ~1 m/s), short durations and the followers starting
+*in their formation slots* (their desired pose w.r.t. their parent's
 initial pose, e(0) = 0): these tests are about faults, so they start from a settled formation (the
 limited transient takes 4-6 s); every fault comes after FAULT_AT s.
 
@@ -55,6 +57,7 @@ from nmr_formation.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / 'config' / 'v_formation.yaml'
+FAULT_LIMITS = {'v_max': 3.0, 'w_max': 6.0}   # twice the fleet file's: a robot stopped for seconds catches up
 FAULT_AT = 3.0               # s of scenario time before the first fault (the formation has settled)
 SLACK = 0.5                  # s beyond a watchdog timeout for the stop to show (SIGSTOP cases)
 STOP_WITHIN = 0.5            # s: robots that depend on a SIGKILLed node stop within this (the issue's figure)
@@ -69,6 +72,7 @@ OK, WARN, ERROR = 0, 1, 2
 def v_formation(rename: dict | None = None) -> dict:
     """config/v_formation.yaml with every follower starting in its formation slot (e(0) = 0); robots renamed."""
     raw = yaml.safe_load(BASE.read_text())
+    raw['limits'] = dict(FAULT_LIMITS)
     offset = float(raw['controller']['offset'])
     poses = {raw['leader']['name']: [float(v) for v in raw['leader']['pose']]}      # degrees
     for f in raw['followers']:                                                       # parents first
