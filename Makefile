@@ -42,6 +42,7 @@ bench: install
 	$(PY) bench/bench_stack.py --feedback both --duration 8
 	$(PY) bench/bench_timing.py out/bench_stack/state/v_formation.mcap out/bench_stack/output/v_formation.mcap
 	$(PY) bench/bench_analysis.py
+	$(PY) bench/profile_controller.py --feedback output --top 15
 	$(PY) bench/bench_agreement.py --scenario config/v_formation.yaml
 	$(PY) bench/bench_agreement.py --scenario config/v_formation_paper.yaml
 
