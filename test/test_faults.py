@@ -59,7 +59,8 @@ ROOT = Path(__file__).resolve().parents[1]
 BASE = ROOT / 'config' / 'v_formation.yaml'
 FAULT_LIMITS = {'v_max': 3.0, 'w_max': 6.0}   # twice the fleet file's: a robot stopped for seconds catches up
 FAULT_AT = 3.0               # s of scenario time before the first fault (the formation has settled)
-SLACK = 0.5                  # s beyond a watchdog timeout for the stop to show (SIGSTOP cases)
+SLACK = 0.75                 # s beyond a watchdog timeout for the stop to show (SIGSTOP cases; a stall of the
+                             # domain, which SIGSTOP can cause, delays the zero commands the recorder sees)
 STOP_WITHIN = 0.5            # s: robots that depend on a SIGKILLed node stop within this (the figure)
 ERR_P90, ERR_MEDIAN = 0.01, 0.005     # m: "keeps formation"
 SLIP = 0.02                  # m/s: a stopped follower still drifts with the paper's slip disturbance (<= 0.011)
