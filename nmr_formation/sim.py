@@ -8,7 +8,6 @@ over the last interval (what the parent's odometry reports at t_k); the new comm
 """
 from __future__ import annotations
 
-import csv
 import json
 import math
 from dataclasses import dataclass

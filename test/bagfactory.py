@@ -77,7 +77,6 @@ def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: 
     t = res.t
     n = len(t)
     rng = np.random.default_rng(seed)
-    names = [r.name for r in scn.robots]
     followers = scn.followers
     output = scn.feedback == 'output'
     run_id = f'factory-{Path(scenario).stem}-{scn.feedback}'

@@ -6,14 +6,12 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 
 from launch_harness import node_processes_of, summary_of_run
 from nmr_formation.bag import bag_info
-from nmr_formation.orchestrator import pid_alive
 from nmr_formation.scenario import load_scenario
 from nmr_formation.sim import simulate
 

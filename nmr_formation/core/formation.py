@@ -22,7 +22,7 @@ keeps s near 0 so the ISM resumes without a reaching phase.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from .kinematics import Limits, wrap
 from .stabilization import sat
