@@ -16,7 +16,7 @@ import yaml
 
 from .core.formation import FormationGains, Geometry
 from .core.graph import FormationGraph, GraphError
-from .core.kinematics import Limits
+from .core.kinematics import Limits, steps_per_period
 from .core.stabilization import StabilizerGains
 from .core.tracking import TrackerGains
 from .core.trajectories import TRAJECTORIES
@@ -330,8 +330,7 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
     if plant_dt > 1.0 / control_rate:
         raise ScenarioError('simulation.plant_dt', f'{plant_dt} s is longer than the control period '
                             f'{1.0 / control_rate:g} s; use a plant step at most the control period')
-    steps = round(1.0 / (publish_rate * plant_dt))
-    if steps < 1 or abs(steps * plant_dt - 1.0 / publish_rate) > 1e-9:
+    if steps_per_period(1.0 / publish_rate, plant_dt) is None:
         raise ScenarioError('simulation.publish_rate', f'the sample period 1/{publish_rate:g} Hz is not a whole '
                             f'number of plant steps of {plant_dt:g} s; choose a rate that divides 1/plant_dt')
     if task == 'formation' and publish_rate < control_rate * (1 - 1e-9):
@@ -376,7 +375,7 @@ def _robots(raw, task, controller):
     if task == 'formation':
         for key in ('robot', 'reference'):
             if key in raw:
-                raise ScenarioError(key, f"belongs to the stabilization/tracking tasks; a formation uses "
+                raise ScenarioError(key, 'belongs to the stabilization/tracking tasks; a formation uses '
                                     'leader and followers')
         if 'leader' not in raw:
             raise ScenarioError('leader', 'missing; a formation needs exactly one leader: '

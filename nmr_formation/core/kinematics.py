@@ -80,6 +80,14 @@ def rk4_step(f, t: float, x: np.ndarray, h: float) -> np.ndarray:
     return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def steps_per_period(period: float, plant_dt: float):
+    """How many plant steps of `plant_dt` make one `period` [s]; None if that is not a whole number (>= 1)."""
+    steps = round(period / plant_dt)
+    if steps < 1 or abs(steps * plant_dt - period) > 1e-9:
+        return None
+    return steps
+
+
 def integrate_held(states: np.ndarray, v: np.ndarray, w: np.ndarray, t0: float, interval: float,
                    dt: float, disturbance=None, disturbed: np.ndarray | None = None) -> np.ndarray:
     """Advance N robots over one hold interval with RK4 sub-steps of (about) `dt`.

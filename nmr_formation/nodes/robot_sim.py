@@ -21,9 +21,9 @@ publishing (tens of ms on a loaded VM) thus still sends a correctly dated sample
 a period; dating it by its publication time instead would make the pose older than its date, which a
 high-gain observer or the controller's time alignment turns into a velocity spike or a false error.
 A timer whose ticks keep coming more than a quarter period after t_k (its first call was late, as at a
-busy start) is re-phased.  Right before publishing, the clock is read again: if half a period has passed since t_k (the process was
-held up), the latest sample is taken instead; a pose still sent a period or more after its t_k (preempted
-inside the publish call) is counted as `late_samples` in the diagnostics.
+busy start) is re-phased.  Right before publishing, the clock is read again: if half a period has passed
+since t_k (the process was held up), the latest sample is taken instead; a pose still sent a period or
+more after its t_k (preempted inside the publish call) is counted as `late_samples` in the diagnostics.
 Before the start it publishes the initial pose, stamped now, at `publish_rate`.
 
 Watchdog: without a cmd_vel for `cmd_timeout` the robot holds v = w = 0 (it
@@ -39,14 +39,15 @@ from geometry_msgs.msg import Pose2D, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.time import Duration, Time
 
-from nmr_formation.core.kinematics import DISTURBANCES, MeasurementNoise, integrate_held, wrap
+from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
+                                           wrap)
 from nmr_formation.nodes.common import (COMMAND_QOS, OK, SENSOR_QOS, WARN, ConfigError, Param, ShellNode,
                                         is_finite_twist, limit_params, limits_from, quaternion_from_yaw,
                                         run_node, sample_period_ns)
 
-MAX_STEPS_PER_CALL = 20000
+MAX_STEPS_PER_CALL = 20000  # plant steps integrated per integrate_held call (bounds memory after a pause)
 PHASE_TOLERANCE = 0.25     # of a period: a publish tick later than this after its t_k is late ...
-PHASE_PATIENCE = 10        # ... and this many late ticks in a row re-align the timer   # plant steps integrated per integrate_held call (bounds memory after a pause)
+PHASE_PATIENCE = 10        # ... and this many late ticks in a row re-align the timer
 
 PARAMS = [
     Param('initial_pose', [0.0, 0.0, 0.0], 'initial pose [x m, y m, theta rad]', length=3),
@@ -79,8 +80,8 @@ class RobotSim(ShellNode):
         self.last_cmd_time: Time | None = None
         self.timed_out = False
         self.period_ns = sample_period_ns(p.publish_rate)
-        self.steps_per_sample = int(round(self.period_ns * 1e-9 / self.plant_dt))
-        if self.steps_per_sample < 1 or abs(self.steps_per_sample * self.plant_dt - self.period_ns * 1e-9) > 1e-9:
+        self.steps_per_sample = steps_per_period(self.period_ns * 1e-9, self.plant_dt)
+        if self.steps_per_sample is None:
             raise ConfigError(f'parameters publish_rate = {p.publish_rate:g} Hz, plant_dt = {self.plant_dt:g} s: '
                               'the sample period must be a whole number of plant steps')
         self.sample = None                                       # (k, state (3,)) at the latest t_k passed
