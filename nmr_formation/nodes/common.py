@@ -26,7 +26,6 @@ time comes from `self.get_clock()`, so `use_sim_time` works.
 from __future__ import annotations
 
 import math
-import os
 import signal
 import sys
 import time
@@ -326,6 +325,12 @@ def misdated(pose, predicted, speed: float, period: float, slack: float = 0.0) -
     """
     d = math.hypot(pose[0] - predicted[0], pose[1] - predicted[1])
     return d > MISDATED_FRACTION * abs(speed) * period + MISDATED_FLOOR + slack
+
+
+def twist_predictor(inp: 'Input', v: float, w: float):
+    """`predict` for `ShellNode.accept_pose`: the robot moved on from its previous sample with (v, w) held."""
+    pose, measured = inp.value, inp.measured
+    return lambda t: (advance_pose(pose, v, w, seconds(t - measured)), v)
 
 
 def sample_period_ns(rate: float) -> int:

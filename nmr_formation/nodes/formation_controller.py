@@ -44,9 +44,9 @@ from rclpy.time import Time
 
 from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry
 from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS, WATCHDOG_PERIOD,
-                                        CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose, all_finite,
-                                        is_finite_odom, limit_params, limits_from, pose_from_odom,
-                                        pose_rate_param, rate_param, run_node, seconds)
+                                        CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
+                                        all_finite, is_finite_odom, limit_params, limits_from, pose_from_odom,
+                                        pose_rate_param, rate_param, run_node, seconds, twist_predictor)
 
 FEEDBACKS = ('state', 'output')
 OBSERVER_TYPES = ('extended', 'parent_velocity')
@@ -164,7 +164,7 @@ class FormationControllerNode(ShellNode):
             self._triggered(inp, self.own.received)
 
     def _predictor(self, inp: Input):
-        """t -> (pose at t, speed) from the previous sample, to refuse a misdated Pose2D
+        """t -> (pose at t, speed[, slack]) from the previous sample, to refuse a misdated Pose2D
         (`ShellNode.accept_pose`): the own robot with the commands sent, the parent with the estimated
         v, w (parent_velocity observer; none with the extended one)."""
         if inp.value is None or not self.gate.started(self.now()):
@@ -181,8 +181,7 @@ class FormationControllerNode(ShellNode):
             return own_at
         if self.extended or self.estimate.value is None or self.gate.elapsed(self.now()) < MISDATED_WARMUP:
             return None                      # (the estimate is still converging in the first second)
-        v, w = self.estimate.value
-        return lambda t: (advance_pose(inp.value, v, w, seconds(t - inp.measured), ALIGN_DT), v)
+        return twist_predictor(inp, *self.estimate.value)
 
     def _triggered(self, inp: Input, now: Time) -> None:
         """A new own measurement: update now if it is due (see the module doc)."""

@@ -34,8 +34,8 @@ from nmr_formation.core.formation import Geometry, input_term, offset_point_erro
 from nmr_formation.core.kinematics import Limits
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
 from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, WATCHDOG_PERIOD, CommandHistory,
-                                        Input, Param, ShellNode, advance_pose, is_finite_twist, measurement_time,
-                                        pose_rate_param, rate_param, run_node, seconds)
+                                        Input, Param, ShellNode, is_finite_twist, measurement_time, pose_rate_param,
+                                        rate_param, run_node, seconds, twist_predictor)
 from nmr_formation.nodes.formation_controller import OBSERVER_TYPES, geometry_params
 from nmr_formation.sim import observer_bounds
 
@@ -111,8 +111,7 @@ class HgoObserverNode(ShellNode):
         refuse a misdated parent pose (`ShellNode.accept_pose`); none for the extended observer."""
         if inp is not self.parent or self.extended or self.samples < WARMUP_SAMPLES or inp.value is None:
             return None
-        v, w = self.estimate
-        return lambda t: (advance_pose(inp.value, v, w, seconds(t - inp.measured)), v)
+        return twist_predictor(inp, *self.estimate)
 
     def _on_cmd(self, msg: Twist, info) -> None:
         if not is_finite_twist(msg):
