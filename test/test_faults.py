@@ -508,7 +508,7 @@ def test_nonfinite_parent_pose_ignored_and_counted(bad_data):
     """f3's controller ignores the NaN parent poses (/f1/odom): keeps formation with finite commands, counts
     them in /diagnostics (rejected_nonfinite; WARN while they come).  f1's controller (own odom) too."""
     s = bad_data
-    a, b, freeze = s.ev['nan_start'], s.ev['nan_end'], s.ev['freeze']
+    a, freeze = s.ev['nan_start'], s.ev['freeze']
     counts = {node: max((int(v['rejected_nonfinite']) for _, v in _statuses_between(s.rec, node, a, freeze)),
                         default=0) for node in ('/f3/controller', '/f1/controller')}
     # reliable, depth 10: a message may be lost to a full queue when a node stalls; not half of them
@@ -611,16 +611,21 @@ def test_dead_leaf_controller_others_keep_formation(state_faults):
         assert window and not still, f'{robot} stood still {len(still)} times after the f4 controller died'
 
 
+def _stopped_by_controller(s, robot: str, fault_ns: int) -> list[tuple]:
+    """The robot whose controller lost an input at the fault: its controller commands v = w = 0, and the
+    robot stops within STOP_WITHIN (its sim's record).  The zero commands are seen by the recorder when
+    they arrive, which a stall of the domain can delay (SLACK).  Returns the controller's statuses since."""
+    zero_cmds_after(s.rec.cmds(robot), fault_ns, s.scn.parent_timeout + SLACK, what=f'{robot} cmd_vel')
+    stops_after(s.rec, robot, fault_ns, STOP_WITHIN, what=robot)
+    return _statuses_between(s.rec, f'/{robot}/controller', fault_ns, s.ev['end'])
+
+
 def test_dead_parent_sim_stops_children(state_faults):
     """SIGKILL of f1/sim: f3's controller sees its parent's odom go stale and commands v = w = 0; f3 stops.
     f1's controller (own odom gone) commands v = w = 0 too; f2 keeps formation."""
     s = state_faults
     kill = s.ev['kill_sim']
-    # the robot stops within STOP_WITHIN (its sim's record); the zero commands that make it stop are seen
-    # by the recorder when they arrive, which a stall of the domain can delay (SLACK)
-    zero_cmds_after(s.rec.cmds('f3'), kill, s.scn.parent_timeout + SLACK, what='f3 cmd_vel')
-    stops_after(s.rec, 'f3', kill, STOP_WITHIN, what='f3')
-    diag = _statuses_between(s.rec, '/f3/controller', kill, s.ev['end'])
+    diag = _stopped_by_controller(s, 'f3', kill)
     assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f1/odom' in st.message
                and int(v['timeouts']) >= 1 for st, v in diag), [(st.message, v) for st, v in diag][-3:]
     zero_cmds_after(s.rec.cmds('f1'), kill, s.scn.parent_timeout + SLACK, what='f1 cmd_vel')
@@ -647,17 +652,11 @@ def observer_fault(tmp_path_factory):
 def test_dead_observer_stops_follower(observer_fault):
     """SIGKILL of /f3/observer: f3's controller loses its estimate, commands v = w = 0, f3 stops.
 
-    Only the stop is judged, not the formation: on this machine the output-feedback stack diverged from the
-    first second in every run (from the formation slots too, while the headless `sim` converges), see the
-    report of this file.
+    Only the stop is judged here; output-feedback formation keeping is test_run_cli's and test_stack's.
     """
     s = observer_fault
     kill = s.ev['kill_observer']
-    # the robot stops within STOP_WITHIN (its sim's record); the zero commands that make it stop are seen
-    # by the recorder when they arrive, which a stall of the domain can delay (SLACK)
-    zero_cmds_after(s.rec.cmds('f3'), kill, s.scn.parent_timeout + SLACK, what='f3 cmd_vel')
-    stops_after(s.rec, 'f3', kill, STOP_WITHIN, what='f3')
-    diag = _statuses_between(s.rec, '/f3/controller', kill, s.ev['end'])
+    diag = _stopped_by_controller(s, 'f3', kill)
     assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f3/observer/' in st.message
                for st, v in diag), [(st.message, v) for st, v in diag][-3:]
     assert not s.rec.statuses('/f3/observer') or max(ns for ns, _, _ in s.rec.statuses('/f3/observer')) < kill
