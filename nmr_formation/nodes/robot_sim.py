@@ -84,7 +84,7 @@ class RobotSim(ShellNode):
         if self.steps_per_sample is None:
             raise ConfigError(f'parameters publish_rate = {p.publish_rate:g} Hz, plant_dt = {self.plant_dt:g} s: '
                               'the sample period must be a whole number of plant steps')
-        self.sample = None                                       # (k, state (3,)) at the latest t_k passed
+        self.sample = None                  # (k, state (3,), (v, w) held up to t_k) at the latest t_k passed
         self.health.count('late_samples', 0)                    # listed in the diagnostics from the start
         self.last_published_k = None
         self.late_ticks = 0
@@ -103,7 +103,7 @@ class RobotSim(ShellNode):
         """Integrate with the held command up to the last whole plant step at or before scenario time t,
         keeping the state at the last sample instant t_k passed."""
         if self.sample is None:
-            self.sample = (0, self.state[0].copy())             # t_0 = the start
+            self.sample = (0, self.state[0].copy(), self.cmd)   # t_0 = the start
         target = int(math.floor(t / self.plant_dt + 1e-9))
         disturbed = np.array([True])
         v, w = np.array([self.cmd[0]]), np.array([self.cmd[1]])
@@ -114,7 +114,7 @@ class RobotSim(ShellNode):
                                         self.plant_dt, self.disturbance, disturbed)
             self.steps += n
             if self.steps % self.steps_per_sample == 0:
-                self.sample = (self.steps // self.steps_per_sample, self.state[0].copy())
+                self.sample = (self.steps // self.steps_per_sample, self.state[0].copy(), self.cmd)
 
     def _watchdog(self, now: Time) -> None:
         """Switch to v = w = 0 at the instant cmd_timeout expires (advancing the plant to it first)."""
@@ -177,7 +177,7 @@ class RobotSim(ShellNode):
     def _tick(self) -> None:
         now = self.now()
         if not self.gate.started(now):
-            self._publish(self.state[0], now)                   # before the start: the initial pose
+            self._publish(self.state[0], self.cmd, now)         # before the start: the initial pose
             return
         if self.health.state == 'waiting_for_start' or self.health.state == 'starting':
             self.health.set(OK, 'running')
@@ -189,7 +189,7 @@ class RobotSim(ShellNode):
         for _ in range(2):
             self._watchdog(now)
             self._advance_to(self.gate.elapsed(now))
-            k, state = self.sample
+            k, state, cmd = self.sample
             if k == self.last_published_k:
                 return                                          # a second tick in one period
             t_k = self.gate.start_time.nanoseconds + k * self.period_ns
@@ -198,7 +198,7 @@ class RobotSim(ShellNode):
                 break                                           # published now, it is dated right
             now = check                   # held up since the clock was read: take the latest sample
         self.last_published_k = k
-        self._publish(state, Time(nanoseconds=t_k, clock_type=now.clock_type))
+        self._publish(state, cmd, Time(nanoseconds=t_k, clock_type=now.clock_type))
         if self.now().nanoseconds - t_k >= self.period_ns:
             # preempted while publishing: receivers may date this pose a period (or more) late
             self.health.count('late_samples')
@@ -211,8 +211,9 @@ class RobotSim(ShellNode):
         out.twist.linear.x, out.twist.angular.z = float(self.cmd[0]), float(self.cmd[1])
         self.applied_pub.publish(out)
 
-    def _publish(self, state, when: Time) -> None:
-        """pose and odom of `state`, the pose at instant `when`."""
+    def _publish(self, state, cmd, when: Time) -> None:
+        """pose and odom of `state`, the pose at instant `when`; odom's twist is `cmd`, the command held up to
+        `when` (not one that arrived between the sample instant and this call)."""
         x, y, th = state
         stamp = when.to_msg()
         mx, my, mth = self.noise.apply((x, y, th))
@@ -224,8 +225,8 @@ class RobotSim(ShellNode):
         odom.pose.pose.position.x = float(x)
         odom.pose.pose.position.y = float(y)
         quaternion_from_yaw(odom.pose.pose.orientation, float(wrap(th)))
-        odom.twist.twist.linear.x = float(self.cmd[0])
-        odom.twist.twist.angular.z = float(self.cmd[1])
+        odom.twist.twist.linear.x = float(cmd[0])
+        odom.twist.twist.angular.z = float(cmd[1])
         self.odom_pub.publish(odom)
 
 
