@@ -652,8 +652,8 @@ def quiet_interrupts() -> None:
     rclpy's handler chains to the Python handler that was installed before `rclpy.init`.  Python's default
     one raises KeyboardInterrupt asynchronously in the main thread, possibly inside executor code that holds
     a lock, after which destroy_node can block for ever; a no-op handler removes that hazard.  Independently
-    of the main thread, the first stop signal also arms `arm_exit_watchdog`: seen here about once in twenty
-    runs, a node that got SIGINT and SIGTERM and still did not exit (the orchestrator had to SIGKILL it).
+    of the main thread, the first stop signal also arms `arm_exit_watchdog`: seen here about once in ten
+    CI runs, a node that got SIGINT and SIGTERM and still did not exit (the orchestrator had to SIGKILL it).
     The signal reaches a watcher thread through `signal.set_wakeup_fd`, which Python's C-level handler
     writes to from the signal itself, whatever the main thread is doing.
     """
@@ -672,18 +672,26 @@ def quiet_interrupts() -> None:
         os.read(read_fd, 1)               # the first stop signal
         arm_exit_watchdog(0, 4.0)         # a clean shutdown takes well under a second
     threading.Thread(target=watch, name='stop-watchdog', daemon=True).start()
-    # If even that does not run (a call that never returns while holding the GIL), the orchestrator sends
-    # SIGQUIT before its SIGKILL: faulthandler's C-level handler writes every thread's Python stack to the
-    # node's log, GIL or not, the evidence for the root cause of such a hang (as a JVM's thread dump).
+    # If even that does not run (the watcher needs the GIL; `_shutdown` arms the native timer itself), the
+    # orchestrator sends SIGQUIT before its SIGKILL: faulthandler's C-level handler writes every thread's
+    # Python stack to the node's log, GIL or not (as a JVM's thread dump).
     import faulthandler
     faulthandler.register(signal.SIGQUIT, file=sys.stderr, all_threads=True, chain=False)
 
 
 def arm_exit_watchdog(code: int, seconds_: float = 3.0) -> None:
-    """Last resort: if the clean-up after spin hangs in the middleware, leave anyway (logged), so that a
-    stopped node never has to be SIGKILLed.  Everything that must be saved is saved before this point."""
+    """Last resort: if the clean-up after spin hangs in the middleware, leave anyway with status `code`, so
+    that a stopped node never has to be SIGKILLed.  Everything that must be saved is saved before this point.
+
+    The timer is native (`nodes.exit_timer`: it fires even while a hung middleware call holds the GIL, and
+    dumps every thread's stack to the log first); a Python timer is the fallback where that is unavailable.
+    """
     import os
     import threading
+
+    from nmr_formation.nodes import exit_timer
+    if exit_timer.arm(seconds_, code):
+        return
 
     def expire():
         sys.stderr.write(f'[WARN] clean-up did not finish within {seconds_:g} s: exiting anyway\n')
@@ -692,6 +700,7 @@ def arm_exit_watchdog(code: int, seconds_: float = 3.0) -> None:
     timer = threading.Timer(seconds_, expire)
     timer.daemon = True
     timer.start()
+
 
 POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.35, 'the pose is stale when older than this [s]: publish '
                            'v = w = 0', min=1e-3)
