@@ -100,16 +100,19 @@ def pick_domain_id(seed: int | None = None) -> int:
     raise StackError('no free ROS domain id in 1..232')
 
 
-# Fast DDS over UDP on loopback only, no shared-memory transport: a node that is frozen (SIGSTOP, a debugger,
-# a hung process) while it holds a lock on a shared-memory port otherwise stalls every participant of the
-# domain, i.e. the whole fleet (seen here: 1.2 s without a single message on any topic).  A user setting
-# wins over this default.
-TRANSPORT_ENV = {'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
+# Fast DDS: user data over UDP on loopback only, never shared memory (nmr_formation/fastdds_loopback.xml).  A
+# node that is frozen (SIGSTOP, a debugger, a hung process) or killed while it holds the lock of a
+# shared-memory port otherwise stalls every participant of the domain for about 1 s, i.e. the whole fleet
+# (seen here: 1.0-1.2 s without a single message on any topic, right at a SIGSTOP).  FASTDDS_BUILTIN_TRANSPORTS
+# =UDPv4 does not do it: with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST rmw_fastrtps registers the shared-memory
+# transport anyway (test_stack checks that no node maps a shared-memory port).  A user's profile wins.
+FASTDDS_PROFILE = str(Path(__file__).resolve().parent / 'fastdds_loopback.xml')
+PROFILE_VARS = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
 
 
 def use_fleet_transport(env) -> None:
-    for key, value in TRANSPORT_ENV.items():
-        env.setdefault(key, value)
+    if not any(env.get(key) for key in PROFILE_VARS):
+        env['FASTRTPS_DEFAULT_PROFILES_FILE'] = FASTDDS_PROFILE
 
 
 def child_env(domain_id: int, base: dict | None = None) -> dict:

@@ -13,7 +13,8 @@ for path in (str(ROOT), str(ROOT / 'test')):
 # Whatever ROS test in this process talks to DDS: only on this machine, never on the shared domain 0.
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.pop('ROS_LOCALHOST_ONLY', None)
-os.environ.setdefault('FASTDDS_BUILTIN_TRANSPORTS', 'UDPv4')     # as the orchestrator's children use
+from nmr_formation.orchestrator import use_fleet_transport  # noqa: E402
+use_fleet_transport(os.environ)                  # the Fast DDS profile the orchestrator's children use
 
 
 @pytest.fixture

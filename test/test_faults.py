@@ -399,16 +399,21 @@ def _signal_node(handle, fqn: str, sig) -> int:
     return now
 
 
+STALL_GAP_NS = 300_000_000     # a gap in the leader's odometry this long is no scheduling hiccup (those are < 0.1 s)
+
+
 def _domain_stalled(rec, ev) -> bool:
-    """True when the whole domain stalled after the first fault: the *leader's* odometry, which no fault
-    touches, fell below half its rate over the 3 s after it.  A known, open defect (README "Faults",
-    issue 5): with the UDP transport a SIGKILLed node can hold every participant up for 1-3 s."""
-    faults = [v for k, v in ev.items() if k != 'end']
-    if not faults:
-        return False
-    t0 = min(faults)
-    n = sum(1 for x in rec.odom('leader') if t0 <= x[0] <= t0 + 3_000_000_000)
-    return n < 0.5 * 3.0 * 100.0
+    """True when the whole domain stalled after a fault: the *leader's* odometry, which no fault touches, has
+    a gap of STALL_GAP_NS or more within the 3 s after one of the fault instants (the events that are
+    instants; `nan_frozen` is a count).  The defect behind it (README "Faults"): Fast DDS's shared-memory
+    transport, where a frozen or killed process can hold every participant up for about 1 s."""
+    faults = [v for k, v in ev.items() if k != 'end' and isinstance(v, int) and v > 10**18]
+    stamps = [x[0] for x in rec.odom('leader')]
+    for t0 in faults:
+        window = [t for t in stamps if t0 - STALL_GAP_NS <= t <= t0 + 3_000_000_000]
+        if len(window) < 2 or max(b - a for a, b in zip(window, window[1:])) >= STALL_GAP_NS:
+            return True
+    return False
 
 
 def _faulted(tmp_path_factory, name: str, feedback: str, script, attempts: int = 2):

@@ -5,6 +5,7 @@ post-shutdown tests (at the end) stop it the way `nmr-formation run` does and lo
 processes and the bag.  Timing is only checked within generous bands: the machine is shared.
 """
 import math
+import os
 import time
 
 import pytest
@@ -62,6 +63,24 @@ def test_followers_publish_their_topics(stack):
         if spec.executable == 'recorder':
             continue
         assert set(spec.publishes) <= set(stack.publications_of(spec.fqn)), spec.fqn
+
+
+def test_no_node_uses_shared_memory_transport(stack):
+    """Every node talks UDP on loopback only (nmr_formation/fastdds_loopback.xml): none maps a Fast DDS
+    shared-memory port, through which a frozen or killed node stalls the whole domain.  This test process
+    (whose node is one of the domain's participants) included."""
+    using = {}
+    for pid in stack.pids + [os.getpid()]:
+        try:
+            with open(f'/proc/{pid}/maps') as fh:
+                ports = {line.split()[-1] for line in fh if '/dev/shm/fastrtps_port' in line}
+        except FileNotFoundError:
+            continue
+        if ports:
+            using[pid] = sorted(ports)
+    example = next(iter(using.values()), [])[:3]
+    assert stack.pids and not using, \
+        f'{len(using)} processes map shared-memory ports, e.g. {example}: {sorted(using)}'
 
 
 def test_rates(stack):
