@@ -39,6 +39,7 @@ test: install
 
 bench: install
 	$(PY) bench/bench_core.py
+	$(PY) bench/bench_executor.py
 	$(PY) bench/bench_stack.py --feedback both --duration 8
 	$(PY) bench/bench_timing.py out/bench_stack/state/v_formation.mcap out/bench_stack/output/v_formation.mcap
 	$(PY) bench/bench_analysis.py

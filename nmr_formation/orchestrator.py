@@ -204,7 +204,7 @@ def stop_processes(children, timeout: float = SHUTDOWN_TIMEOUT, hurry=lambda: Fa
             return
         if sig != signal.SIGINT and log:
             log(f'sending {sig.name} to {", ".join(c.name for c in alive)}')
-        if sig == signal.SIGKILL:         # first a stack dump into their logs (nodes.common.quiet_interrupts)
+        if sig == signal.SIGKILL:         # first a stack dump into their logs (nodes.process.install_stop_handlers)
             for c in alive:
                 c.signal(signal.SIGQUIT)
             time.sleep(0.3)

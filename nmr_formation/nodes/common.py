@@ -17,7 +17,9 @@ same in every node lives in this module:
   (`integrate_held`), so a law sees its robot and the parent at one instant, as in the headless reference.
 * `ShellNode`: a Node that declares the common parameters and owns a Health and a StartGate;
   `SingleRobotNode`: its `pose`-watchdog variant for the stabilizer and the tracker.
-* `run_node(node_cls, args)`: the ros2/examples main; exits 0 on SIGINT and SIGTERM.
+* `subscribe_with_info`: a subscription whose callback gets the message info too, with any executor.
+
+How a node process runs and stops (`run_node`, the executor, signals) is `nmr_formation.nodes.process`.
 
 Every node class takes `**kwargs` through to `rclpy.node.Node`, so nodes can be composed in one process
 (several nodes in one executor, each with its own context, namespace, overrides and remappings).  All
@@ -26,20 +28,15 @@ time comes from `self.get_clock()`, so `use_sim_time` works.
 from __future__ import annotations
 
 import math
-import signal
-import sys
-import time
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose2D, Twist
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -578,128 +575,23 @@ class ShellNode(Node):
         return True
 
 
-def _shutdown(node: Optional[Node], exit_code: int = 0) -> None:
-    """destroy_node + try_shutdown, safe against the KeyboardInterrupt of the signal that ended spin.
+def subscribe_with_info(node: Node, msg_type, topic: str, callback: Callable, qos, **kwargs):
+    """create_subscription for `callback(msg, info)` (info: the rmw message info, with the DDS source
+    timestamp) that works with every executor.
 
-    rclpy's SIGINT handler shuts the context down (spin ends with ExternalShutdownException) and then
-    chains to Python's handler, whose KeyboardInterrupt lands in the main thread a little later, possibly
-    in the middle of this clean-up.  Further SIGINTs are ignored from here on, and an interrupted clean-up
-    is finished.
+    rclpy 7.1's EventsExecutor calls a with-info subscription callback with one argument, the tuple
+    (msg, info), where the other executors pass two; `deliver` takes either.  Its signature binds one
+    argument, so rclpy would classify it as message-only: the subscription's callback type is set
+    explicitly (rclpy's own attribute, read by both executors).
     """
-    armed = False
-    for _ in range(3):
-        try:
-            try:
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
-            except ValueError:            # not the main thread: nothing to ignore
-                pass
-            if node is not None and hasattr(node, 'close'):
-                node.close()              # e.g. the recorder: finalize what it writes first
-            if not armed:
-                arm_exit_watchdog(exit_code)
-                armed = True
-            if node is not None:
-                node.destroy_node()
-            rclpy.try_shutdown()
-            return
-        except KeyboardInterrupt:
-            continue
+    from rclpy.subscription import Subscription
 
-
-def run_node(node_cls, args=None, **kwargs) -> None:
-    """The ros2/examples main: init, create, spin; SIGINT/SIGTERM end it cleanly with status 0.
-
-    A `ConfigError` from the node's constructor is logged and ends the process with status 2.
-    """
-    quiet_interrupts()
-    rclpy.init(args=args)
-    node = None
-    failed = False
-    try:
-        try:
-            node = node_cls(**kwargs)
-            rclpy.spin(node)
-        except ExternalShutdownException:
-            pass
-        except RuntimeError:
-            # rclpy's signal handler shuts the context down asynchronously: a spin that is just building
-            # its wait set (or a callback that is publishing) then fails with RCLError "context is not
-            # valid" instead of ExternalShutdownException (ros2/rclpy#398, ros2/ros2cli#854).  That is
-            # a clean shutdown too; anything else is a real error.  The handler may not have finished
-            # shutting the context down yet (seen as "Unable to convert call argument" from take_message),
-            # so give it a moment before deciding.
-            deadline = time.monotonic() + 0.5
-            while rclpy.ok() and time.monotonic() < deadline:
-                time.sleep(0.02)
-            if rclpy.ok():
-                raise
-        except ConfigError as exc:
-            failed = True
-            rclpy.logging.get_logger(getattr(node_cls, 'DEFAULT_NAME', node_cls.__name__)).fatal(
-                f'cannot start: {exc}')
-    except KeyboardInterrupt:             # SIGINT, wherever it landed
-        pass
-    finally:
-        _shutdown(node, 2 if failed else 0)
-    if failed:
-        sys.exit(2)
-
-
-def quiet_interrupts() -> None:
-    """Let SIGINT/SIGTERM end spin only through rclpy's own handler (ExternalShutdownException), and make
-    sure a stop signal always ends the process.
-
-    rclpy's handler chains to the Python handler that was installed before `rclpy.init`.  Python's default
-    one raises KeyboardInterrupt asynchronously in the main thread, possibly inside executor code that holds
-    a lock, after which destroy_node can block for ever; a no-op handler removes that hazard.  Independently
-    of the main thread, the first stop signal also arms `arm_exit_watchdog`: seen here about once in ten
-    CI runs, a node that got SIGINT and SIGTERM and still did not exit (the orchestrator had to SIGKILL it).
-    The signal reaches a watcher thread through `signal.set_wakeup_fd`, which Python's C-level handler
-    writes to from the signal itself, whatever the main thread is doing.
-    """
-    import os
-    import threading
-    try:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda signum, frame: None)
-        read_fd, write_fd = os.pipe()
-        os.set_blocking(write_fd, False)
-        signal.set_wakeup_fd(write_fd)
-    except ValueError:                    # not the main thread (composed in someone else's process)
-        return
-
-    def watch():
-        os.read(read_fd, 1)               # the first stop signal
-        arm_exit_watchdog(0, 4.0)         # a clean shutdown takes well under a second
-    threading.Thread(target=watch, name='stop-watchdog', daemon=True).start()
-    # If even that does not run (the watcher needs the GIL; `_shutdown` arms the native timer itself), the
-    # orchestrator sends SIGQUIT before its SIGKILL: faulthandler's C-level handler writes every thread's
-    # Python stack to the node's log, GIL or not (as a JVM's thread dump).
-    import faulthandler
-    faulthandler.register(signal.SIGQUIT, file=sys.stderr, all_threads=True, chain=False)
-
-
-def arm_exit_watchdog(code: int, seconds_: float = 3.0) -> None:
-    """Last resort: if the clean-up after spin hangs in the middleware, leave anyway with status `code`, so
-    that a stopped node never has to be SIGKILLed.  Everything that must be saved is saved before this point.
-
-    The timer is native (`nodes.exit_timer`: it fires even while a hung middleware call holds the GIL, and
-    dumps every thread's stack to the log first); a Python timer is the fallback where that is unavailable.
-    """
-    import os
-    import threading
-
-    from nmr_formation.nodes import exit_timer
-    if exit_timer.arm(seconds_, code):
-        return
-
-    def expire():
-        sys.stderr.write(f'[WARN] clean-up did not finish within {seconds_:g} s: exiting anyway\n')
-        sys.stderr.flush()
-        os._exit(code)
-    timer = threading.Timer(seconds_, expire)
-    timer.daemon = True
-    timer.start()
+    def deliver(*args):
+        msg, info = args if len(args) == 2 else args[0]
+        callback(msg, info)
+    sub = node.create_subscription(msg_type, topic, deliver, qos, **kwargs)
+    sub._callback_type = Subscription.CallbackType.WithMessageInfo
+    return sub
 
 
 POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.35, 'the pose is stale when older than this [s]: publish '

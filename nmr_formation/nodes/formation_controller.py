@@ -46,7 +46,9 @@ from nmr_formation.core.formation import LAWS, FormationController, FormationGai
 from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS, WATCHDOG_PERIOD,
                                         CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
                                         all_finite, is_finite_odom, limit_params, limits_from, pose_from_odom,
-                                        pose_rate_param, rate_param, run_node, seconds, twist_predictor)
+                                        pose_rate_param, rate_param, seconds, subscribe_with_info,
+                                        twist_predictor)
+from nmr_formation.nodes.process import run_node
 
 FEEDBACKS = ('state', 'output')
 OBSERVER_TYPES = ('extended', 'parent_velocity')
@@ -142,8 +144,7 @@ class FormationControllerNode(ShellNode):
     def _input(self, label, msg_type, topic, callback, with_info=False) -> Input:
         inp = Input(label, self.resolve_topic_name(topic))
         if with_info:
-            self.create_subscription(msg_type, topic, lambda msg, info, i=inp: callback(i, msg, info),
-                                     SENSOR_QOS)
+            subscribe_with_info(self, msg_type, topic, lambda msg, info, i=inp: callback(i, msg, info), SENSOR_QOS)
         else:
             self.create_subscription(msg_type, topic, lambda msg, i=inp: callback(i, msg), SENSOR_QOS)
         return inp

@@ -34,8 +34,10 @@ from nmr_formation.core.formation import Geometry, input_term, offset_point_erro
 from nmr_formation.core.kinematics import Limits
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
 from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, WATCHDOG_PERIOD, CommandHistory,
-                                        Input, Param, ShellNode, is_finite_twist, measurement_time, pose_rate_param,
-                                        rate_param, run_node, seconds, twist_predictor)
+                                        Input, Param, ShellNode, is_finite_twist, measurement_time,
+                                        pose_rate_param, rate_param, seconds, subscribe_with_info,
+                                        twist_predictor)
+from nmr_formation.nodes.process import run_node
 from nmr_formation.nodes.formation_controller import OBSERVER_TYPES, geometry_params
 from nmr_formation.sim import observer_bounds
 
@@ -98,8 +100,7 @@ class HgoObserverNode(ShellNode):
 
     def _pose_input(self, label: str, topic: str) -> Input:
         inp = Input(label, self.resolve_topic_name(topic))
-        self.create_subscription(Pose2D, topic, lambda msg, info, i=inp: self._on_pose(i, msg, info),
-                                 SENSOR_QOS)
+        subscribe_with_info(self, Pose2D, topic, lambda msg, info, i=inp: self._on_pose(i, msg, info), SENSOR_QOS)
         return inp
 
     def _on_pose(self, inp: Input, msg: Pose2D, info=None) -> None:

@@ -12,7 +12,8 @@ from geometry_msgs.msg import Twist, TwistStamped
 
 from nmr_formation.core.trajectories import TRAJECTORIES, make_trajectory
 from nmr_formation.nodes.common import (COMMAND_QOS, OK, SENSOR_QOS, ConfigError, Param, ShellNode,
-                                        limit_params, limits_from, rate_param, run_node)
+                                        limit_params, limits_from, rate_param)
+from nmr_formation.nodes.process import run_node
 
 PARAMS = [
     Param('trajectory', 'paper_sine', 'reference trajectory', choices=tuple(TRAJECTORIES)),

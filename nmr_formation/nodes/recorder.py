@@ -35,6 +35,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from nmr_formation.bag import BagError, BagWriter, load_message_class, qos_profiles_yaml
+from nmr_formation.nodes.common import subscribe_with_info
 
 DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
@@ -150,9 +151,8 @@ class Recorder(Node):
             self.get_logger().warning(f'not recording {topic}: {err}')
             return
         self.counts[topic] = 0
-        self._recorded[topic] = self.create_subscription(
-            msg_class, topic, functools.partial(self._on_message, topic),
-            request_qos(publishers), raw=True)
+        self._recorded[topic] = subscribe_with_info(
+            self, msg_class, topic, functools.partial(self._on_message, topic), request_qos(publishers), raw=True)
         self.get_logger().info(f'Subscribed to topic {topic} [{type_name}]')
 
     # -- recording
@@ -186,7 +186,7 @@ class Recorder(Node):
 def main(args=None):
     """`ros2 run nmr_formation recorder`: the shared node main (clean exit 0 on SIGINT/SIGTERM); the bag is
     finalized by `close()` before the node is destroyed."""
-    from .common import run_node
+    from nmr_formation.nodes.process import run_node
     run_node(Recorder, args)
 
 

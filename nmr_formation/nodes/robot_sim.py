@@ -43,7 +43,8 @@ from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integ
                                            wrap)
 from nmr_formation.nodes.common import (COMMAND_QOS, OK, SENSOR_QOS, WARN, ConfigError, Param, ShellNode,
                                         is_finite_twist, limit_params, limits_from, quaternion_from_yaw,
-                                        run_node, sample_period_ns)
+                                        sample_period_ns)
+from nmr_formation.nodes.process import run_node
 
 MAX_STEPS_PER_CALL = 20000  # plant steps integrated per integrate_held call (bounds memory after a pause)
 PHASE_TOLERANCE = 0.25     # of a period: a publish tick later than this after its t_k is late ...

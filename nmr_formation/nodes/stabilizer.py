@@ -12,7 +12,8 @@ from geometry_msgs.msg import Vector3Stamped
 from nmr_formation.core.kinematics import wrap
 from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains
 from nmr_formation.nodes.common import (RESET_AFTER_STOP, SENSOR_QOS, ConfigError, Param, SingleRobotNode,
-                                        all_finite, limit_params, limits_from, rate_param, run_node)
+                                        all_finite, limit_params, limits_from, rate_param)
+from nmr_formation.nodes.process import run_node
 
 _D = StabilizerGains()
 

@@ -17,7 +17,8 @@ from nmr_formation.core.kinematics import integrate_held, wrap
 from nmr_formation.core.tracking import SlidingModeTracker, TrackerGains
 from nmr_formation.core.trajectories import TRAJECTORIES
 from nmr_formation.nodes.common import (SENSOR_QOS, Param, SingleRobotNode, all_finite, limit_params,
-                                        limits_from, rate_param, run_node)
+                                        limits_from, rate_param)
+from nmr_formation.nodes.process import run_node
 from nmr_formation.nodes.leader_reference import build_trajectory
 
 REFERENCE_DT = 0.001      # s, RK4 step of the reference unicycle (the plant's default step)

@@ -1,0 +1,156 @@
+"""How a node process runs and ends: its executor, the spin loop, the stop signals and the clean-up.
+
+`run_node(node_cls, args)` is the `main()` of every node executable (as in ros2/examples): init, create
+the node, spin, and on SIGINT or SIGTERM a clean shutdown with exit status 0; status 2 when the node
+refuses its parameters (`ConfigError`), 1 on any other error.
+
+* The executor is rclpy's EventsExecutor where it exists (rclpy.experimental, Jazzy 7.1), else the
+  SingleThreadedExecutor; `NMR_FORMATION_EXECUTOR=single` forces the latter.  bench/bench_executor.py
+  measures why: the SingleThreadedExecutor costs about twice the CPU per message, and an output-feedback V
+  formation is 15 processes at 100 Hz on 2 cores.
+* Stop signals are ours, not rclpy's (`SignalHandlerOptions.NO`): SIGINT/SIGTERM only set a flag that the
+  spin loop reads between two callbacks.  rclpy's own handler shuts the context down asynchronously, in
+  the middle of whatever callback runs, which then fails to publish ("context is invalid",
+  ros2/rclpy#398); the loop never sees that state.
+* The clean-up (`shutdown`): `close()` (what the node must save, e.g. the recorder's bag), then
+  destroy_node and context shutdown, guarded by a native exit timer (`nodes.exit_timer`): about once in
+  ten CI runs destroy_node never returned while holding the GIL, and only a timer that needs no Python
+  ends such a process (with the status it should have, after a stack dump to the log).
+* SIGQUIT makes faulthandler write every thread's stack to the log (the orchestrator sends it before a
+  SIGKILL), whatever holds the GIL.
+"""
+from __future__ import annotations
+
+import faulthandler
+import os
+import signal
+import sys
+import threading
+from typing import Optional
+
+import rclpy
+import rclpy.logging
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+
+from nmr_formation.nodes import exit_timer
+from nmr_formation.nodes.common import ConfigError
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+SPIN_STEP = 0.1           # s: longest wait of one spin_once, i.e. the latest a stop signal is acted upon
+STOP_DEADLINE = 4.0       # s from the first stop signal to the exit, clean-up finished or not
+CLEANUP_DEADLINE = 3.0    # s from the end of close() to the exit, clean-up finished or not
+EXECUTOR_ENV = 'NMR_FORMATION_EXECUTOR'
+
+
+class StopRequest:
+    """Set by SIGINT / SIGTERM; read by the spin loop."""
+
+    def __init__(self):
+        self.signal: Optional[int] = None
+
+    @property
+    def requested(self) -> bool:
+        return self.signal is not None
+
+
+def make_executor(context=None):
+    if os.environ.get(EXECUTOR_ENV, '') != 'single':
+        try:
+            from rclpy.experimental import EventsExecutor
+            return EventsExecutor(context=context)
+        except ImportError:
+            pass
+    from rclpy.executors import SingleThreadedExecutor
+    return SingleThreadedExecutor(context=context)
+
+
+def spin(node: Node, stop: StopRequest) -> None:
+    """Spin `node` until a stop signal (or until its context is shut down by someone else).
+
+    In spin_once steps: rclpy 7.1's EventsExecutor.spin() keeps the GIL while it waits and does not return
+    when the context is shut down (seen here), while its spin_once(timeout) does both right.
+    """
+    executor = make_executor(node.context)
+    executor.add_node(node)
+    while not stop.requested and node.context.ok():
+        executor.spin_once(timeout_sec=SPIN_STEP)
+
+
+def install_stop_handlers() -> StopRequest:
+    """SIGINT/SIGTERM set the StopRequest (and arm the exit deadline); SIGQUIT dumps every stack.
+
+    The deadline is also armed from a watcher thread woken through `signal.set_wakeup_fd` (written by
+    Python's C-level handler from the signal itself), in case the main thread is stuck in a call that
+    released the GIL and so cannot run the Python handler.
+    """
+    stop = StopRequest()
+
+    def on_stop(signum, frame):
+        if stop.signal is None:
+            stop.signal = signum
+            arm_exit_watchdog(0, STOP_DEADLINE)
+    try:
+        for sig in STOP_SIGNALS:
+            signal.signal(sig, on_stop)
+        read_fd, write_fd = os.pipe()
+        os.set_blocking(write_fd, False)
+        signal.set_wakeup_fd(write_fd)
+    except ValueError:                    # not the main thread (composed in someone else's process)
+        return stop
+
+    def watch():
+        os.read(read_fd, 1)               # the first signal
+        arm_exit_watchdog(0, STOP_DEADLINE)
+    threading.Thread(target=watch, name='stop-watchdog', daemon=True).start()
+    faulthandler.register(signal.SIGQUIT, file=sys.stderr, all_threads=True, chain=False)
+    return stop
+
+
+def arm_exit_watchdog(code: int, seconds: float) -> None:
+    """Leave with status `code` in `seconds`, whatever the process is doing then (everything that must be
+    saved is saved before this is armed).  Native where possible (`nodes.exit_timer`), else a Python
+    timer, which a hang that holds the GIL defeats."""
+    if exit_timer.arm(seconds, code):
+        return
+
+    def expire():
+        sys.stderr.write(f'[WARN] clean-up did not finish within {seconds:g} s: exiting anyway\n')
+        sys.stderr.flush()
+        os._exit(code)
+    timer = threading.Timer(seconds, expire)
+    timer.daemon = True
+    timer.start()
+
+
+def shutdown(node: Optional[Node], status: int) -> None:
+    """close() what the node must save, then destroy_node and shut the context down, within
+    CLEANUP_DEADLINE."""
+    try:
+        if node is not None and hasattr(node, 'close'):
+            node.close()
+    finally:
+        arm_exit_watchdog(status, CLEANUP_DEADLINE)
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def run_node(node_cls, args=None, **kwargs) -> None:
+    """The main() of a node executable (see the module doc)."""
+    stop = install_stop_handlers()
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+    status = 1                            # until it ends cleanly
+    try:
+        node = node_cls(**kwargs)
+        spin(node, stop)
+        status = 0
+    except ConfigError as exc:
+        status = 2
+        rclpy.logging.get_logger(getattr(node_cls, 'DEFAULT_NAME', node_cls.__name__)).fatal(
+            f'cannot start: {exc}')
+    finally:
+        shutdown(node, status)
+    if status:
+        sys.exit(status)
