@@ -7,10 +7,22 @@
      while it holds the lock of a shared-memory port holds every participant of the domain up for
      about 1 s (the whole fleet publishes nothing).  Listening only on this UDP locator, no participant
      opens a shared-memory port, so none is ever sent to.  Set FASTRTPS_DEFAULT_PROFILES_FILE (or
-     FASTDDS_DEFAULT_PROFILES_FILE) yourself to use another profile. -->
+     FASTDDS_DEFAULT_PROFILES_FILE) yourself to use another profile.
+
+     Discovery: 20 initial announcements 100 ms apart (Fast DDS: 5) and one every 1 s after (3 s).  With
+     15 processes starting at once on 2 cores, pairs of participants that missed each other in the
+     initial burst otherwise met only at the next 3 s announcement: `nmr-formation run` waits until every
+     node reports its subscriptions matched, which took 3.9-5.5 s in output feedback and 2.6-3.0 s with
+     these settings (4-6 runs each). -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <participant profile_name="nmr_formation_loopback_udp" is_default_profile="true">
     <rtps>
+      <builtin>
+        <discovery_config>
+          <initialAnnouncements><count>20</count><period><sec>0</sec><nanosec>100000000</nanosec></period></initialAnnouncements>
+          <leaseAnnouncement><sec>1</sec></leaseAnnouncement>
+        </discovery_config>
+      </builtin>
       <defaultUnicastLocatorList>
         <locator><udpv4><address>127.0.0.1</address></udpv4></locator>
       </defaultUnicastLocatorList>

@@ -319,6 +319,18 @@ class Stack:
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         self._scenario_pub = self.node.create_publisher(String, SCENARIO_TOPIC, latched)
         self._start_pub = self.node.create_publisher(Header, START_TOPIC, latched)
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from nmr_formation.nodes.common import DIAGNOSTICS_TOPIC, UNMATCHED_KEY
+        self.unmatched = {}               # node FQN -> its last `unmatched_inputs` (nodes.common.ShellNode)
+
+        def on_diagnostics(msg):
+            for status in msg.status:
+                for kv in status.values:
+                    if kv.key == UNMATCHED_KEY:
+                        self.unmatched[status.name] = int(kv.value)
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics,
+                                      QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
 
     def ros_close(self) -> None:
         import rclpy
@@ -348,10 +360,19 @@ class Stack:
                 missing.append(p)
         return missing_nodes, missing
 
-    def wait_ready(self, timeout: float = READY_TIMEOUT, should_stop=lambda: False) -> float:
-        """Block until every node is up and every pair matched; seconds waited.  StackError on failure."""
+    def unconnected(self) -> list[str]:
+        """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription: the
+        DDS-level check behind the graph's (see nodes.common.ShellNode._check_matched).  The recorder does
+        not report; its pairs are the graph's."""
+        return [s.fqn for s in self.specs if s.executable != 'recorder' and self.unmatched.get(s.fqn) != 0]
+
+    def wait_ready(self, timeout: float = READY_TIMEOUT, should_stop=lambda: False, poll=None) -> float:
+        """Block until every node is up, every pair is in the graph and every node reports its subscriptions
+        matched; seconds waited.  StackError on failure.  `poll(seconds)` spins the orchestrator's node
+        (for the diagnostics) where nothing else does."""
         t0 = time.monotonic()
-        missing_nodes, missing = [s.fqn for s in self.specs], self.pairs
+        poll = poll or time.sleep
+        missing_nodes, missing, unconnected = [s.fqn for s in self.specs], self.pairs, []
         while time.monotonic() - t0 < timeout:
             self.check_children()
             if self.any_dead():
@@ -359,10 +380,13 @@ class Stack:
             if should_stop():
                 raise StackError('stopped before the graph was ready')
             missing_nodes, missing = self.graph_status()
-            if not missing_nodes and not missing:
+            unconnected = self.unconnected()
+            if not missing_nodes and not missing and not unconnected:
                 return time.monotonic() - t0
-            time.sleep(0.1)
+            poll(0.05)
         what = []
+        if unconnected:
+            what.append(f'nodes without a matched publisher for every subscription: {", ".join(unconnected)}')
         if missing_nodes:
             what.append(f'nodes not in the graph: {", ".join(missing_nodes)}')
         if missing:
@@ -575,16 +599,17 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
         try:
             stack.ros_init()          # first: its discovery then overlaps the children's start-up
             stack.launch()
-            stack.wait_ready(ready_timeout, should_stop=lambda: sig.reason is not None)
-            ready_s = time.monotonic() - t0
-            since_cmd = None if age0 is None else age0 + ready_s
-            log(f'ready: {len(stack.specs)} nodes up, {len(stack.pairs)} endpoint pairs matched in {ready_s:.2f} s'
-                + (f' ({since_cmd:.2f} s since the command)' if since_cmd is not None else ''))
-            prog = _Progress(stack, progress)
-            stack.start()
             from rclpy.executors import SingleThreadedExecutor
             executor = SingleThreadedExecutor(context=stack.context)
             executor.add_node(stack.node)
+            stack.wait_ready(ready_timeout, should_stop=lambda: sig.reason is not None,
+                             poll=lambda s: executor.spin_once(timeout_sec=s))
+            ready_s = time.monotonic() - t0
+            since_cmd = None if age0 is None else age0 + ready_s
+            log(f'ready: {len(stack.specs)} nodes up and connected, {len(stack.pairs)} endpoint pairs matched in {ready_s:.2f} s'
+                + (f' ({since_cmd:.2f} s since the command)' if since_cmd is not None else ''))
+            prog = _Progress(stack, progress)
+            stack.start()
             end = scenario.duration + END_MARGIN
             while True:
                 executor.spin_once(timeout_sec=POLL)

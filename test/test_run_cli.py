@@ -94,7 +94,7 @@ def _within(t_run, t_ref, tolerance=SETTLE_TOLERANCE):
     return t_run is not None and abs(t_run - t_ref) <= tolerance * t_ref
 
 
-def _state_problems(reference, got):
+def _agreement_problems(reference, got):
     problems = [f"{n}: settle_1cm {got[n]['settle_1cm_s']} s vs headless {ref['settle_1cm_s']:.3f} s"
                 for n, ref in reference.items() if not _within(got[n]['settle_1cm_s'], ref['settle_1cm_s'])]
     return problems + [f"{n}: final error {got[n]['final_error_m']:.3g} m" for n in reference
@@ -105,12 +105,12 @@ ATTEMPTS = 3                 # runs before an agreement test fails (see the docs
 
 
 def _agrees(cli_run, feedback, tmp_path):
-    problems = _state_problems(*_agreement(cli_run, feedback))
+    problems = _agreement_problems(*_agreement(cli_run, feedback))
     for attempt in range(2, ATTEMPTS + 1):
         if not problems:
             break
         print(f'run {attempt - 1} disagrees (' + '; '.join(problems) + f'): run {attempt} of {ATTEMPTS}')
-        problems = _state_problems(*_agreement(cli_run, feedback, out=tmp_path / f'retry{attempt}'))
+        problems = _agreement_problems(*_agreement(cli_run, feedback, out=tmp_path / f'retry{attempt}'))
     assert not problems, '; '.join(problems)
 
 
@@ -123,28 +123,10 @@ def test_run_agrees_with_sim_state_feedback(cli_run, tmp_path):
     _agrees(cli_run, 'state', tmp_path)
 
 
-def test_run_agrees_with_sim_output_feedback(cli_run):
-    """Output feedback (parent-velocity HGO, poses only): every follower converges (reaches 5 % of its
-    initial error), ends within 1 cm and holds the formation: median error over the last second < 5 mm.
+def test_run_agrees_with_sim_output_feedback(cli_run, tmp_path):
+    """Output feedback (parent-velocity HGO, poses only), the same criterion as state feedback: every
+    follower's settle_1cm_s within 20 % of the headless reference's, final error < 1 cm, up to ATTEMPTS runs.
 
-    The 1 cm settle times are printed, not asserted: f1-f3 agree within ~8 %, but f4 (the end of a chain
-    of two, saturated for most of its transient) varies from +3 % to +40 % against the headless reference
-    on this 2-core machine, and failed three runs in a row once (README, "Which scenario runs distributed";
-    the open item of the issue)."""
-    import numpy as np
-    from nmr_formation.analysis import load_run
-    reference, got = _agreement(cli_run, 'output')
-    _, out = cli_run('output')
-    run = load_run(str(out / 'v_formation.mcap'))
-    last = run.t >= run.t[-1] - 1.0
-    problems = [f"{n}: never within 5 %" for n in reference if got[n]['settle_5pct_s'] is None]
-    problems += [f"{n}: final error {got[n]['final_error_m']:.3g} m" for n in reference
-                 if not got[n]['final_error_m'] < 0.01]
-    for n in reference:
-        err = np.hypot(run.columns[f'{n}.e_x'][last], run.columns[f'{n}.e_y'][last])
-        if not np.nanmedian(err) < 0.005:
-            problems.append(f'{n}: median error over the last second {np.nanmedian(err):.4f} m')
-    late = _state_problems(reference, got)
-    if late:
-        print('1 cm agreement (printed, not asserted): ' + '; '.join(late))
-    assert not problems, '; '.join(problems)
+    f4, the end of a chain of two and saturated for most of its transient, is the one that varies: +0.7 %,
+    +3.0 % and +15.3 % in three runs of bench/bench_agreement.py, f1-f3 within 6.1 % (README)."""
+    _agrees(cli_run, 'output', tmp_path)

@@ -390,6 +390,7 @@ class Health:
         self._rejection: Optional[tuple[Time, str]] = None
         self._published_level: Optional[int] = None
         self._logged: set[str] = set()        # counters whose first rejection was logged
+        self.values: dict[str, str] = {}      # further key-values (`set_value`)
         self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self._timer = node.create_timer(1.0, self._periodic)
 
@@ -416,6 +417,12 @@ class Health:
             else:
                 log.info(text)
         self._maybe_publish()
+
+    def set_value(self, key: str, value) -> None:
+        """A key-value of the status; a change is published at once."""
+        if self.values.get(key) != str(value):
+            self.values[key] = str(value)
+            self.publish()
 
     def reject(self, counter: str, what: str) -> None:
         self.counters[counter] = self.counters.get(counter, 0) + 1
@@ -445,6 +452,7 @@ class Health:
     def status(self) -> DiagnosticStatus:
         level, state, message = self._effective()
         values = [KeyValue(key=k, value=str(v)) for k, v in self.counters.items()]
+        values += [KeyValue(key=k, value=v) for k, v in self.values.items()]
         values.append(KeyValue(key='state', value=state))
         return DiagnosticStatus(level=bytes([level]), name=self.name, message=message,
                                 hardware_id=self.robot, values=values)
@@ -514,6 +522,10 @@ COMMON_PARAMS = [
 ]
 
 
+MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher
+UNMATCHED_KEY = 'unmatched_inputs'
+
+
 class ShellNode(Node):
     """Node with the common parameters (`wait_for_start`, `robot`), a Health and a StartGate."""
 
@@ -530,6 +542,18 @@ class ShellNode(Node):
         self.gate = StartGate(self, self.p.wait_for_start, on_start=self.on_start)
         rate = getattr(self.p, 'pose_rate', 0.0)
         self.pose_period_ns = sample_period_ns(rate) if rate > 0.0 else None
+        self._match_timer = self.create_timer(MATCH_CHECK_PERIOD, self._check_matched)
+
+    def _check_matched(self) -> None:
+        """`unmatched_inputs` in the diagnostics: how many of this node's subscriptions have no publisher
+        matched at the DDS level (`get_publisher_count`), until that is 0.  The orchestrator starts a run
+        only when every node reports 0: the ROS graph lists both ends of a topic before the two processes
+        have discovered each other, and then the first samples after the start never arrive (seen: an
+        observer without its parent's poses until 0.3 s after the start, in 4 of 10 runs)."""
+        unmatched = sum(1 for sub in self.subscriptions if sub.get_publisher_count() == 0)
+        self.health.set_value(UNMATCHED_KEY, unmatched)
+        if unmatched == 0:
+            self._match_timer.cancel()
 
     def on_start(self) -> None:
         """Hook: the start instant became known (`self.gate.start_time`, possibly still in the future)."""
