@@ -9,6 +9,9 @@
     or more late (those a receiver would date a period late: `nodes.common.measurement_time`); and the
     counters `late_samples` (sims) and `rejected_misdated` (controllers, observers) from the last
     /diagnostics of each node.
+(c) With --silences: for each recording, the instants at which every robot's odometry fell silent at once
+    for more than --gap seconds (reception times in the bag), i.e. a stall of the whole domain rather than
+    of one node, as Fast DDS's shared-memory transport caused after a SIGSTOP or SIGKILL.
 """
 from __future__ import annotations
 
@@ -82,11 +85,27 @@ def pose_dating(bag: Path) -> None:
             print(f'    {name:18} ' + ', '.join(f'{k} {v}' for k, v in counters.items()))
 
 
+def silences(bag: Path, gap_s: float) -> None:
+    """Intervals longer than gap_s in which no robot's odometry reached the recorder."""
+    times = sorted(m.log_time_ns for m in read_bag(bag, raw=True) if m.topic.endswith('/odom'))
+    start = next((m.msg.stamp.sec * 1_000_000_000 + m.msg.stamp.nanosec
+                  for m in read_bag(bag, ['/formation/start'])), times[0] if times else 0)
+    gaps = [(a, b) for a, b in zip(times, times[1:]) if b - a > gap_s * 1e9]
+    print(f'(c) {bag}: {len(gaps)} whole-fleet odometry silences > {gap_s:g} s'
+          + ''.join(f'\n      t = {(a - start) * 1e-9:7.3f} s: {(b - a) * 1e-9:.3f} s' for a, b in gaps))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('bags', nargs='*', type=Path)
     p.add_argument('--probe', type=float, default=12.0, help='seconds of stall probe (0 = none)')
+    p.add_argument('--silences', action='store_true', help='(c) only: whole-fleet silences in the recordings')
+    p.add_argument('--gap', type=float, default=0.3, help='(c): shortest silence reported [s]')
     args = p.parse_args(argv)
+    if args.silences:
+        for bag in args.bags:
+            silences(bag, args.gap)
+        return 0
     if args.probe > 0:
         probe(args.probe)
     for bag in args.bags:

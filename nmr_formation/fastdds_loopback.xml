@@ -13,7 +13,12 @@
      15 processes starting at once on 2 cores, pairs of participants that missed each other in the
      initial burst otherwise met only at the next 3 s announcement: `nmr-formation run` waits until every
      node reports its subscriptions matched, which took 3.9-5.5 s in output feedback and 2.6-3.0 s with
-     these settings (4-6 runs each). -->
+     these settings (4-6 runs each).
+
+     Writers send a heartbeat every 50 ms (Fast DDS: 3 s).  A sample lost on the way (a full socket
+     buffer while the reader was descheduled) is repaired after the writer's next heartbeat, and only if
+     it is still in the writer's history: 10 samples, 0.1 s at 100 Hz.  With the 3 s default such a sample
+     was lost for good (seen: 2 of 18,785 messages missing from a recording, once in 7 bench runs). -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <participant profile_name="nmr_formation_loopback_udp" is_default_profile="true">
     <rtps>
@@ -28,4 +33,9 @@
       </defaultUnicastLocatorList>
     </rtps>
   </participant>
+  <data_writer profile_name="nmr_formation_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>

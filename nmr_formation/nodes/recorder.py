@@ -15,9 +15,8 @@ Parameters:
   ``^/(rosout|parameter_events)$``; set it to '' to record those too.
 * ``include_hidden`` (bool, false): also record hidden topics (a name part starting with _).
 
-The file is finalized on SIGINT / SIGTERM (both end ``rclpy.spin`` with an
-``ExternalShutdownException`` in Jazzy) and stays readable up to the last ~0.5 s if the
-process is killed outright.
+The file is finalized on SIGINT / SIGTERM (both end the spin loop of ``nodes.process.run_node``, which
+then calls ``close()``) and stays readable up to the last ~0.5 s if the process is killed outright.
 """
 import datetime
 import functools
