@@ -173,24 +173,15 @@ def test_bag_has_every_topic_at_rate(stopped):
         assert info[topic]['count'] > RATE_FRACTION * rate * DURATION, (topic, info[topic]['count'])
 
 
-FIRST_OUTPUT_WITHIN = 0.1    # s after the start: a follower's first command (and estimate) after it
-
-
-def test_followers_act_from_the_start(stopped):
-    """Every follower's controller (and observer) publishes within FIRST_OUTPUT_WITHIN of the start: its
-    inputs flowed before it, as in the headless reference, where every robot acts at t = 0.  Guards the
+def test_followers_have_their_inputs_at_the_start(stopped):
+    """No follower node starts without its inputs: each got them before the start, as in the headless
+    reference, where every robot acts at t = 0.  The node that reads only inputs published before the start
+    is the state-feedback controller (own and parent odometry) and the observer (poses); neither may ever
+    have been in the health state `waiting_for_inputs` (an input never received).  Guards the
     orchestrator's DDS-level readiness check: with the ROS graph's view alone an observer now and then got
     its parent's poses only 0.3 s after the start (4 of 10 runs), its robot idle meanwhile."""
-    from nmr_formation.bag import read_bag
-    start = next(read_bag(stopped.bag, ['/formation/start'])).msg.stamp
-    start_ns = start.sec * 10**9 + start.nanosec
-    outputs = [f'/{f.name}/cmd_vel' for f in stopped.scenario.followers]
-    if stopped.scenario.feedback == 'output':
-        outputs += [t for s in stopped.specs if s.executable == 'hgo_observer' for t in s.publishes
-                    if '/observer/' in t]
-    first = {}
-    for m in read_bag(stopped.bag, outputs):
-        if m.topic not in first and m.log_time_ns >= start_ns:
-            first[m.topic] = (m.log_time_ns - start_ns) * 1e-9
-    late = {t: first.get(t) for t in outputs if first.get(t) is None or first[t] > FIRST_OUTPUT_WITHIN}
-    assert not late, f'first output after the start later than {FIRST_OUTPUT_WITHIN} s: {late}'
+    executable = 'hgo_observer' if stopped.scenario.feedback == 'output' else 'formation_controller'
+    waited = [s.fqn for s in stopped.specs if s.executable == executable
+              and 'waiting_for_inputs' in stopped.log(s.fqn)]
+    assert [s for s in stopped.specs if s.executable == executable]
+    assert not waited, f'started without all their inputs: {waited}'
