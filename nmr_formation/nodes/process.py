@@ -6,8 +6,8 @@ refuses its parameters (`ConfigError`), 1 on any other error.
 
 * The executor is rclpy's EventsExecutor where it exists (rclpy.experimental, Jazzy 7.1), else the
   SingleThreadedExecutor; `NMR_FORMATION_EXECUTOR=single` forces the latter.  bench/bench_executor.py
-  measures why: the SingleThreadedExecutor costs about twice the CPU per message, and an output-feedback V
-  formation is 15 processes at 100 Hz on 2 cores.
+  measures why: the SingleThreadedExecutor costs nearly three times the CPU per received message (288
+  against 103 us here), and an output-feedback V formation is 15 processes at 100 Hz on 2 cores.
 * Stop signals are ours, not rclpy's (`SignalHandlerOptions.NO`): SIGINT/SIGTERM only set a flag that the
   spin loop reads between two callbacks.  rclpy's own handler shuts the context down asynchronously, in
   the middle of whatever callback runs, which then fails to publish ("context is invalid",
