@@ -89,6 +89,10 @@ class StackHandle:
         self._executor = None
         self._thread = None
         self._subs = []
+        # Held by the executor thread around each spin_once: the tests' subscriptions are created and
+        # destroyed only between two, never while that thread builds its wait set (rclpy is not
+        # thread-safe there: "InvalidHandle: cannot use Destroyable because destruction was requested").
+        self.entity_lock = threading.Lock()
 
     # -- ROS helpers (active tests)
     @property
@@ -101,25 +105,29 @@ class StackHandle:
     def subscribe(self, topic: str, msg_type, depth: int = 100) -> Received:
         from rclpy.qos import QoSProfile
         box = Received()
-        self._subs.append(self.node.create_subscription(msg_type, topic, box.add, QoSProfile(depth=depth)))
+        with self.entity_lock:
+            self._subs.append(self.node.create_subscription(msg_type, topic, box.add, QoSProfile(depth=depth)))
         return box
 
     def unsubscribe_all(self) -> None:
         for sub in self._subs:
-            self.node.destroy_subscription(sub)
+            with self.entity_lock:
+                self.node.destroy_subscription(sub)
         self._subs = []
 
     def wait_for_messages(self, topic: str, msg_type, n: int = 1, timeout: float = 30.0) -> list:
         """At least n messages of topic (received from now on), or AssertionError after timeout."""
         from rclpy.qos import QoSProfile
         box = Received()
-        sub = self.node.create_subscription(msg_type, topic, box.add, QoSProfile(depth=max(10, n)))
+        with self.entity_lock:
+            sub = self.node.create_subscription(msg_type, topic, box.add, QoSProfile(depth=max(10, n)))
         try:
             if not box.wait(n, timeout):
                 raise AssertionError(f'{topic}: {len(box.items)} of {n} messages within {timeout:g} s')
             return box.messages
         finally:
-            self.node.destroy_subscription(sub)
+            with self.entity_lock:
+                self.node.destroy_subscription(sub)
 
     def measure_rates(self, topics: dict, window: float = 2.0, timeout: float = 30.0) -> dict:
         """topic -> rate [Hz] over `window` s of reception, all topics measured at once (topics: name -> type)."""
@@ -223,7 +231,7 @@ def launched(scenario, out_dir, feedback=None, duration=None, domain_id=None, st
         from rclpy.executors import SingleThreadedExecutor
         handle._executor = SingleThreadedExecutor(context=stack.context)
         handle._executor.add_node(stack.node)
-        handle._thread = threading.Thread(target=_spin, args=(handle._executor, stack.context, stop),
+        handle._thread = threading.Thread(target=_spin, args=(handle._executor, stack.context, stop, handle.entity_lock),
                                           name='harness-executor', daemon=True)
         handle._thread.start()
         stack.wait_ready(ready_timeout)
@@ -244,14 +252,16 @@ def launched(scenario, out_dir, feedback=None, duration=None, domain_id=None, st
             stack.ros_close()
 
 
-def _spin(executor, context, stop: threading.Event) -> None:
+def _spin(executor, context, stop: threading.Event, lock: threading.Lock) -> None:
     while not stop.is_set() and context.ok():
         try:
-            executor.spin_once(timeout_sec=0.05)
+            with lock:
+                executor.spin_once(timeout_sec=0.05)
         except Exception:             # noqa: BLE001 - context shut down under us
             if not context.ok():
                 return
             raise
+        time.sleep(0.0005)            # let a thread waiting for the lock have it
 
 
 # -- summaries from a bag -------------------------------------------------------------------------------------

@@ -465,7 +465,8 @@ def _bad_data_script(h, ev):
     from nav_msgs.msg import Odometry
 
     from nmr_formation.nodes.common import SENSOR_QOS
-    pub = h.node.create_publisher(Odometry, '/f1/odom', SENSOR_QOS)
+    with h.entity_lock:
+        pub = h.node.create_publisher(Odometry, '/f1/odom', SENSOR_QOS)
     deadline = time.monotonic() + 30.0                 # f1's and f3's controllers and the recorder
     while pub.get_subscription_count() < 3 and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -501,7 +502,8 @@ def _bad_data_script(h, ev):
             ev['thaw'] = _signal_node(h, fqn, signal.SIGCONT)
     _sleep_until(h, FAULT_AT + 10.0)
     ev['end'] = time.time_ns()
-    h.node.destroy_publisher(pub)
+    with h.entity_lock:
+        h.node.destroy_publisher(pub)
 
 
 @pytest.fixture(scope='module')
