@@ -14,7 +14,8 @@ Prints, per feedback mode, from one `nmr-formation run` started as a subprocess 
 (c) messages lost between the publishers and the recording on the reliable topics: per topic, messages with
     a source timestamp inside the run's window counted by an independent raw subscriber in this process
     versus the bag; and the sibling check (pose vs odom of one sim, cmd_vel vs formation/error vs
-    formation/sliding of one controller: published in the same tick, so equal counts when nothing is lost).
+    formation/sliding of one controller: published in the same tick, so equal counts when nothing is lost);
+    and the recorder's own count of the messages DDS reported lost to it (run.json `recording_lost`).
 Also the CPU time of every node process over the run (from /proc, just before the stop).
 """
 from __future__ import annotations
@@ -318,6 +319,7 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
     return {'feedback': feedback, 'rc': proc.returncode, 'output': text, 'ready_external_s': ready_ext,
             'ready_internal_s': run['ready_since_command_s'], 'ready_orchestrator_s': run['ready_s'],
             'rtt': list(observer.rtts), 'latency': lat, 'loss_rows': rows, 'siblings': siblings, 'cpu': cpu,
+            'recorder_lost': run.get('recording_lost'),
             'bag_counts': {t: v['count'] for t, v in bag_info(bag).items()}, 'duration': duration}
 
 
@@ -383,6 +385,7 @@ def report(r: dict) -> None:
     for t, a, b in lost[:10]:
         print(f'      {t}: subscriber {a}, bag {b} (bag - subscriber = {b - a:+d})')
     print(f"    sibling check (same-tick topics): {'all equal' if not r['siblings'] else r['siblings']}")
+    print(f"    reported lost to the recorder by DDS (message_lost events, whole run): {r['recorder_lost']}")
     cpu = dict(r['cpu'])
     window = cpu.pop('_window_s', None)
     if cpu and window:

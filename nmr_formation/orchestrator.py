@@ -650,7 +650,10 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     for name, rc in bad.items():
         log(f'error: node {name} exited with code {rc} (log: {stack.child(name).log_path})')
     ok = completed and not stack.failures and not bad
-    _write_run_json(stack, out_dir, ready_s, since_cmd, stop_reason, codes, ok)
+    lost = recorder_lost(stack)
+    if lost is not None:
+        log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
+    _write_run_json(stack, out_dir, ready_s, since_cmd, stop_reason, codes, ok, lost)
     if stack.start_ns is not None and ran_s is not None and ran_s <= 0.0:
         log('stopped before the start instant: the bag holds no motion, so there is no summary or analysis')
     elif stack.start_ns is not None:
@@ -659,10 +662,22 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     return 0 if ok else 1
 
 
-def _write_run_json(stack: Stack, out_dir: Path, ready_s, since_cmd, stop_reason, codes, ok) -> None:
+def recorder_lost(stack: Stack) -> str | None:
+    """The recorder's final count of messages lost on the way to it ('none', or 'N (topic: n, ...)'), from
+    its log's 'Finalized ...; lost: ...' line; None when it wrote none (killed, or not recording)."""
+    for c in stack.children:
+        if c.spec.executable == 'recorder' and c.log_path.exists():
+            lines = [ln for ln in c.log_path.read_text(errors='replace').splitlines() if 'Finalized ' in ln]
+            if lines and '; lost: ' in lines[-1]:
+                return lines[-1].split('; lost: ', 1)[1].strip()
+    return None
+
+
+def _write_run_json(stack: Stack, out_dir: Path, ready_s, since_cmd, stop_reason, codes, ok,
+                    lost: str | None = None) -> None:
     info = {'run_id': stack.run_id, 'domain_id': stack.domain_id, 'start_ns': stack.start_ns,
             'ready_s': ready_s, 'ready_since_command_s': since_cmd, 'stop_reason': stop_reason,
             'bag': str(stack.bag) if stack.bag else None, 'ok': ok, 'exit_codes': codes,
             'failures': stack.failures, 'restarts': {c.name: c.restarts for c in stack.children if c.restarts},
-            'commands': {s.fqn: s.cmd for s in stack.specs}}
+            'recording_lost': lost, 'commands': {s.fqn: s.cmd for s in stack.specs}}
     (out_dir / 'run.json').write_text(json.dumps(info, indent=2) + '\n')

@@ -494,6 +494,69 @@ def test_recorder_killed_keeps_all_but_last_second(processes, tmp_path):
     assert stop(publisher, signal.SIGINT)[0] == 0
 
 
+BURST_PUBLISHER = '''
+import sys, time
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+rclpy.init()
+node = rclpy.create_node('burst_publisher')
+# reliable with a one-sample history: a sample the reader has not acknowledged when the next one is
+# written is gone for good (DDS tells the reader with a GAP)
+pub = node.create_publisher(String, '/burst', QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+while pub.get_subscription_count() == 0:
+    time.sleep(0.05)
+print('matched', flush=True)
+sys.stdin.readline()               # the test froze the recorder
+for _ in range(int(sys.argv[1])):
+    pub.publish(String(data='x' * 4000))
+    time.sleep(0.0005)
+print('published', flush=True)
+time.sleep(2.0)                    # heartbeats: the reader learns what it missed
+node.destroy_node()
+rclpy.try_shutdown()
+'''
+
+
+def test_recorder_reports_lost_messages(tmp_path):
+    """A recorder frozen (SIGSTOP) while a reliable depth-1 writer sends 8 MB misses messages; DDS reports
+    them (message_lost) and the recorder logs each loss and totals them per topic in its final line."""
+    script = tmp_path / 'burst_publisher.py'
+    script.write_text(BURST_PUBLISHER)
+    bag, burst = tmp_path / 'burst.mcap', 2000
+    recorder = subprocess.Popen([sys.executable, '-m', 'nmr_formation.nodes.recorder', '--ros-args',
+                                 '-p', f'output:={bag}'], cwd=str(REPO), env=ros_env(),
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    publisher = subprocess.Popen([sys.executable, str(script), str(burst)], cwd=str(REPO), env=ros_env(),
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert publisher.stdout.readline().strip() == 'matched'
+        recorder.send_signal(signal.SIGSTOP)
+        publisher.stdin.write('go\n')
+        publisher.stdin.flush()
+        assert publisher.stdout.readline().strip() == 'published'
+        recorder.send_signal(signal.SIGCONT)
+        assert publisher.wait(timeout=30) == 0
+        code, output = stop(recorder, signal.SIGINT)
+    finally:
+        for proc in (recorder, publisher):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)
+                proc.kill()
+                proc.communicate(timeout=10)
+    assert code == 0, output
+    final = [line for line in output.splitlines() if 'Finalized' in line]
+    assert final and '; lost: ' in final[-1], output
+    lost_text = final[-1].split('; lost: ', 1)[1]
+    assert lost_text != 'none' and '/burst: ' in lost_text, output
+    lost = int(lost_text.split()[0])
+    assert 'message(s) lost before they reached the recorder' in output
+    recorded = bag_count(bag, '/burst')
+    assert lost > 0 and recorded + lost <= burst, (recorded, lost)
+    print(f'[lost] recorded {recorded}, reported lost {lost}, of {burst}')
+
+
 def test_recorder_topic_selection(tmp_path):
     """In one process: the topics list, the default exclude and include_hidden."""
     import rclpy

@@ -748,6 +748,14 @@ def test_run_respawn_rejoins(cli):
     zero = next(a[0] for a in applied if a[0] > kill and _still(a))
     resumed = next((a[0] for a in applied if a[0] > zero and not _still(a)), None)
     assert resumed is not None, 'f4 never moved again after the respawn'
+    # The first odometry sample that shows motion again bounds the resumption too: a recording that missed
+    # the cmd_vel_out of the first command after the respawn (reported in run.json's recording_lost)
+    # would otherwise date it at the next one and count the motion in between as motion after the stop.
+    moving_odom = next((o[0] for o in rec.odom('f4') if o[0] > zero and not _still(o)), None)
+    if moving_odom is not None and moving_odom < resumed:
+        print(f"[respawn] f4's odometry moves at t = {rec.t(moving_odom):.3f} s, before the first recorded "
+              f"non-zero cmd_vel_out at t = {rec.t(resumed):.3f} s; recording_lost: {info.get('recording_lost')}")
+        resumed = moving_odom
     stopped = stops_after(rec, 'f4', kill, STOP_WITHIN, until_ns=resumed - 1, what='f4')
     end = rec.start_ns + int(duration * 1e9)
     problems = keeps_formation(rec, ['f4'], end - int(1.5e9), end)

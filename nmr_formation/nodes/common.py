@@ -6,8 +6,9 @@ same in every node lives in this module:
 
 * `Param` / `declare_parameters`: parameters with descriptors (description, range, explicit type,
   read-only since the nodes read them once at start-up); a malformed value raises `ConfigError`.
-* QoS profiles of docs/interfaces.md: `SENSOR_QOS` (sensor and command topics), `LATCHED_QOS`
-  (`/formation/*`), `DIAGNOSTICS_QOS`.
+* QoS profiles of docs/interfaces.md: `SENSOR_QOS` (subscriptions to sensor and command topics),
+  `PUBLISHER_QOS` (their publishers: the same with a deeper history), `LATCHED_QOS` (`/formation/*`),
+  `DIAGNOSTICS_QOS`.
 * `Health`: one DiagnosticStatus on `/diagnostics` at 1 Hz and on every change of level, with the
   counters `rejected_nonfinite`, `rejected_stale`, `timeouts` and the `state`.
 * `StartGate`: the start protocol (`/formation/start`, `wait_for_start`).
@@ -49,7 +50,15 @@ from nmr_formation.core.kinematics import Limits, integrate_held
 SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 COMMAND_QOS = SENSOR_QOS
-DIAGNOSTICS_QOS = SENSOR_QOS
+# A reliable writer can resend a sample that a reader missed (a datagram dropped on a full socket buffer
+# while the reader's process was descheduled) only while the sample is still in its history; with
+# KEEP_LAST 10 at 100 Hz that is 0.1 s, about one 50 ms heartbeat and the reader's answer on the loaded
+# 2-core machine, and a recording then missed a message now and then.  100 samples hold 1 s.  Readers
+# keep depth 10: a controller wants the latest sample, not a 1 s backlog after a hiccup.
+PUBLISHER_DEPTH = 100
+PUBLISHER_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=PUBLISHER_DEPTH,
+                           reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+DIAGNOSTICS_QOS = PUBLISHER_QOS
 LATCHED_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -636,7 +645,7 @@ class SingleRobotNode(ShellNode):
         self.pose_timeout = self.p.pose_timeout
         self.pose = Input('pose', self.resolve_topic_name('pose'))
         self.create_subscription(Pose2D, 'pose', self._on_pose, SENSOR_QOS)
-        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
+        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
         self.commands = CommandHistory()
         self.stopped_since: Optional[Time] = None
 

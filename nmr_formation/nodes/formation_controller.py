@@ -43,7 +43,7 @@ from nav_msgs.msg import Odometry
 from rclpy.time import Time
 
 from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry
-from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, RESET_AFTER_STOP, SENSOR_QOS, WATCHDOG_PERIOD,
+from nmr_formation.nodes.common import (ERROR, OK, RESET_AFTER_STOP, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD,
                                         CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
                                         all_finite, is_finite_odom, limit_params, limits_from, pose_from_odom,
                                         pose_rate_param, rate_param, seconds, subscribe_with_info,
@@ -126,9 +126,9 @@ class FormationControllerNode(ShellNode):
             self.estimate = None
             self.inputs = [self.own, self.parent]
 
-        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
-        self.error_pub = self.create_publisher(Vector3Stamped, 'formation/error', SENSOR_QOS)
-        self.sliding_pub = self.create_publisher(Vector3Stamped, 'formation/sliding', SENSOR_QOS)
+        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
+        self.error_pub = self.create_publisher(Vector3Stamped, 'formation/error', PUBLISHER_QOS)
+        self.sliding_pub = self.create_publisher(Vector3Stamped, 'formation/sliding', PUBLISHER_QOS)
         self.stopped_since = None
         self.commands = CommandHistory()     # what this node sent its robot, to move its own pose in time
         self.last_used = None                # measurement stamp of the own input the last update used

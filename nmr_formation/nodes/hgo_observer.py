@@ -33,7 +33,7 @@ from rclpy.time import Duration
 from nmr_formation.core.formation import Geometry, input_term, offset_point_error
 from nmr_formation.core.kinematics import Limits
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
-from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, SENSOR_QOS, WATCHDOG_PERIOD, CommandHistory,
+from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD, CommandHistory,
                                         Input, Param, ShellNode, is_finite_twist, measurement_time,
                                         pose_rate_param, rate_param, seconds, subscribe_with_info,
                                         twist_predictor)
@@ -82,9 +82,9 @@ class HgoObserverNode(ShellNode):
         self.commands = CommandHistory()       # the own cmd_vel, by publication time
         if self.extended:
             self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
-            self.pub = self.create_publisher(Vector3Stamped, 'observer/disturbance', SENSOR_QOS)
+            self.pub = self.create_publisher(Vector3Stamped, 'observer/disturbance', PUBLISHER_QOS)
         else:
-            self.pub = self.create_publisher(TwistStamped, 'observer/parent_velocity', SENSOR_QOS)
+            self.pub = self.create_publisher(TwistStamped, 'observer/parent_velocity', PUBLISHER_QOS)
         self.stopped = False
         self.last_sample = None                # publish instant of the parent pose of the last update
         self.samples = 0                       # steps since the observer was (re)started

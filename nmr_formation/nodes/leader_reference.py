@@ -11,7 +11,7 @@ import json
 from geometry_msgs.msg import Twist, TwistStamped
 
 from nmr_formation.core.trajectories import TRAJECTORIES, make_trajectory
-from nmr_formation.nodes.common import (COMMAND_QOS, OK, SENSOR_QOS, ConfigError, Param, ShellNode,
+from nmr_formation.nodes.common import (OK, PUBLISHER_QOS, ConfigError, Param, ShellNode,
                                         limit_params, limits_from, rate_param)
 from nmr_formation.nodes.process import run_node
 
@@ -48,8 +48,8 @@ class LeaderReference(ShellNode):
         p = self.p
         self.trajectory = build_trajectory(p.trajectory, p.trajectory_params)
         self.limits = limits_from(p.v_max, p.w_max)
-        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', COMMAND_QOS)
-        self.ref_pub = self.create_publisher(TwistStamped, 'reference', SENSOR_QOS)
+        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
+        self.ref_pub = self.create_publisher(TwistStamped, 'reference', PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         self.get_logger().info(f'trajectory {p.trajectory} {p.trajectory_params} at {p.rate:g} Hz')
 

@@ -15,6 +15,10 @@ Parameters:
   ``^/(rosout|parameter_events)$``; set it to '' to record those too.
 * ``include_hidden`` (bool, false): also record hidden topics (a name part starting with _).
 
+Messages that DDS reports lost to a subscription (a reliable writer that had to drop a sample before this
+reader acknowledged it; a best-effort gap) are counted per topic (``lost``), logged as a warning as they
+happen and totalled in the final log line, so that a recording with a hole says so.
+
 The file is finalized on SIGINT / SIGTERM (both end the spin loop of ``nodes.process.run_node``, which
 then calls ``close()``) and stays readable up to the last ~0.5 s if the process is killed outright.
 """
@@ -27,6 +31,7 @@ import time
 import rclpy
 import rclpy.logging
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -80,6 +85,7 @@ class Recorder(Node):
         self._exclude = re.compile(exclude) if exclude else None
         self._include_hidden = bool(self.get_parameter('include_hidden').value)
         self.counts = {}
+        self.lost = {}  # topic -> messages DDS reported lost to its subscription
         self._recorded = {}  # topic -> subscription
         self._skipped = set()  # topics that cannot be recorded
         self._bag = self._open_bag(self.output)
@@ -150,8 +156,10 @@ class Recorder(Node):
             self.get_logger().warning(f'not recording {topic}: {err}')
             return
         self.counts[topic] = 0
+        events = SubscriptionEventCallbacks(message_lost=functools.partial(self._on_lost, topic))
         self._recorded[topic] = subscribe_with_info(
-            self, msg_class, topic, functools.partial(self._on_message, topic), request_qos(publishers), raw=True)
+            self, msg_class, topic, functools.partial(self._on_message, topic), request_qos(publishers), raw=True,
+            event_callbacks=events)
         self.get_logger().info(f'Subscribed to topic {topic} [{type_name}]')
 
     # -- recording
@@ -161,6 +169,18 @@ class Recorder(Node):
         publish_ns = info.get('source_timestamp') or log_ns
         self._bag.write(topic, data, log_ns, publish_ns)
         self.counts[topic] += 1
+
+    def _on_lost(self, topic: str, status) -> None:
+        self.lost[topic] = status.total_count
+        self.get_logger().warning(f'{topic}: {status.total_count_change} message(s) lost before they reached '
+                                  f'the recorder ({status.total_count} in all)')
+
+    def lost_summary(self) -> str:
+        """'none' or 'N (topic: n, ...)' of the messages reported lost."""
+        lost = {t: n for t, n in sorted(self.lost.items()) if n}
+        if not lost:
+            return 'none'
+        return f"{sum(lost.values())} ({', '.join(f'{t}: {n}' for t, n in lost.items())})"
 
     def close(self) -> None:
         """Stop recording and finalize the bag (summary, metadata); idempotent."""
@@ -179,7 +199,7 @@ class Recorder(Node):
         if not self.context.ok():
             logger = rclpy.logging.get_logger(f'{logger.name}.close')
         logger.info(f'Finalized {self.output}: {sum(self.counts.values())} messages '
-                    f'on {len(self.counts)} topics')
+                    f'on {len(self.counts)} topics; lost: {self.lost_summary()}')
 
 
 def main(args=None):

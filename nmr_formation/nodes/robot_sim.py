@@ -41,7 +41,7 @@ from rclpy.time import Duration, Time
 
 from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
                                            wrap)
-from nmr_formation.nodes.common import (COMMAND_QOS, OK, SENSOR_QOS, WARN, ConfigError, Param, ShellNode,
+from nmr_formation.nodes.common import (COMMAND_QOS, OK, PUBLISHER_QOS, WARN, ConfigError, Param, ShellNode,
                                         is_finite_twist, limit_params, limits_from, quaternion_from_yaw,
                                         sample_period_ns)
 from nmr_formation.nodes.process import run_node
@@ -90,9 +90,9 @@ class RobotSim(ShellNode):
         self.last_published_k = None
         self.late_ticks = 0
         self.align_timer = None
-        self.pose_pub = self.create_publisher(Pose2D, 'pose', SENSOR_QOS)
-        self.odom_pub = self.create_publisher(Odometry, 'odom', SENSOR_QOS)
-        self.applied_pub = self.create_publisher(TwistStamped, 'cmd_vel_out', SENSOR_QOS)
+        self.pose_pub = self.create_publisher(Pose2D, 'pose', PUBLISHER_QOS)
+        self.odom_pub = self.create_publisher(Odometry, 'odom', PUBLISHER_QOS)
+        self.applied_pub = self.create_publisher(TwistStamped, 'cmd_vel_out', PUBLISHER_QOS)
         self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
         self.timer = self.create_timer(1.0 / p.publish_rate, self._tick)
         self.get_logger().info(

@@ -11,7 +11,7 @@ from geometry_msgs.msg import Vector3Stamped
 
 from nmr_formation.core.kinematics import wrap
 from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains
-from nmr_formation.nodes.common import (RESET_AFTER_STOP, SENSOR_QOS, ConfigError, Param, SingleRobotNode,
+from nmr_formation.nodes.common import (RESET_AFTER_STOP, PUBLISHER_QOS, ConfigError, Param, SingleRobotNode,
                                         all_finite, limit_params, limits_from, rate_param)
 from nmr_formation.nodes.process import run_node
 
@@ -39,7 +39,7 @@ class StabilizerNode(SingleRobotNode):
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         self.limits = limits_from(p.v_max, p.w_max)
-        self.error_pub = self.create_publisher(Vector3Stamped, 'stabilizer/error', SENSOR_QOS)
+        self.error_pub = self.create_publisher(Vector3Stamped, 'stabilizer/error', PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         self.get_logger().info(f'chained-form SMC to the origin at {p.rate:g} Hz')
 

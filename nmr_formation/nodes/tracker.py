@@ -16,7 +16,7 @@ from geometry_msgs.msg import Pose2D, Vector3Stamped
 from nmr_formation.core.kinematics import integrate_held, wrap
 from nmr_formation.core.tracking import SlidingModeTracker, TrackerGains
 from nmr_formation.core.trajectories import TRAJECTORIES
-from nmr_formation.nodes.common import (SENSOR_QOS, Param, SingleRobotNode, all_finite, limit_params,
+from nmr_formation.nodes.common import (PUBLISHER_QOS, Param, SingleRobotNode, all_finite, limit_params,
                                         limits_from, rate_param)
 from nmr_formation.nodes.process import run_node
 from nmr_formation.nodes.leader_reference import build_trajectory
@@ -51,9 +51,9 @@ class TrackerNode(SingleRobotNode):
         self.ref_t = 0.0                                               # scenario time of ref_state
         ref0 = self.trajectory(0.0)
         self.ref_cmd = (ref0.v, ref0.w)                                # (v_r, w_r) held since ref_t
-        self.ref_pub = self.create_publisher(Pose2D, 'reference/pose', SENSOR_QOS)
-        self.error_pub = self.create_publisher(Vector3Stamped, 'tracking/error', SENSOR_QOS)
-        self.sliding_pub = self.create_publisher(Vector3Stamped, 'tracking/sliding', SENSOR_QOS)
+        self.ref_pub = self.create_publisher(Pose2D, 'reference/pose', PUBLISHER_QOS)
+        self.error_pub = self.create_publisher(Vector3Stamped, 'tracking/error', PUBLISHER_QOS)
+        self.sliding_pub = self.create_publisher(Vector3Stamped, 'tracking/sliding', PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         self.get_logger().info(f'sliding-mode tracker of a {p.trajectory} reference at {p.rate:g} Hz')
 
