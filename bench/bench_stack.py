@@ -9,8 +9,11 @@ Prints, per feedback mode, from one `nmr-formation run` started as a subprocess 
 (b) pose -> controller -> cmd_vel -> applied latency, per follower, median and p90 over the run, from the
     recording (see `latency`): from the publication of the own measurement to the instant the sim applied
     the command it produced (and, separately, from the sample instant t_k);
-    compared with a bare rclpy round trip measured during the same run: this process pings (std_msgs/Header)
-    a second process that echoes it back, both at 50 Hz.
+    compared with a bare rclpy round trip measured during the same run, from 'ready' to the end: a ping
+    process publishes std_msgs/Header at 50 Hz, a pong process echoes it back (both spin rclpy's default
+    executor and do nothing else).  Until session 4 the ping side ran in this process, among the counting
+    subscriptions below; it has a process of its own so that the baseline does not depend on the bench's
+    own work.
 (c) messages lost between the publishers and the recording on the reliable topics: per topic, messages with
     a source timestamp inside the run's window counted by an independent raw subscriber in this process
     versus the bag; and the sibling check (pose vs odom of one sim, cmd_vel vs formation/error vs
@@ -80,23 +83,53 @@ def pong_main() -> None:
         rclpy.try_shutdown()
 
 
+def ping_main(out_path: str) -> None:
+    """The ping side, in a process of its own: a Header stamped now at PING_RATE to /bench/ping; on each
+    echo, (send time ns, round trip s); written to out_path as JSON at SIGINT."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.qos import QoSProfile
+    from std_msgs.msg import Header
+    rclpy.init()
+    node = rclpy.create_node('bench_ping')
+    rtts = []
+    pub = node.create_publisher(Header, '/bench/ping', QoSProfile(depth=10))
+
+    def ping():
+        msg = Header()
+        msg.stamp = node.get_clock().now().to_msg()
+        pub.publish(msg)
+
+    def on_pong(msg):
+        sent = _ns(msg.stamp)
+        rtts.append((sent, (node.get_clock().now().nanoseconds - sent) * 1e-9))
+    node.create_subscription(Header, '/bench/pong', on_pong, QoSProfile(depth=10))
+    node.create_timer(1.0 / PING_RATE, ping)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        Path(out_path).write_text(json.dumps(rtts))
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
 # -- the observing node in this process ---------------------------------------------------------------------
 
 class Observer:
-    """Raw counting subscriptions on the recorded topics, and the ping side of the ping-pong."""
+    """Raw counting subscriptions on the recorded topics (thousands of messages a second: this process is
+    busy, which is why the ping side of the round trip is a process of its own)."""
 
     def __init__(self, domain_id: int, topics: dict, count: bool):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
-        from std_msgs.msg import Header
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node('bench', context=self.context)
         self.stamps = defaultdict(list)            # topic -> source timestamps (ns)
-        self.rtts = []
-        self.pinging = False
         self._subs = []
         if count:
             from nmr_formation.bag import load_message_class
@@ -106,9 +139,6 @@ class Observer:
                                  durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
                 self._subs.append(self.node.create_subscription(
                     load_message_class(type_name), topic, self._counter(topic), qos, raw=True))
-        self._ping_pub = self.node.create_publisher(Header, '/bench/ping', QoSProfile(depth=10))
-        self.node.create_subscription(Header, '/bench/pong', self._on_pong, QoSProfile(depth=10))
-        self.node.create_timer(1.0 / PING_RATE, self._ping)
         self._executor = SingleThreadedExecutor(context=self.context)
         self._executor.add_node(self.node)
         self._stop = threading.Event()
@@ -121,16 +151,6 @@ class Observer:
         def cb(data, info):
             stamps.append(info.get('source_timestamp') or 0)
         return cb
-
-    def _ping(self):
-        if self.pinging:
-            from std_msgs.msg import Header
-            msg = Header()
-            msg.stamp = self.node.get_clock().now().to_msg()
-            self._ping_pub.publish(msg)
-
-    def _on_pong(self, msg):
-        self.rtts.append((self.node.get_clock().now().nanoseconds - _ns(msg.stamp)) * 1e-9)
 
     def _spin(self):
         while not self._stop.is_set() and self.context.ok():
@@ -279,8 +299,12 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
     env = child_env(domain)
     specs = plan(scn, out)
     observer = None
-    pong = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), '--pong'], env=env,
+    me, rtt_file = str(Path(__file__).resolve()), out / 'ping_rtt.json'
+    pong = subprocess.Popen([sys.executable, me, '--pong'], env=env,
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ping = subprocess.Popen([sys.executable, me, '--ping', str(rtt_file)], env=env,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    window = [None, None]                    # wall ns of 'ready:' and of the end of the run
     try:
         topic_types = _topic_types(specs)
         observer = Observer(domain, topic_types, count)
@@ -294,23 +318,23 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
             lines.append(line)
             if line.startswith('ready:') and ready_ext is None:
                 ready_ext = time.monotonic() - t0
-                observer.pinging = True
+                window[0] = time.time_ns()
                 threading.Thread(target=_sample_cpu, args=(proc.pid, duration - 0.3, cpu),
                                  daemon=True).start()
-            if line.startswith('run '):
-                observer.pinging = False
+                window[1] = window[0] + int((1.0 + duration) * 1e9)    # the start is 1 s after 'ready'
         proc.wait()
     finally:
-        if observer is not None:
-            observer.pinging = False
         time.sleep(0.2)
         if observer is not None:
             observer.close()
-        pong.send_signal(2)
-        try:
-            pong.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            pong.kill()
+        for p in (ping, pong):
+            p.send_signal(2)
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    rtts = json.loads(rtt_file.read_text()) if rtt_file.exists() else []
+    rtts = [r for sent, r in rtts if window[0] is not None and window[0] <= sent <= window[1]]
     text = ''.join(lines)
     run = json.loads((out / 'run.json').read_text())
     bag = out / 'v_formation.mcap'
@@ -318,7 +342,7 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
     rows, siblings = losses(scn, bag, observer.stamps if count else {}, run['start_ns'])
     return {'feedback': feedback, 'rc': proc.returncode, 'output': text, 'ready_external_s': ready_ext,
             'ready_internal_s': run['ready_since_command_s'], 'ready_orchestrator_s': run['ready_s'],
-            'rtt': list(observer.rtts), 'latency': lat, 'loss_rows': rows, 'siblings': siblings, 'cpu': cpu,
+            'rtt': rtts, 'latency': lat, 'loss_rows': rows, 'siblings': siblings, 'cpu': cpu,
             'recorder_lost': run.get('recording_lost'),
             'bag_counts': {t: v['count'] for t, v in bag_info(bag).items()}, 'duration': duration}
 
@@ -403,9 +427,13 @@ def main(argv=None) -> int:
     p.add_argument('--out', default='out/bench_stack')
     p.add_argument('--no-count', action='store_true', help='no independent counting subscriber (less load)')
     p.add_argument('--pong', action='store_true', help=argparse.SUPPRESS)
+    p.add_argument('--ping', metavar='OUT', help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.pong:
         pong_main()
+        return 0
+    if args.ping:
+        ping_main(args.ping)
         return 0
     modes = ['state', 'output'] if args.feedback == 'both' else [args.feedback]
     rc = 0

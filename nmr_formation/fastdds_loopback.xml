@@ -17,8 +17,10 @@
 
      Writers send a heartbeat every 50 ms (Fast DDS: 3 s).  A sample lost on the way (a full socket
      buffer while the reader was descheduled) is repaired after the writer's next heartbeat, and only if
-     it is still in the writer's history: 10 samples, 0.1 s at 100 Hz.  With the 3 s default such a sample
-     was lost for good (seen: 2 of 18,785 messages missing from a recording, once in 7 bench runs). -->
+     it is still in the writer's history: the nodes' publishers keep 100 samples, 1 s at 100 Hz
+     (nodes.common.PUBLISHER_QOS).  With the 3 s default such a sample was lost for good (seen: 2 of
+     18,785 messages missing from a recording, once in 7 bench runs); with 50 ms and a 10-sample history
+     (0.1 s) still now and then (1-2 messages in 3 of 8 bench_stack runs in output feedback). -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <participant profile_name="nmr_formation_loopback_udp" is_default_profile="true">
     <rtps>
