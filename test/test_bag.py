@@ -505,7 +505,11 @@ node = rclpy.create_node('burst_publisher')
 # reliable with a one-sample history: a sample the reader has not acknowledged when the next one is
 # written is gone for good (DDS tells the reader with a GAP)
 pub = node.create_publisher(String, '/burst', QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+deadline = time.monotonic() + 60.0
 while pub.get_subscription_count() == 0:
+    if time.monotonic() > deadline:
+        print('no subscriber', flush=True)
+        sys.exit(1)
     time.sleep(0.05)
 print('matched', flush=True)
 sys.stdin.readline()               # the test froze the recorder
