@@ -304,7 +304,7 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ping = subprocess.Popen([sys.executable, me, '--ping', str(rtt_file)], env=env,
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    window = [None, None]                    # wall ns of 'ready:' and of the end of the run
+    ready_ns = None                          # wall clock at 'ready:'
     try:
         topic_types = _topic_types(specs)
         observer = Observer(domain, topic_types, count)
@@ -318,10 +318,9 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
             lines.append(line)
             if line.startswith('ready:') and ready_ext is None:
                 ready_ext = time.monotonic() - t0
-                window[0] = time.time_ns()
+                ready_ns = time.time_ns()
                 threading.Thread(target=_sample_cpu, args=(proc.pid, duration - 0.3, cpu),
                                  daemon=True).start()
-                window[1] = window[0] + int((1.0 + duration) * 1e9)    # the start is 1 s after 'ready'
         proc.wait()
     finally:
         time.sleep(0.2)
@@ -334,7 +333,8 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
             except subprocess.TimeoutExpired:
                 p.kill()
     rtts = json.loads(rtt_file.read_text()) if rtt_file.exists() else []
-    rtts = [r for sent, r in rtts if window[0] is not None and window[0] <= sent <= window[1]]
+    end_ns = None if ready_ns is None else ready_ns + int((1.0 + duration) * 1e9)   # the start: 'ready' + 1 s
+    rtts = [r for sent, r in rtts if ready_ns is not None and ready_ns <= sent <= end_ns]
     text = ''.join(lines)
     run = json.loads((out / 'run.json').read_text())
     bag = out / 'v_formation.mcap'

@@ -664,12 +664,11 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
 
 def recorder_lost(stack: Stack) -> str | None:
     """The recorder's final count of messages lost on the way to it ('none', or 'N (topic: n, ...)'), from
-    its log's 'Finalized ...; lost: ...' line; None when it wrote none (killed, or not recording)."""
+    its log; None when it wrote none (killed, or not recording)."""
+    from .nodes.recorder import Recorder
     for c in stack.children:
         if c.spec.executable == 'recorder' and c.log_path.exists():
-            lines = [ln for ln in c.log_path.read_text(errors='replace').splitlines() if 'Finalized ' in ln]
-            if lines and '; lost: ' in lines[-1]:
-                return lines[-1].split('; lost: ', 1)[1].strip()
+            return Recorder.lost_from_log(c.log_path.read_text(errors='replace'))
     return None
 
 

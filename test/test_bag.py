@@ -550,10 +550,9 @@ def test_recorder_reports_lost_messages(tmp_path):
                 proc.kill()
                 proc.communicate(timeout=10)
     assert code == 0, output
-    final = [line for line in output.splitlines() if 'Finalized' in line]
-    assert final and '; lost: ' in final[-1], output
-    lost_text = final[-1].split('; lost: ', 1)[1]
-    assert lost_text != 'none' and '/burst: ' in lost_text, output
+    from nmr_formation.nodes.recorder import Recorder
+    lost_text = Recorder.lost_from_log(output)
+    assert lost_text is not None and lost_text != 'none' and '/burst: ' in lost_text, output
     lost = int(lost_text.split()[0])
     assert 'message(s) lost before they reached the recorder' in output
     recorded = bag_count(bag, '/burst')

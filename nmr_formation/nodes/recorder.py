@@ -45,6 +45,7 @@ DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
 QUEUE_DEPTH = 100  # subscription history depth
+LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
 
 
 def default_output() -> str:
@@ -182,6 +183,13 @@ class Recorder(Node):
             return 'none'
         return f"{sum(lost.values())} ({', '.join(f'{t}: {n}' for t, n in lost.items())})"
 
+    @staticmethod
+    def lost_from_log(text: str) -> str | None:
+        """lost_summary() as a recorder's final log line in `text` gives it; None when there is none (the
+        recorder was killed before it finalized)."""
+        lines = [ln for ln in text.splitlines() if 'Finalized ' in ln and LOST_MARK in ln]
+        return lines[-1].split(LOST_MARK, 1)[1].strip() if lines else None
+
     def close(self) -> None:
         """Stop recording and finalize the bag (summary, metadata); idempotent."""
         if self._closed:
@@ -199,7 +207,7 @@ class Recorder(Node):
         if not self.context.ok():
             logger = rclpy.logging.get_logger(f'{logger.name}.close')
         logger.info(f'Finalized {self.output}: {sum(self.counts.values())} messages '
-                    f'on {len(self.counts)} topics; lost: {self.lost_summary()}')
+                    f'on {len(self.counts)} topics{LOST_MARK}{self.lost_summary()}')
 
 
 def main(args=None):
