@@ -22,7 +22,6 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.time import Duration, Time  # noqa: E402
@@ -34,6 +33,7 @@ from nmr_formation.nodes.common import (LATCHED_QOS, SENSOR_QOS, pose_from_odom,
                                         quaternion_from_yaw)
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
+from nmr_formation.nodes.process import make_executor  # noqa: E402
 from nmr_formation.nodes.leader_reference import LeaderReference  # noqa: E402
 from nmr_formation.nodes.robot_sim import RobotSim  # noqa: E402
 from nmr_formation.nodes.stabilizer import StabilizerNode  # noqa: E402
@@ -50,13 +50,15 @@ def unique_domain() -> int:
 
 
 class Harness:
-    """A context, an executor and a probe node; nodes under test are added to the same executor."""
+    """A context, an executor and a probe node; nodes under test are added to the same executor, the one
+    node processes spin (`nodes.process.make_executor`: rclpy's EventsExecutor), so that a node is tested
+    as it runs."""
 
     def __init__(self):
         self.domain = unique_domain()
         self.context = Context()
         rclpy.init(context=self.context, domain_id=self.domain)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor = make_executor(self.context)
         self.nodes = []
         self.probe = self.add_node(Node('probe', context=self.context))
         self.received = {}
@@ -436,3 +438,20 @@ def test_robot_sim_executable(ros, sig):
             proc.communicate()
     assert proc.returncode == 0, out.decode(errors='replace')
     assert b'Traceback' not in out, out.decode(errors='replace')
+
+
+def test_shell_node_refuses_a_with_info_callback_of_create_subscription(ros):
+    """A (msg, info) callback on plain create_subscription is refused when the node is built, whatever the
+    executor: the EventsExecutor would call it with one tuple (the stabilizer's crash at its first pose).
+    `subscribe_with_info` is the one way, and it delivers (msg, info) under the production executor."""
+    from nmr_formation.nodes.common import ShellNode, subscribe_with_info
+    node = ros.add_node(ShellNode('probe_shell', [], context=ros.context, namespace='/shell'))
+    with pytest.raises(TypeError, match='subscribe_with_info'):
+        node.create_subscription(Pose2D, 'pose', lambda msg, info: None, SENSOR_QOS)
+    got = []
+    subscribe_with_info(node, Pose2D, 'pose', lambda msg, info: got.append((msg.x, info)), SENSOR_QOS)
+    pub = ros.probe.create_publisher(Pose2D, '/shell/pose', SENSOR_QOS)
+    assert ros.spin_until(lambda: pub.get_subscription_count() > 0)
+    pub.publish(Pose2D(x=1.5))
+    assert ros.spin_until(lambda: got)
+    assert got[0][0] == 1.5 and got[0][1]['source_timestamp'] > 0

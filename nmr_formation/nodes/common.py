@@ -553,6 +553,20 @@ class ShellNode(Node):
         self.pose_period_ns = sample_period_ns(rate) if rate > 0.0 else None
         self._match_timer = self.create_timer(MATCH_CHECK_PERIOD, self._check_matched)
 
+    def create_subscription(self, msg_type, topic, callback, qos_profile, **kwargs):
+        """rclpy's create_subscription for message-only callbacks; a callback that takes (msg, info) is
+        refused here, under any executor: rclpy 7.1's EventsExecutor (the one node processes spin, see
+        `nodes.process`) calls it with a single (msg, info) tuple, which crashed the stabilizer, the tracker
+        and the extended observer at their first message.  Such callbacks go through `subscribe_with_info`."""
+        from rclpy.subscription import Subscription
+        sub = super().create_subscription(msg_type, topic, callback, qos_profile, **kwargs)
+        if (sub._callback_type is Subscription.CallbackType.WithMessageInfo
+                and not getattr(callback, WITH_INFO_MARK, False)):
+            self.destroy_subscription(sub)
+            raise TypeError(f'{self.get_fully_qualified_name()}: the callback of {topic!r} takes (msg, info): '
+                            'subscribe with nmr_formation.nodes.common.subscribe_with_info')
+        return sub
+
     def _check_matched(self) -> None:
         """`unmatched_inputs` in the diagnostics: how many of this node's subscriptions have no publisher
         matched at the DDS level (`get_publisher_count`), until that is 0.  The orchestrator starts a run
@@ -608,6 +622,9 @@ class ShellNode(Node):
         return True
 
 
+WITH_INFO_MARK = '_nmr_with_info'       # set on `subscribe_with_info`'s wrapper (`ShellNode.create_subscription`)
+
+
 def subscribe_with_info(node: Node, msg_type, topic: str, callback: Callable, qos, **kwargs):
     """create_subscription for `callback(msg, info)` (info: the rmw message info, with the DDS source
     timestamp) that works with every executor.
@@ -622,6 +639,7 @@ def subscribe_with_info(node: Node, msg_type, topic: str, callback: Callable, qo
     def deliver(*args):
         msg, info = args if len(args) == 2 else args[0]
         callback(msg, info)
+    setattr(deliver, WITH_INFO_MARK, True)
     sub = node.create_subscription(msg_type, topic, deliver, qos, **kwargs)
     sub._callback_type = Subscription.CallbackType.WithMessageInfo
     return sub
@@ -644,7 +662,7 @@ class SingleRobotNode(ShellNode):
         super().__init__(node_name, [*params, POSE_TIMEOUT_PARAM, pose_rate_param()], **kwargs)
         self.pose_timeout = self.p.pose_timeout
         self.pose = Input('pose', self.resolve_topic_name('pose'))
-        self.create_subscription(Pose2D, 'pose', self._on_pose, SENSOR_QOS)
+        subscribe_with_info(self, Pose2D, 'pose', self._on_pose, SENSOR_QOS)
         self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
         self.commands = CommandHistory()
         self.stopped_since: Optional[Time] = None

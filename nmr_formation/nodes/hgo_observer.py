@@ -81,7 +81,7 @@ class HgoObserverNode(ShellNode):
         self.cmd = Input('own cmd_vel', self.resolve_topic_name('cmd_vel'))
         self.commands = CommandHistory()       # the own cmd_vel, by publication time
         if self.extended:
-            self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
+            subscribe_with_info(self, Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
             self.pub = self.create_publisher(Vector3Stamped, 'observer/disturbance', PUBLISHER_QOS)
         else:
             self.pub = self.create_publisher(TwistStamped, 'observer/parent_velocity', PUBLISHER_QOS)
