@@ -57,8 +57,11 @@ def bench_replay(made, seconds: float, domain_id: int) -> None:
     offset = max(0.0, (last - first) / 1e9 - seconds)
     start_ns = first + int(round(offset * 1e9))
     expected = [(log, topic) for log, topic, _, _ in made.records if log >= start_ns]
+    from nmr_formation.orchestrator import pick_domain_id
+    tried = set()
     for i in range(30):                  # a domain where no other node is seen (the machine is shared)
-        dom = 200 + (domain_id - 200 + i) % 30
+        dom = domain_id if domain_id is not None and i == 0 else pick_domain_id(seed=os.getpid() + i, exclude=tried)
+        tried.add(dom)
         context = rclpy.Context()
         rclpy.init(context=context, domain_id=dom)
         node = rclpy.create_node('replay_bench', context=context)
@@ -140,7 +143,7 @@ def main() -> int:
     ap.add_argument('--duration', type=float, default=60.0, help='recording length [s] (default 60)')
     ap.add_argument('--replay-seconds', type=float, default=20.0,
                     help='replay the last S seconds of the recording (default 20; 0 = skip the replay)')
-    ap.add_argument('--domain-id', type=int, default=200 + os.getpid() % 30)
+    ap.add_argument('--domain-id', type=int, help='first domain to try (default: a free one)')
     ap.add_argument('--keep', help='directory to keep the recording and the analysis in')
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:

@@ -36,10 +36,11 @@ def cmd_sim(args) -> int:
 def cmd_run(args) -> int:
     scn = _load(args)                       # a bad scenario exits 2 before anything starts
     from pathlib import Path
-    if args.domain_id is not None and not 0 < args.domain_id <= 232:
-        raise ScenarioError('--domain-id', f'must be in 1..232 (0 is the shared default), got {args.domain_id}')
+    from .orchestrator import SAFE_DOMAIN_IDS, SAFE_DOMAIN_TEXT, run
+    if args.domain_id is not None and args.domain_id not in SAFE_DOMAIN_IDS:
+        raise ScenarioError('--domain-id', f'must be in {SAFE_DOMAIN_TEXT} (0 is the shared default, 102..214 '
+                            f'collide with ephemeral ports), got {args.domain_id}')
 
-    from .orchestrator import run
     out = args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
     return run(scn, out, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress)
 
@@ -91,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--feedback', choices=['state', 'output'])
     r.add_argument('--duration', type=float, help='scenario time to run [s]')
     r.add_argument('--out', help='output directory (default out/<scenario-stem>_<feedback>)')
-    r.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the run (default: a free one, 1..232)')
+    r.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the run (default: a free one in 1..101 or 215..232)')
     r.add_argument('--respawn', action='store_true', help='restart a node that dies (up to 3 times)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')
     r.set_defaults(func=cmd_run)

@@ -89,15 +89,32 @@ def domain_in_use(domain_id: int, ports: set[int] | None = None) -> bool:
     return any(base <= p < base + 250 for p in ports)
 
 
-def pick_domain_id(seed: int | None = None) -> int:
-    """A domain id in 1..232 that no participant on this machine uses, starting from one derived from the pid."""
+# Domain ids whose RTPS ports (7400 + 250 d .. + 249) lie outside Linux's ephemeral range (32768-60999):
+# in 102..214 a port of the domain can be taken at any moment by an outgoing socket of any program, and a
+# participant then fails to open it.  0 is everybody's default, so runs never pick it.
+SAFE_DOMAIN_IDS = (*range(1, 102), *range(215, 233))
+SAFE_DOMAIN_TEXT = '1..101 or 215..232'
+
+
+def check_domain_id(domain_id: int, what: str = 'domain id') -> int:
+    """`domain_id` if it is one of SAFE_DOMAIN_IDS, else StackError naming the allowed ranges."""
+    if domain_id not in SAFE_DOMAIN_IDS:
+        raise StackError(f'{what} {domain_id}: must be in {SAFE_DOMAIN_TEXT} (0 is the shared default; '
+                         '102..214 collide with ephemeral ports)')
+    return int(domain_id)
+
+
+def pick_domain_id(seed: int | None = None, exclude=()) -> int:
+    """A domain id of SAFE_DOMAIN_IDS that no participant on this machine uses (nor in `exclude`), starting
+    from one derived from the pid (or `seed`)."""
     ports = _udp_ports()
-    start = (os.getpid() if seed is None else seed) % 232
-    for k in range(232):
-        d = 1 + (start + k) % 232
-        if not domain_in_use(d, ports):
+    n = len(SAFE_DOMAIN_IDS)
+    start = (os.getpid() if seed is None else seed) % n
+    for k in range(n):
+        d = SAFE_DOMAIN_IDS[(start + k) % n]
+        if d not in exclude and not domain_in_use(d, ports):
             return d
-    raise StackError('no free ROS domain id in 1..232')
+    raise StackError(f'no free ROS domain id in {SAFE_DOMAIN_TEXT}')
 
 
 # Fast DDS: user data over UDP on loopback only, never shared memory (nmr_formation/fastdds_loopback.xml).  A
@@ -249,9 +266,7 @@ class Stack:
         (self.out_dir / 'logs').mkdir(exist_ok=True)
         self.specs = plan(scenario, self.out_dir)
         self.pairs = expected_pairs(self.specs)
-        self.domain_id = int(domain_id) if domain_id else pick_domain_id()
-        if not 0 < self.domain_id <= 232:
-            raise StackError(f'domain id {self.domain_id} out of range 1..232')
+        self.domain_id = check_domain_id(int(domain_id)) if domain_id else pick_domain_id()
         self.env = child_env(self.domain_id)
         self.respawn, self.max_respawns = respawn, max_respawns
         self.restart_log: list[str] = []

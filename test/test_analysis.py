@@ -32,14 +32,17 @@ def _env(domain_id=None):
 
 
 def _listener(topics, salt):
-    """A _Listener on a domain in 200..229 where no other node is seen (others' tests share the machine)."""
+    """A _Listener on a free safe domain where no other node is seen (others' tests share the machine)."""
+    from nmr_formation.orchestrator import pick_domain_id
+    tried = set()
     for i in range(30):
-        dom = 200 + (os.getpid() + salt + i) % 30
+        dom = pick_domain_id(seed=os.getpid() + salt + i, exclude=tried)
+        tried.add(dom)
         listener = _Listener(dom, topics)
         if listener.alone():
             return dom, listener
         listener.close()
-    pytest.skip('no quiet ROS domain in 200..229')
+    pytest.skip('no quiet ROS domain found in 30 tries')
 
 
 @pytest.fixture(scope='module')

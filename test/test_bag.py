@@ -23,6 +23,7 @@ from geometry_msgs.msg import Pose2D, Twist  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.serialization import serialize_message  # noqa: E402
 
+from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
 from nmr_formation.bag import (  # noqa: E402
     BagError, BagWriter, DEFAULT_QOS_PROFILES, bag_info, message_definition, qos_profiles_yaml,
     read_bag, type_description_hash)
@@ -365,7 +366,7 @@ finally:
     rclpy.try_shutdown()
 '''
 
-DOMAIN_ID = 100 + os.getpid() % 100
+DOMAIN_ID = pick_domain_id()
 MIN_MESSAGES = 25
 
 

@@ -34,6 +34,7 @@ from nmr_formation.nodes.common import (LATCHED_QOS, SENSOR_QOS, pose_from_odom,
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
 from nmr_formation.nodes.process import make_executor  # noqa: E402
+from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
 from nmr_formation.nodes.leader_reference import LeaderReference  # noqa: E402
 from nmr_formation.nodes.robot_sim import RobotSim  # noqa: E402
 from nmr_formation.nodes.stabilizer import StabilizerNode  # noqa: E402
@@ -46,7 +47,7 @@ OK, WARN, ERROR = 0, 1, 2
 
 
 def unique_domain() -> int:
-    return 150 + (os.getpid() + next(_domains)) % 50
+    return pick_domain_id(seed=os.getpid() + 7 * next(_domains))
 
 
 class Harness:

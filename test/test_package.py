@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from nmr_formation.orchestrator import pick_domain_id
+
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = ['robot_sim', 'leader_reference', 'formation_controller', 'hgo_observer', 'stabilizer', 'tracker',
                'recorder']
@@ -54,7 +56,7 @@ def test_pip_installed_layout():
     from ament_index_python.packages import get_package_prefix
     os.environ.setdefault('AMENT_PREFIX_PATH', str(prefix))
     assert Path(get_package_prefix('nmr_formation')) == prefix
-    run_like_ros2_run(prefix, {}, 90 + os.getpid() % 9)
+    run_like_ros2_run(prefix, {}, pick_domain_id())
 
 
 def test_colcon_build_layout(tmp_path):
@@ -72,4 +74,4 @@ def test_colcon_build_layout(tmp_path):
     check_layout(prefix)
     site = next((prefix / 'lib').glob('python3*/site-packages'))
     run_like_ros2_run(prefix, {'PYTHONPATH': str(site), 'AMENT_PREFIX_PATH': f'{prefix}:{sys.prefix}'},
-                      80 + os.getpid() % 9)
+                      pick_domain_id(seed=os.getpid() + 1))
