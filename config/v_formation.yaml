@@ -4,13 +4,16 @@
 # reference on it.  The paper's unlimited case, whose transient commands up to ~600 m/s, is
 # config/v_formation_paper.yaml (headless figures and claims; see README "Which scenario runs distributed").
 # Digraph: leader -> f1, leader -> f2, f1 -> f3, f2 -> f4.  Angles in degrees, everything else SI.
-# Past t ~ 22 s the right arm would need more than 1.5 m/s in the left turn, so the run stops at 20 s.
-duration: 20.0              # s: with |v| <= 1.5 m/s the V is feasible until t ~ 22 s (docs/control.md)
+# The leader's speed swings by +-0.1 m/s instead of the paper's +-1 m/s: with the paper's swing the leader
+# reaches 2 m/s and f3 would need more than 1.5 m/s from t = 21.6 s; with this one the ideal V needs at most
+# 1.44 m/s (f4) at any time, so the formation holds for any duration (`nmr-formation check` verifies it for
+# the run length it is given; core/feasibility.py).
+duration: 20.0              # s
 feedback: state             # state | output
 leader:
   name: leader
   pose: [0.3, 0.5, 100.0]   # x [m], y [m], heading [deg]
-  trajectory: {type: paper_sine}   # v0 = 1 + sin(0.005 pi t), w0 = 0.1 sin(0.02 pi t)
+  trajectory: {type: paper_sine, v_amplitude: 0.1}   # v0 = 1 + 0.1 sin(0.005 pi t), w0 = 0.1 sin(0.02 pi t)
 followers:
   - {name: f1, parent: leader, separation: 1.0, bearing: 240.0, pose: [2.5666, -1.7, 90.0]}
   - {name: f2, parent: leader, separation: 2.0, bearing: 120.0, pose: [1.5, 3.0, 0.0]}

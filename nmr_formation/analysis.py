@@ -589,6 +589,7 @@ def summary_from_run(run: RunData) -> dict:
     summary['scenario'] = run.info.get('scenario_path') or run.path
     if run.task == 'formation':
         summary['controller'] = run.controller
+        summary['feasibility'] = run.scenario.feasibility() if run.scenario is not None else None
         if run.feedback == 'output':
             eps = run.scenario.observer_eps if run.scenario is not None else None
             summary['observer'] = {'type': run.observer_type, 'epsilon': eps}
@@ -953,6 +954,12 @@ def _run_blocks(run: RunData, summary: dict, title: str) -> list:
                     f'{run.t.size} samples over {run.t[-1] - run.t[0]:.2f} s; t = 0 at {run.start_source}'
                     + (f"; run id {run.info['run_id']}" if run.info.get('run_id') else '') + '.'),
               ('table',) + _follower_table(run, summary)]
+    if run.task == 'formation' and run.scenario is not None:
+        infeasible = run.scenario.infeasible()
+        blocks.append(('p', f'Feasibility under the limits: {infeasible.describe()}; errors after that instant '
+                       'are the limits\', not the controller\'s.' if infeasible is not None else
+                       f'Feasibility under the limits: the formation can be held for the whole run '
+                       f'({run.scenario.duration:g} s; core.feasibility).'))
     if run.task == 'formation':
         blocks += [('h3', 'Observer estimation error'),
                    ('p', 'parent_velocity: estimates against the parent\'s recorded odom twist; extended: '

@@ -14,16 +14,26 @@ def _load(args):
     return scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None))
 
 
+def warn_infeasible(scn) -> None:
+    """A warning on stderr when the formation cannot be held under the limits for the whole run."""
+    infeasible = scn.infeasible()
+    if infeasible is not None:
+        print(f'warning: {scn.path}: {infeasible.describe()} (duration {scn.duration:g} s; shorten the run, '
+              'raise limits.v_max / w_max or slow the leader)', file=sys.stderr)
+
+
 def cmd_check(args) -> int:
     scn = _load(args)
     robots = ', '.join(r.name if r.parent is None else f'{r.parent}->{r.name}' for r in scn.robots)
     print(f'{args.scenario}: ok ({scn.task}, {len(scn.robots)} robots: {robots})')
+    warn_infeasible(scn)
     return 0
 
 
 def cmd_sim(args) -> int:
     from .sim import format_table, simulate, write_outputs
     scn = _load(args)
+    warn_infeasible(scn)
     result = simulate(scn)
     out = args.out or f'out/sim_{scn.feedback}'
     summary_path, csv_path = write_outputs(result, out)
@@ -35,6 +45,7 @@ def cmd_sim(args) -> int:
 
 def cmd_run(args) -> int:
     scn = _load(args)                       # a bad scenario exits 2 before anything starts
+    warn_infeasible(scn)
     from pathlib import Path
     from .orchestrator import SAFE_DOMAIN_IDS, SAFE_DOMAIN_TEXT, run
     if args.domain_id is not None and args.domain_id not in SAFE_DOMAIN_IDS:
@@ -80,6 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest='command', required=True)
     c = sub.add_parser('check', help='validate a scenario file and exit')
     c.add_argument('scenario')
+    c.add_argument('--duration', type=float, help='check for this run length [s] (as run --duration)')
     c.set_defaults(func=cmd_check)
     s = sub.add_parser('sim', help='headless lockstep simulation (the reference)')
     s.add_argument('scenario')

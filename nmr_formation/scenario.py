@@ -67,7 +67,7 @@ ROBOT_KEYS = ['name', 'pose']
 LEADER_KEYS = ['name', 'pose', 'trajectory']
 FOLLOWER_KEYS = ['name', 'parent', 'separation', 'bearing', 'pose']
 REFERENCE_KEYS = ['pose', 'trajectory']
-TRAJECTORY_KEYS = {'paper_sine': ['literal'], 'circle': ['v', 'w'], 'line': ['v'],
+TRAJECTORY_KEYS = {'paper_sine': ['literal', 'v_amplitude'], 'circle': ['v', 'w'], 'line': ['v'],
                    'figure_eight': ['a', 'period']}
 
 
@@ -165,6 +165,8 @@ def _trajectory(value, where: str) -> dict:
                 out[key] = _boolean(value[key], f'{where}.{key}')
             elif key in ('a', 'period'):
                 out[key] = _number(value[key], f'{where}.{key}', positive=True)
+            elif key == 'v_amplitude':
+                out[key] = _number(value[key], f'{where}.{key}', nonneg=True)
             else:
                 out[key] = _number(value[key], f'{where}.{key}')
     if kind == 'line' and out.get('v', 1.0) == 0.0:
@@ -224,6 +226,28 @@ class Scenario:
 
     def robot(self, name: str) -> Robot:
         return next(r for r in self.robots if r.name == name)
+
+    def infeasible(self):
+        """`core.feasibility.Infeasible`: the first instant of the run at which the ideal formation needs more
+        than the limits allow (which robot, how much), or None (always for the single-robot tasks)."""
+        from .core.feasibility import Follower, first_infeasible
+        from .core.trajectories import make_trajectory
+        if self.task != 'formation':
+            return None
+        followers = [Follower(r.name, r.parent, r.geometry.separation, r.geometry.bearing, r.geometry.offset)
+                     for r in self.robots if r.parent is not None]
+        return first_infeasible(self.robots[0].pose, make_trajectory(self.trajectory), followers, self.limits,
+                                self.duration)
+
+    def feasibility(self) -> dict | None:
+        """summary.json's `feasibility`: {'feasible': True, 'checked_until': duration} or the `Infeasible`'s
+        fields; None for the single-robot tasks."""
+        if self.task != 'formation':
+            return None
+        infeasible = self.infeasible()
+        from .core.feasibility import HORIZON
+        return ({'feasible': True, 'checked_until': min(self.duration, HORIZON)} if infeasible is None
+                else infeasible.as_dict())
 
     def with_overrides(self, feedback: str | None = None, duration: float | None = None) -> 'Scenario':
         import dataclasses

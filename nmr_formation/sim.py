@@ -146,6 +146,7 @@ def _simulate_formation(scn: Scenario) -> SimResult:
     summary = build_summary(scn.feedback, {f.name: f.parent for f in followers}, rec.data['t'], rec.data)
     summary['scenario'] = scn.path
     summary['controller'] = scn.controller_type
+    summary['feasibility'] = scn.feasibility()
     if output:
         summary['observer'] = {'type': scn.observer_type, 'epsilon': scn.observer_eps}
     return SimResult(rec.data['t'], rec.data, summary)

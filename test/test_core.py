@@ -271,3 +271,52 @@ def test_predict_pose_is_the_exact_arc():
         pose, (v, w), dt = RNG.normal(size=3), RNG.normal(size=2), RNG.uniform(0, 0.1)
         assert np.allclose(predict_pose(pose, v, w, dt), _exact_motion(pose, v, w, dt), atol=1e-12)
     assert np.allclose(predict_pose((1.0, 2.0, 0.3), 2.0, 0.0, 0.5), (1 + math.cos(0.3), 2 + math.sin(0.3), 0.3))
+
+
+# -- feasibility under the limits (core.feasibility) ----------------------------------------------------------
+
+def _follower(bearing_deg, separation=1.0, offset=0.6, name='f1', parent='leader'):
+    from nmr_formation.core.feasibility import Follower
+    return Follower(name, parent, separation, math.radians(bearing_deg), offset)
+
+
+@pytest.mark.parametrize('bearing, slot_speed', [(90.0, 0.5), (270.0, 1.5), (180.0, 0.5 * math.sqrt(5.0))])
+def test_ideal_formation_commands_on_a_circle(bearing, slot_speed):
+    """Leader on a circle of radius 2 (v = 1, w = 0.5): a slot L = 1 to its left moves at w (R - L) = 0.5, to
+    its right at w (R + L) = 1.5, behind it at w sqrt(R^2 + L^2); the ideal follower turns with the leader,
+    its offset point (d = 0.6) on the slot, so its axle moves at sqrt(|u|^2 - (w d)^2)."""
+    from nmr_formation.core.feasibility import ideal_commands
+    from nmr_formation.core.trajectories import Circle
+    t, cmds = ideal_commands((0.0, 0.0, 0.0), Circle(1.0, 0.5), [_follower(bearing)], Limits(), 20.0)
+    v, w = cmds['f1']
+    assert np.allclose(v, math.sqrt(slot_speed ** 2 - 0.3 ** 2), atol=1e-3) and np.allclose(w, 0.5, atol=1e-3)
+
+
+def test_first_infeasible_names_the_robot_instant_and_limit():
+    from nmr_formation.core.feasibility import first_infeasible
+    from nmr_formation.core.trajectories import Circle
+    followers = [_follower(90.0), _follower(270.0, name='f2')]
+    assert first_infeasible((0, 0, 0), Circle(1.0, 0.5), followers, Limits(1.6, 3.0), 30.0) is None
+    assert first_infeasible((0, 0, 0), Circle(1.0, 0.5), followers, Limits(), 30.0) is None
+    bad = first_infeasible((0, 0, 0), Circle(1.0, 0.5), followers, Limits(1.4, 3.0), 30.0)
+    assert bad is not None and bad.robot == 'f2' and bad.which == 'v_max' and bad.t < 0.1
+    assert abs(bad.v) > 1.4 and 'f2' in bad.describe() and 'v_max = 1.4' in bad.describe()
+    # the limits apply to the leader too: a w_max below its 0.5 rad/s clips it, and the V turns slower
+    assert first_infeasible((0, 0, 0), Circle(1.0, 0.5), followers, Limits(3.0, 0.4), 30.0) is None
+    # on a figure eight (leader |w| <= 0.66 rad/s) a slot 2 m to the right needs up to 1.46 rad/s
+    eight = first_infeasible((0, 0, 0), FigureEight(3.0, 30.0), [_follower(270.0, 2.0)], Limits(10.0, 1.0), 30.0)
+    assert eight is not None and eight.which == 'w_max' and abs(eight.w) > 1.0
+
+
+def test_shipped_fleet_file_is_feasible_for_any_duration_and_the_paper_swing_is_not():
+    """config/v_formation.yaml holds under |v| <= 1.5 over a whole period of its leader (400 s, checked to the
+    horizon); with the paper's speed swing the same V breaks at t ~ 21.6 s."""
+    from nmr_formation.core.feasibility import HORIZON
+    scn = load_scenario('config/v_formation.yaml')
+    assert HORIZON >= 400.0
+    assert scn.with_overrides(duration=HORIZON).infeasible() is None
+    paper_swing = dataclasses.replace(scn, trajectory={'type': 'paper_sine'}, duration=60.0)
+    bad = paper_swing.infeasible()
+    assert bad is not None and 21.0 < bad.t < 22.5 and bad.which == 'v_max'
+    assert scn.feasibility() == {'feasible': True, 'checked_until': scn.duration}
+    assert load_scenario(V).infeasible() is None          # unlimited

@@ -160,3 +160,18 @@ def test_refused_in_a_fresh_process_starts_nothing(command, tmp_path):
     assert res.stderr.strip().count('\n') == 0 and 'Traceback' not in res.stderr
     assert 'followers[2].parent' in res.stderr
     assert not out_dir.exists()
+
+
+def test_check_warns_when_the_formation_cannot_be_held(tmp_path, capsys):
+    """A valid file whose V cannot be held under its limits for its duration: `check` passes (exit 0) and
+    warns with the instant, the robot and the limit."""
+    doc = copy.deepcopy(BASE)
+    doc['leader']['trajectory'] = {'type': 'paper_sine'}
+    doc['duration'] = 40.0
+    path = tmp_path / 'fast_leader.yaml'
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    assert cli.main(['check', str(path)]) == 0
+    err = capsys.readouterr().err
+    assert 'warning:' in err and 'from t = 21.' in err and 'f3' in err and 'v_max = 1.5' in err
+    assert cli.main(['check', str(path), '--duration', '20']) == 0
+    assert 'warning' not in capsys.readouterr().err

@@ -21,18 +21,21 @@ class PaperSine:
     """Section 4.4.2, Eq. 47 read with time in it: v0 = 1 + sin(0.005 pi t), w0 = 0.1 sin(0.02 pi t).
 
     The paper prints sin(0.005 pi) + 1 and 0.1 sin(0.02 pi), constants 1.0157 m/s and 0.00628 rad/s;
-    `literal: true` gives those.
+    `literal: true` gives those.  `v_amplitude` A scales the speed swing, v0 = 1 + A sin(0.005 pi t) (the
+    paper's A = 1 takes the leader to 2 m/s at t = 100 s, more than a fleet with |v| <= 1.5 m/s can follow).
     """
 
-    def __init__(self, literal: bool = False):
+    def __init__(self, literal: bool = False, v_amplitude: float = 1.0):
         self.literal = literal
+        self.v_amplitude = v_amplitude
 
     def __call__(self, t: float) -> Reference:
+        A = self.v_amplitude
         if self.literal:
-            return Reference(1.0 + math.sin(0.005 * math.pi), 0.1 * math.sin(0.02 * math.pi), 0.0, 0.0)
+            return Reference(1.0 + A * math.sin(0.005 * math.pi), 0.1 * math.sin(0.02 * math.pi), 0.0, 0.0)
         a, b = 0.005 * math.pi, 0.02 * math.pi
-        return Reference(1.0 + math.sin(a * t), 0.1 * math.sin(b * t),
-                         a * math.cos(a * t), 0.1 * b * math.cos(b * t))
+        return Reference(1.0 + A * math.sin(a * t), 0.1 * math.sin(b * t),
+                         A * a * math.cos(a * t), 0.1 * b * math.cos(b * t))
 
 
 class Circle:
