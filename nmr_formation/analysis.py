@@ -277,7 +277,8 @@ def _scenario_from(tp: Optional[_Topic], path: str, notes: List[str]):
             raise ValueError('not a JSON object')
         raw = yaml.safe_load(info.get('scenario_yaml', ''))
         scn = parse_scenario(raw, info.get('scenario_path') or path)
-        scn = scn.with_overrides(feedback=info.get('feedback'), duration=info.get('duration'))
+        scn = scn.with_overrides(feedback=info.get('feedback'), duration=info.get('duration'),
+                                 observer=info.get('observer_type'))
     except (ValueError, TypeError, yaml.YAMLError, ScenarioError) as err:
         notes.append(f'/formation/scenario unusable ({_short(err)}): digraph inferred from the topics')
         return None, {}

@@ -4,14 +4,15 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .scenario import ScenarioError, load_scenario
+from .scenario import FEEDBACKS, OBSERVERS, ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
 
 
 def _load(args):
     scn = load_scenario(args.scenario)
-    return scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None))
+    return scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None),
+                              observer=getattr(args, 'observer', None))
 
 
 def warn_infeasible(scn) -> None:
@@ -95,13 +96,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_check)
     s = sub.add_parser('sim', help='headless lockstep simulation (the reference)')
     s.add_argument('scenario')
-    s.add_argument('--feedback', choices=['state', 'output'])
+    s.add_argument('--feedback', choices=FEEDBACKS)
+    s.add_argument('--observer', choices=OBSERVERS, help="observer type in output feedback (default: the file's)")
     s.add_argument('--duration', type=float)
     s.add_argument('--out', help='output directory (default out/sim_<feedback>)')
     s.set_defaults(func=cmd_sim)
     r = sub.add_parser('run', help='run the scenario as ROS 2 nodes (one process each) and record it')
     r.add_argument('scenario')
-    r.add_argument('--feedback', choices=['state', 'output'])
+    r.add_argument('--feedback', choices=FEEDBACKS)
+    r.add_argument('--observer', choices=OBSERVERS, help="observer type in output feedback (default: the file's)")
     r.add_argument('--duration', type=float, help='scenario time to run [s]')
     r.add_argument('--out', help='output directory (default out/<scenario-stem>_<feedback>)')
     r.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the run (default: a free one in 1..101 or 215..232)')

@@ -416,7 +416,8 @@ class Stack:
             import yaml
             text = yaml.safe_dump(self.scenario.raw, sort_keys=False)
         return json.dumps({'scenario_yaml': text, 'feedback': self.scenario.feedback,
-                           'duration': self.scenario.duration, 'run_id': self.run_id, 'start_ns': start_ns})
+                           'observer_type': self.scenario.observer_type, 'duration': self.scenario.duration,
+                           'run_id': self.run_id, 'start_ns': start_ns})
 
     def start(self, lead: float = START_LEAD) -> int:
         """Publish /formation/scenario and /formation/start; the start instant in ns (node clock).

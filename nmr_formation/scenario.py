@@ -249,11 +249,14 @@ class Scenario:
         return ({'feasible': True, 'checked_until': min(self.duration, HORIZON)} if infeasible is None
                 else infeasible.as_dict())
 
-    def with_overrides(self, feedback: str | None = None, duration: float | None = None) -> 'Scenario':
+    def with_overrides(self, feedback: str | None = None, duration: float | None = None,
+                       observer: str | None = None) -> 'Scenario':
         import dataclasses
         changes = {}
         if feedback is not None:
             changes['feedback'] = _choice(feedback, FEEDBACKS, '--feedback')
+        if observer is not None:
+            changes['observer_type'] = _choice(observer, OBSERVERS, '--observer')
         if duration is not None:
             changes['duration'] = _number(duration, '--duration', positive=True)
         return dataclasses.replace(self, **changes)

@@ -1,0 +1,146 @@
+"""The use-case matrix: every scenario file shipped in config/, run as a user runs it.
+
+One cell per (file, feedback, observer type): a formation file gives a state-feedback cell and one
+output-feedback cell per observer type, a single-robot file (stabilization, tracking) one cell.  Adding a
+file to config/ adds its cells.  Each cell is `nmr-formation run FILE --feedback F [--observer O]
+--duration D` in a process of its own, followed by `nmr-formation analyze` on its recording, and asserts:
+no node died (every exit code 0, no traceback in any node's log), the orchestrator exited 0, the
+recording is complete (MCAP footer, no message DDS reported lost to the recorder) and `analyze` reads it,
+and the cell's outcome, from the recording:
+* stabilization / tracking: the robot's error falls below a fifth of its initial value;
+* a formation with actuator limits (feasible for the run: `Scenario.infeasible()`): every follower's
+  formation error falls below a fifth of its initial value;
+* a formation without limits (the paper's case: its transient commands hundreds of m/s, so in wall-clock
+  time latency dominates it): every recorded command and odometry sample is finite.
+
+The cells run two at a time (CELL_WORKERS) in a module-scoped pool; each test waits for its own cell.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nmr_formation.scenario import OBSERVERS, load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((ROOT / 'config').glob('*.yaml'))
+CELL_WORKERS = 2
+DURATION = {'formation': 8.0, 'stabilization': 4.0, 'tracking': 4.0}   # s of motion per cell
+UNLIMITED_DURATION = 3.0       # s: the paper's unlimited case (only finiteness is asserted)
+SHRINK = 0.2                   # final error below this fraction of the initial one
+CELL_TIMEOUT = 300.0           # s of wall time for one `run` (ready ~4 s, the motion, shutdown, analysis)
+
+
+@dataclass(frozen=True)
+class Cell:
+    config: Path
+    feedback: str
+    observer: str | None
+
+    @property
+    def id(self) -> str:
+        return '-'.join([self.config.stem, self.feedback] + ([self.observer] if self.observer else []))
+
+
+def cells() -> list[Cell]:
+    found = []
+    for path in CONFIGS:
+        scn = load_scenario(path)
+        if scn.task != 'formation':
+            found.append(Cell(path, scn.feedback, None))
+            continue
+        found.append(Cell(path, 'state', None))
+        found += [Cell(path, 'output', obs) for obs in OBSERVERS]
+    return found
+
+
+CELLS = cells()
+
+
+def _cli(args, timeout):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)           # the orchestrator picks a free one
+    return subprocess.run([sys.executable, '-m', 'nmr_formation.cli', *args], cwd=ROOT, env=env,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout)
+
+
+def _duration(cell: Cell) -> float:
+    scn = load_scenario(cell.config)
+    if scn.task == 'formation' and not scn.limits.active:
+        return UNLIMITED_DURATION
+    return DURATION[scn.task]
+
+
+def _run_cell(cell: Cell, out: Path) -> dict:
+    args = ['run', str(cell.config), '--feedback', cell.feedback, '--duration', str(_duration(cell)),
+            '--out', str(out / 'run'), '--no-progress']
+    if cell.observer:
+        args += ['--observer', cell.observer]
+    run = _cli(args, CELL_TIMEOUT)
+    info_path = out / 'run' / 'run.json'
+    info = json.loads(info_path.read_text()) if info_path.exists() else {}
+    analyze = None
+    if info.get('bag'):
+        analyze = _cli(['analyze', info['bag'], '--out', str(out / 'analysis')], 120)
+    return {'run': run, 'info': info, 'analyze': analyze, 'out': out}
+
+
+@pytest.fixture(scope='module')
+def matrix(tmp_path_factory):
+    pool = ThreadPoolExecutor(max_workers=CELL_WORKERS)
+    futures = {cell.id: pool.submit(_run_cell, cell, tmp_path_factory.mktemp(cell.id)) for cell in CELLS}
+    yield futures
+    pool.shutdown(wait=True, cancel_futures=True)
+
+
+def test_every_config_file_has_cells():
+    assert {c.config for c in CELLS} == set(CONFIGS) and len(CONFIGS) >= 4
+    formation = [c for c in CELLS if load_scenario(c.config).task == 'formation']
+    assert {(c.feedback, c.observer) for c in formation} >= {('state', None)} | {('output', o) for o in OBSERVERS}
+
+
+@pytest.mark.parametrize('cell', CELLS, ids=[c.id for c in CELLS])
+def test_cell(cell, matrix):
+    res = matrix[cell.id].result(timeout=CELL_TIMEOUT * len(CELLS))
+    run, info, out = res['run'], res['info'], res['out']
+    print(f'{cell.id}: {run.stdout.strip().splitlines()[-1] if run.stdout.strip() else "(no output)"}')
+    # no node died, the orchestrator exited 0
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert info.get('ok') is True and not info.get('failures'), info
+    assert info['exit_codes'] and all(code == 0 for code in info['exit_codes'].values()), info['exit_codes']
+    logs = sorted((out / 'run' / 'logs').glob('*.log'))
+    assert logs
+    for log in logs:
+        assert 'Traceback' not in log.read_text(errors='replace'), f'{log.name}:\n{log.read_text()[-3000:]}'
+    # the recording is complete, and analyze reads it
+    assert info.get('recording_lost') == 'none', info.get('recording_lost')
+    assert res['analyze'] is not None and res['analyze'].returncode == 0, \
+        res['analyze'] and res['analyze'].stdout + res['analyze'].stderr
+    from nmr_formation.analysis import load_run, summary_from_run
+    data = load_run(info['bag'])
+    assert data.complete, data.notes
+    assert data.feedback == cell.feedback and data.observer_type == cell.observer
+    summary = summary_from_run(data)
+    scn = load_scenario(cell.config)
+    # the cell's outcome
+    if scn.task == 'formation' and not scn.limits.active:
+        for key, series in data.recorded.items():
+            if key.endswith(('.cmd_vel', '.odom')):
+                assert len(series) > 0 and all(np.all(np.isfinite(v)) for v in series.values.values()), key
+        return
+    rows = summary['followers' if scn.task == 'formation' else 'robots']
+    assert set(rows) == {r.name for r in scn.robots if scn.task != 'formation' or r.parent}
+    for name, row in rows.items():
+        assert math.isfinite(row['final_error_m'])
+        assert row['final_error_m'] < SHRINK * row['initial_error_m'], (name, row)
+    if scn.task == 'formation':
+        assert summary['feasibility']['feasible'] is True
