@@ -57,6 +57,12 @@ class FormationOutput:
     saturated: bool
 
 
+def check_gains(gains: FormationGains) -> None:
+    """ValueError if the gains cannot run the laws: K and the desai gains must be > 0 (z = -K^-1 e(0))."""
+    if any(not (k > 0.0) for k in (*gains.k, *gains.desai_k)):
+        raise ValueError(f'gains k = {list(gains.k)}, desai_k = {list(gains.desai_k)}: must be > 0')
+
+
 def offset_point_error(pose_j, pose_i, geom: Geometry) -> tuple[float, float, float]:
     """(ex, ey, eth) of follower pose_j w.r.t. parent pose_i; |(ex, ey)| = |P_j^d - P_j|."""
     xj, yj, thj = pose_j
@@ -93,7 +99,16 @@ class FormationController:
         if law not in LAWS:
             raise ValueError(f"law '{law}' is not one of {', '.join(LAWS)}")
         self.geom, self.g, self.law, self.limits = geometry, gains or FormationGains(), law, limits
+        check_gains(self.g)
         self.z: list[float] | None = None
+
+    def set_gains(self, gains: FormationGains) -> None:
+        """New gains from the next update on, keeping the integral state: z is rescaled so that the
+        sliding variable s = e + K z stays where it is (no jump of s, hence of the command, from a new K)."""
+        check_gains(gains)
+        if self.z is not None:
+            self.z = [z * k_old / k_new for z, k_old, k_new in zip(self.z, self.g.k, gains.k)]
+        self.g = gains
 
     def reset(self) -> None:
         self.z = None

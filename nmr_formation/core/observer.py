@@ -38,13 +38,18 @@ class DiscreteHGO:
     """One channel of a second-order high-gain observer with poles (s + 1/eps)^2, exactly discretised."""
 
     def __init__(self, eps: float):
-        if not eps > 0:
-            raise ValueError('observer eps must be > 0')
-        self.eps = eps
+        self.set_epsilon(eps)
         self.q_hat = 0.0
         self.p_hat = 0.0
         self._y_prev = 0.0
         self._T = None
+
+    def set_epsilon(self, eps: float) -> None:
+        """A new time scale from the next update on; the estimate (q^, p^) is kept."""
+        if not eps > 0:
+            raise ValueError('observer eps must be > 0')
+        self.eps = eps
+        self._T = None                        # the coefficients depend on eps
 
     def reset(self, y0: float) -> None:
         self.q_hat, self.p_hat, self._y_prev = y0, 0.0, y0
@@ -85,6 +90,10 @@ class ParentVelocityObserver:
         self._th_unwrapped = None
         self.initialized = False
 
+    def set_epsilon(self, eps: float) -> None:
+        for ch in self.channels:
+            ch.set_epsilon(eps)
+
     def _unwrap(self, th: float) -> float:
         if self._th_unwrapped is None:
             self._th_unwrapped = th
@@ -114,6 +123,10 @@ class ExtendedErrorObserver:
         self.channels = [DiscreteHGO(eps), DiscreteHGO(eps)]
         self.bound = bound
         self.initialized = False
+
+    def set_epsilon(self, eps: float) -> None:
+        for ch in self.channels:
+            ch.set_epsilon(eps)
 
     def update(self, error, known_input, T: float) -> tuple[float, float]:
         """error = (ex, ey, ...) measured now; known_input = G(e) u applied over the last interval."""

@@ -41,15 +41,25 @@ class StabilizerGains:
     arrive_heading: float = 1e-9   # rad
 
 
+def check_gains(gains: StabilizerGains) -> None:
+    """ValueError if the law cannot stabilise with these gains."""
+    if gains.lam <= gains.k0:
+        raise ValueError(f'lam = {gains.lam} must exceed k0 = {gains.k0} (else x2 diverges on s = 0)')
+
+
 class ChainedFormSMC:
     """Sliding-mode point stabiliser to the origin (0, 0, 0).  Call with a pose, get (v, w, s)."""
 
     def __init__(self, gains: StabilizerGains | None = None):
         self.g = gains or StabilizerGains()
-        if self.g.lam <= self.g.k0:
-            raise ValueError(f'lam = {self.g.lam} must exceed k0 = {self.g.k0} (else x2 diverges on s = 0)')
+        check_gains(self.g)
         self.kicking = False
         self._started = False
+
+    def set_gains(self, gains: StabilizerGains) -> None:
+        """New gains from the next call on; the kick state stays (the law has no other state)."""
+        check_gains(gains)
+        self.g = gains
 
     def reset(self) -> None:
         self.kicking = False
