@@ -4,8 +4,10 @@ The nodes are thin shells around `nmr_formation.core`: they declare their parame
 inputs from topics, call the core once per timer tick and publish the result.  Everything that is the
 same in every node lives in this module:
 
-* `Param` / `declare_parameters`: parameters with descriptors (description, range, explicit type,
-  read-only since the nodes read them once at start-up); a malformed value raises `ConfigError`.
+* `Param` / `declare_parameters` / `watch_parameters`: parameters with descriptors (description, range,
+  explicit type); the structural ones read-only, the `dynamic` ones (gains, limits, timeouts) writable
+  while the node runs, checked like at start-up and applied by the node (`ShellNode.prepare_parameters`);
+  a malformed value raises `ConfigError`.  `parameters_help`: the same specs as an executable's --help.
 * QoS profiles of docs/interfaces.md: `SENSOR_QOS` (subscriptions to sensor and command topics),
   `PUBLISHER_QOS` (their publishers: the same with a deeper history), `LATCHED_QOS` (`/formation/*`),
   `DIAGNOSTICS_QOS`.
@@ -28,7 +30,9 @@ time comes from `self.get_clock()`, so `use_sim_time` works.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+import textwrap
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, Callable, Optional, Sequence
@@ -36,7 +40,8 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Pose2D, Twist
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
+                                SetParametersResult)
 from rclpy.exceptions import ParameterException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -85,7 +90,12 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class Param:
-    """One parameter: name, default, description and constraints (the descriptor is built from them)."""
+    """One parameter: name, default, description and constraints (the descriptor is built from them).
+
+    `dynamic`: writable while the node runs (`ros2 param set`), checked against the same constraints and
+    applied by the node (`ShellNode.prepare_parameters`); every other parameter is read-only, read once at
+    start-up (names, topics, rates, the structure of the node).
+    """
     name: str
     default: Any
     description: str
@@ -94,6 +104,17 @@ class Param:
     max: Optional[float] = None
     choices: tuple = ()                 # allowed values of a string parameter
     length: Optional[int] = None        # required length of an array parameter
+    dynamic: bool = False               # writable at run time (else read-only)
+
+    @property
+    def ptype(self) -> int:
+        return self.type if self.type is not None else _infer_type(self.default)
+
+
+TYPE_NAMES = {ParameterType.PARAMETER_BOOL: 'bool', ParameterType.PARAMETER_INTEGER: 'integer',
+              ParameterType.PARAMETER_DOUBLE: 'double', ParameterType.PARAMETER_STRING: 'string',
+              ParameterType.PARAMETER_DOUBLE_ARRAY: 'double[]', ParameterType.PARAMETER_STRING_ARRAY: 'string[]',
+              ParameterType.PARAMETER_INTEGER_ARRAY: 'integer[]', ParameterType.PARAMETER_BOOL_ARRAY: 'bool[]'}
 
 
 def _infer_type(default) -> int:
@@ -113,14 +134,19 @@ def _infer_type(default) -> int:
     raise TypeError(f'give an explicit type for a parameter with default {default!r}')
 
 
-def _descriptor(spec: Param, ptype: int) -> ParameterDescriptor:
+def _constraints(spec: Param) -> list[str]:
+    """The constraints that a descriptor has no field for (choices, length)."""
     constraints = []
     if spec.choices:
         constraints.append('one of: ' + ', '.join(map(str, spec.choices)))
     if spec.length is not None:
         constraints.append(f'exactly {spec.length} values')
-    desc = ParameterDescriptor(description=spec.description, type=ptype, read_only=True,
-                               additional_constraints='; '.join(constraints))
+    return constraints
+
+
+def _descriptor(spec: Param, ptype: int) -> ParameterDescriptor:
+    desc = ParameterDescriptor(description=spec.description, type=ptype, read_only=not spec.dynamic,
+                               additional_constraints='; '.join(_constraints(spec)))
     lo = -math.inf if spec.min is None else spec.min
     hi = math.inf if spec.max is None else spec.max
     if ptype == ParameterType.PARAMETER_DOUBLE and (spec.min is not None or spec.max is not None):
@@ -132,42 +158,153 @@ def _descriptor(spec: Param, ptype: int) -> ParameterDescriptor:
     return desc
 
 
+def _as_declared(param: Parameter, ptype: int) -> Parameter:
+    """An integer given for a double parameter as that double (integers are exact in doubles): `-p
+    v_max:=1`, `initial_pose:=[1,2,0]`, `ros2 param set ... v_max 1`."""
+    if ptype == ParameterType.PARAMETER_DOUBLE and param.type_ == Parameter.Type.INTEGER:
+        return Parameter(param.name, Parameter.Type.DOUBLE, float(param.value))
+    if ptype == ParameterType.PARAMETER_DOUBLE_ARRAY and param.type_ == Parameter.Type.INTEGER_ARRAY:
+        return Parameter(param.name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in param.value])
+    return param
+
+
 def _coerce_integer_override(node: Node, name: str, ptype: int) -> None:
-    """Accept `-p v_max:=1` / `initial_pose:=[1,2,0]` for double parameters (integers are exact in doubles)."""
     overrides = getattr(node, '_parameter_overrides', None)
-    if not isinstance(overrides, dict) or name not in overrides:
-        return
-    given = overrides[name]
-    if ptype == ParameterType.PARAMETER_DOUBLE and given.type_ == Parameter.Type.INTEGER:
-        overrides[name] = Parameter(name, Parameter.Type.DOUBLE, float(given.value))
-    elif ptype == ParameterType.PARAMETER_DOUBLE_ARRAY and given.type_ == Parameter.Type.INTEGER_ARRAY:
-        overrides[name] = Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in given.value])
+    if isinstance(overrides, dict) and name in overrides:
+        overrides[name] = _as_declared(overrides[name], ptype)
+
+
+def _plain(value):
+    """A parameter value with arrays (rclpy gives array.array or numpy arrays) as lists."""
+    return list(value) if isinstance(value, (list, tuple)) or hasattr(value, 'tolist') else value
+
+
+def check_value(spec: Param, value):
+    """`value` of parameter `spec` as the node uses it (arrays as lists); ConfigError if it breaks a
+    constraint that the descriptor does not enforce (choices, length, finite doubles).  The range is the
+    descriptor's, which rclpy checks at declaration and at every set."""
+    value = _plain(value)
+    if spec.choices and value not in spec.choices:
+        raise ConfigError(f"parameter {spec.name}: {value!r} is not one of "
+                          f"{', '.join(map(str, spec.choices))}")
+    if spec.length is not None and len(value) != spec.length:
+        raise ConfigError(f'parameter {spec.name}: needs exactly {spec.length} values, got {value!r}')
+    ptype = spec.ptype
+    if ptype == ParameterType.PARAMETER_DOUBLE_ARRAY and not all(math.isfinite(v) for v in value):
+        raise ConfigError(f'parameter {spec.name}: values must be finite, got {value!r}')
+    if ptype == ParameterType.PARAMETER_DOUBLE and not math.isfinite(value):
+        raise ConfigError(f'parameter {spec.name}: must be finite, got {value!r}')
+    return value
 
 
 def declare_parameters(node: Node, specs: Sequence[Param]) -> SimpleNamespace:
-    """Declare `specs` on `node` and return their values as attributes (arrays as lists)."""
+    """Declare `specs` on `node` and return their values as attributes (arrays as lists).
+
+    An array parameter with an empty default is declared typed and unset (an empty list would make it a
+    byte array); its value here is [].
+    """
     values = {}
     for spec in specs:
-        ptype = spec.type if spec.type is not None else _infer_type(spec.default)
+        ptype = spec.ptype
         _coerce_integer_override(node, spec.name, ptype)
         default = spec.default
         if ptype == ParameterType.PARAMETER_DOUBLE_ARRAY:
             default = [float(v) for v in default]
+        if isinstance(default, (list, tuple)) and not default:
+            default = Parameter.Type(ptype)
         try:
             value = node.declare_parameter(spec.name, default, _descriptor(spec, ptype)).value
         except ParameterException as exc:
             raise ConfigError(f'parameter {spec.name}: {exc}') from None
-        if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
-            value = list(value)
-        if spec.choices and value not in spec.choices:
-            raise ConfigError(f"parameter {spec.name}: {value!r} is not one of "
-                              f"{', '.join(map(str, spec.choices))}")
-        if spec.length is not None and len(value) != spec.length:
-            raise ConfigError(f'parameter {spec.name}: needs exactly {spec.length} values, got {value!r}')
-        if ptype == ParameterType.PARAMETER_DOUBLE_ARRAY and not all(math.isfinite(v) for v in value):
-            raise ConfigError(f'parameter {spec.name}: values must be finite, got {value!r}')
-        values[spec.name] = value
+        values[spec.name] = [] if value is None else check_value(spec, value)
     return SimpleNamespace(**values)
+
+
+def watch_parameters(node: Node, specs: Sequence[Param], prepare: Callable) -> None:
+    """Let the dynamic parameters of `specs` change while `node` runs.
+
+    A set (the `set_parameters` services, i.e. `ros2 param set`) is checked by rclpy against the descriptor
+    (read-only, type, range), then here against the other constraints (`check_value`), then by
+    `prepare(p, changed)`: `p` is `node.p` with the new values, `changed` their names; it builds what the
+    node will run with (a law refuses gains by raising ValueError or ConfigError, the reason goes back to
+    the caller) and returns a `commit()` that puts it in place, called once rclpy has stored the values;
+    `node.p` is then the new namespace.  Integers given for doubles are taken (`_as_declared`).  rclpy
+    publishes every accepted set on /parameter_events, which `nmr-formation run` records.
+    """
+    by_name = {s.name: s for s in specs}
+    pending: list[Callable[[], None]] = []
+
+    def pre_set(params):
+        return [_as_declared(q, by_name[q.name].ptype) if q.name in by_name else q for q in params]
+
+    def on_set(params):
+        ours = [q for q in params if q.name in by_name]
+        pending.clear()
+        if not ours:
+            return SetParametersResult(successful=True)
+        new = SimpleNamespace(**vars(node.p))
+        try:
+            for q in ours:
+                spec = by_name[q.name]
+                if not spec.dynamic:
+                    raise ConfigError(f'parameter {q.name} is read-only')
+                setattr(new, q.name, check_value(spec, q.value))
+            commit = prepare(new, {q.name for q in ours})
+        except (ConfigError, ValueError) as exc:
+            given = ', '.join(f'{q.name} = {_plain(q.value)!r}' for q in ours)
+            node.get_logger().warning(f'refused {given}: {exc}')
+            return SetParametersResult(successful=False, reason=str(exc))
+
+        def apply():
+            commit()
+            node.p = new
+            node.get_logger().info('set ' + ', '.join(f'{q.name} = {getattr(new, q.name)!r}' for q in ours))
+        pending.append(apply)
+        return SetParametersResult(successful=True)
+
+    def post_set(params):
+        while pending:
+            pending.pop(0)()
+
+    node.add_pre_set_parameters_callback(pre_set)
+    node.add_on_set_parameters_callback(on_set)
+    node.add_post_set_parameters_callback(post_set)
+
+
+def _format_default(value, ptype: int) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return '[' + ', '.join(_format_default(v, ptype) for v in value) + ']' if value else 'unset ([])'
+    return f'{value!r}'
+
+
+HELP_WIDTH = 100
+
+
+def parameters_help(specs: Sequence[Param]) -> str:
+    """The parameter list of an executable's --help: name, type, default, constraints, writable or
+    read-only, description; from the specs the node declares."""
+    lines = textwrap.wrap('parameters (give them after --ros-args: -p NAME:=VALUE, or --params-file FILE; '
+                          'the writable ones can also be set while the node runs, e.g. `ros2 param set '
+                          '/<ns>/<node> NAME VALUE`, checked against the same constraints):', HELP_WIDTH)
+    for spec in specs:
+        ptype = spec.ptype
+        facts = [TYPE_NAMES.get(ptype, str(ptype)), f'default {_format_default(spec.default, ptype)}']
+        if spec.min is not None and spec.max is not None:
+            facts.append(f'in [{spec.min:g}, {spec.max:g}]')
+        elif spec.min is not None:
+            facts.append(f'>= {spec.min:g}')
+        elif spec.max is not None:
+            facts.append(f'<= {spec.max:g}')
+        facts += _constraints(spec)
+        facts.append('writable' if spec.dynamic else 'read-only')
+        lines.append(f'  {spec.name}  ({"; ".join(facts)})')
+        lines += textwrap.wrap(spec.description, HELP_WIDTH, initial_indent=' ' * 6, subsequent_indent=' ' * 6)
+    lines.append("  and rclpy's own use_sim_time (bool; default false): the node clock follows /clock")
+    return '\n'.join(lines)
 
 
 def limits_from(v_max: float, w_max: float) -> Limits:
@@ -180,8 +317,8 @@ def rate_param(default: float = 100.0, what: str = 'control') -> Param:
 
 
 def limit_params() -> list[Param]:
-    return [Param('v_max', 0.0, 'linear speed limit |v| <= v_max [m/s]; 0.0 = unlimited', min=0.0),
-            Param('w_max', 0.0, 'turn rate limit |w| <= w_max [rad/s]; 0.0 = unlimited', min=0.0)]
+    return [Param('v_max', 0.0, 'linear speed limit |v| <= v_max [m/s]; 0.0 = unlimited', min=0.0, dynamic=True),
+            Param('w_max', 0.0, 'turn rate limit |w| <= w_max [rad/s]; 0.0 = unlimited', min=0.0, dynamic=True)]
 
 
 # -- small helpers -----------------------------------------------------------------------------------------
@@ -528,6 +665,7 @@ class StartGate:
 
 COMMON_PARAMS = [
     Param('wait_for_start', False, 'hold still until /formation/start, and count time from its stamp'),
+    Param('robot', '', "robot name (default: the node's namespace without '/')"),
 ]
 
 
@@ -536,15 +674,24 @@ UNMATCHED_KEY = 'unmatched_inputs'
 
 
 class ShellNode(Node):
-    """Node with the common parameters (`wait_for_start`, `robot`), a Health and a StartGate."""
+    """Node with the common parameters (`wait_for_start`, `robot`), a Health and a StartGate.
 
-    def __init__(self, node_name: str, params: Sequence[Param], **kwargs):
+    A subclass lists its own parameters in `PARAMS`; `parameter_specs()` is everything it declares (what
+    its --help shows).  Its dynamic parameters take effect through `prepare_parameters`.
+    """
+
+    PARAMS: Sequence[Param] = ()
+
+    @classmethod
+    def parameter_specs(cls, params: Optional[Sequence[Param]] = None) -> list[Param]:
+        return [*COMMON_PARAMS, *(cls.PARAMS if params is None else params)]
+
+    def __init__(self, node_name: str, params: Optional[Sequence[Param]] = None, **kwargs):
         super().__init__(node_name, **kwargs)
         robot_default = self.get_namespace().strip('/')
-        self.p = declare_parameters(self, [
-            *COMMON_PARAMS,
-            Param('robot', robot_default, "robot name (default: the node's namespace without '/')"),
-            *params])
+        self.specs = [dataclasses.replace(s, default=robot_default) if s.name == 'robot' else s
+                      for s in self.parameter_specs(params)]
+        self.p = declare_parameters(self, self.specs)
         self.robot = self.p.robot
         self.base_frame = f'{self.robot}/base_link' if self.robot else 'base_link'
         self.health = Health(self, self.robot, 'waiting_for_start' if self.p.wait_for_start else 'starting')
@@ -552,6 +699,14 @@ class ShellNode(Node):
         rate = getattr(self.p, 'pose_rate', 0.0)
         self.pose_period_ns = sample_period_ns(rate) if rate > 0.0 else None
         self._match_timer = self.create_timer(MATCH_CHECK_PERIOD, self._check_matched)
+        watch_parameters(self, self.specs, self.prepare_parameters)
+
+    def prepare_parameters(self, p: SimpleNamespace, changed: set) -> Callable[[], None]:
+        """Hook: dynamic parameters `changed` are to take the values in `p` (the node's parameters with the
+        new values).  Build what the node then runs with, raise ValueError / ConfigError to refuse, and
+        return the commit() that puts it in place (see `watch_parameters`).  A node that declares dynamic
+        parameters overrides it (and calls the base class's)."""
+        return lambda: None
 
     def create_subscription(self, msg_type, topic, callback, qos_profile, **kwargs):
         """rclpy's create_subscription for message-only callbacks; a callback that takes (msg, info) is
@@ -646,7 +801,7 @@ def subscribe_with_info(node: Node, msg_type, topic: str, callback: Callable, qo
 
 
 POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.35, 'the pose is stale when older than this [s]: publish '
-                           'v = w = 0', min=1e-3)
+                           'v = w = 0', min=1e-3, dynamic=True)
 
 
 class SingleRobotNode(ShellNode):
@@ -658,14 +813,26 @@ class SingleRobotNode(ShellNode):
     is stale.  `on_resume(stopped_for)` is called when a fresh pose comes back after a stop.
     """
 
-    def __init__(self, node_name: str, params: Sequence[Param], **kwargs):
-        super().__init__(node_name, [*params, POSE_TIMEOUT_PARAM, pose_rate_param()], **kwargs)
+    @classmethod
+    def parameter_specs(cls, params: Optional[Sequence[Param]] = None) -> list[Param]:
+        return [*super().parameter_specs(params), POSE_TIMEOUT_PARAM, pose_rate_param()]
+
+    def __init__(self, node_name: str, params: Optional[Sequence[Param]] = None, **kwargs):
+        super().__init__(node_name, params, **kwargs)
         self.pose_timeout = self.p.pose_timeout
         self.pose = Input('pose', self.resolve_topic_name('pose'))
         subscribe_with_info(self, Pose2D, 'pose', self._on_pose, SENSOR_QOS)
         self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
         self.commands = CommandHistory()
         self.stopped_since: Optional[Time] = None
+
+    def prepare_parameters(self, p, changed):
+        base = super().prepare_parameters(p, changed)
+
+        def commit():
+            base()
+            self.pose_timeout = p.pose_timeout
+        return commit
 
     def _on_pose(self, msg, info) -> None:
         self.accept_pose(self.pose, msg, info, self.pose_timeout)

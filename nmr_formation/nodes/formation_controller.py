@@ -33,6 +33,11 @@ ignored and counted, and so is a stamped message whose stamp is older than `pare
 input is stale the node publishes v = w = 0 (ERROR diagnostics naming the stale input, logged once) and
 resumes when all are fresh again, re-initialising the ISM (s = 0) if it was stopped more than 1 s.  Before
 the start it publishes nothing; right after it, it waits up to `parent_timeout` for the first inputs.
+
+Writable while running: the gains (`k`, `switching_gain`, `boundary_layer`, `reaching_gain`, `damping`,
+`anti_windup_tau`, `desai_k`; a new K rescales the ISM's integral z so that s = e + K z stays put), the
+limits `v_max`, `w_max` and `parent_timeout`.  Geometry, law, feedback, observer type and rates are
+read-only.
 """
 from __future__ import annotations
 
@@ -42,7 +47,7 @@ from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.time import Time
 
-from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry
+from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry, check_gains
 from nmr_formation.nodes.common import (ERROR, OK, RESET_AFTER_STOP, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD,
                                         CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
                                         all_finite, is_finite_odom, limit_params, limits_from, pose_from_odom,
@@ -70,13 +75,14 @@ def geometry_params() -> list[Param]:
 PARAMS = [
     *geometry_params(),
     Param('law', 'ism', 'formation law', choices=LAWS),
-    Param('k', [float(v) for v in _D.k], 'K = diag(k1, k2) [1/s]', length=2),
-    Param('switching_gain', _D.a, 'switching gain a [m/s], > sup |eta|', min=0.0),
-    Param('boundary_layer', _D.boundary_layer, 'boundary layer eps [m]', min=1e-9),
-    Param('reaching_gain', _D.reaching, 'reaching gain q [1/s]; 0 = the paper\'s law', min=0.0),
-    Param('damping', _D.damping, 'delta [m] of the damped inverse of G', min=0.0),
-    Param('anti_windup_tau', _D.anti_windup_tau, 'anti-windup time constant [s]', min=1e-9),
-    Param('desai_k', [float(v) for v in _D.desai_k], '(k_L, k_psi) of the desai baseline [1/s]', length=2),
+    Param('k', [float(v) for v in _D.k], 'K = diag(k1, k2) [1/s], both > 0', length=2, dynamic=True),
+    Param('switching_gain', _D.a, 'switching gain a [m/s], > sup |eta|', min=0.0, dynamic=True),
+    Param('boundary_layer', _D.boundary_layer, 'boundary layer eps [m]', min=1e-9, dynamic=True),
+    Param('reaching_gain', _D.reaching, 'reaching gain q [1/s]; 0 = the paper\'s law', min=0.0, dynamic=True),
+    Param('damping', _D.damping, 'delta [m] of the damped inverse of G', min=0.0, dynamic=True),
+    Param('anti_windup_tau', _D.anti_windup_tau, 'anti-windup time constant [s]', min=1e-9, dynamic=True),
+    Param('desai_k', [float(v) for v in _D.desai_k], '(k_L, k_psi) of the desai baseline [1/s], both > 0',
+          length=2, dynamic=True),
     rate_param(100.0),
     Param('feedback', 'state', 'state: odom of both robots; output: poses and the observer estimate',
           choices=FEEDBACKS),
@@ -84,28 +90,35 @@ PARAMS = [
           choices=OBSERVER_TYPES),
     *limit_params(),
     pose_rate_param(),
-    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3),
+    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3,
+          dynamic=True),
 ]
+
+
+def gains_from(p) -> FormationGains:
+    return FormationGains(k=tuple(p.k), a=p.switching_gain, boundary_layer=p.boundary_layer,
+                          reaching=p.reaching_gain, damping=p.damping, anti_windup_tau=p.anti_windup_tau,
+                          desai_k=tuple(p.desai_k))
 
 
 class FormationControllerNode(ShellNode):
     DEFAULT_NAME = 'controller'
+    PARAMS = PARAMS
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
-        super().__init__(node_name, PARAMS, **kwargs)
+        super().__init__(node_name, **kwargs)
         p = self.p
-        if any(not (k > 0.0) for k in (*p.k, *p.desai_k)):
-            raise ConfigError(f'parameters k = {p.k}, desai_k = {p.desai_k}: gains must be > 0')
         self.output = p.feedback == 'output'
         self.extended = self.output and p.observer_type == 'extended'
         if self.extended and p.law != 'ism':
             raise ConfigError(f"the extended observer estimates the body-frame term of the 'ism' law; "
                               f"with law {p.law} use observer_type parent_velocity")
         self.geometry = Geometry(p.separation, p.bearing, p.offset)
-        gains = FormationGains(k=tuple(p.k), a=p.switching_gain, boundary_layer=p.boundary_layer,
-                               reaching=p.reaching_gain, damping=p.damping,
-                               anti_windup_tau=p.anti_windup_tau, desai_k=tuple(p.desai_k))
-        self.controller = FormationController(self.geometry, gains, p.law, limits_from(p.v_max, p.w_max))
+        try:
+            self.controller = FormationController(self.geometry, gains_from(p), p.law,
+                                                  limits_from(p.v_max, p.w_max))
+        except ValueError as exc:
+            raise ConfigError(f'parameters: {exc}') from None
         self.dt = 1.0 / p.rate
         self.timeout = p.parent_timeout
         parent = f'parent {p.parent}' if p.parent else 'parent'
@@ -139,6 +152,19 @@ class FormationControllerNode(ShellNode):
             f"{p.law} law, {p.feedback} feedback"
             f"{' (' + p.observer_type + ' observer)' if self.output else ''}, L = {p.separation:g} m, "
             f"psi = {math.degrees(p.bearing):g} deg, d = {p.offset:g} m, {p.rate:g} Hz")
+
+    def prepare_parameters(self, p, changed):
+        base = super().prepare_parameters(p, changed)
+        gains = gains_from(p)
+        check_gains(gains)                   # what the law refuses (k, desai_k > 0) is refused here
+        limits = limits_from(p.v_max, p.w_max)
+
+        def commit():
+            base()
+            self.controller.set_gains(gains)     # keeps the ISM's integral state (s does not jump)
+            self.controller.limits = limits
+            self.timeout = p.parent_timeout
+        return commit
 
     # -- inputs ---------------------------------------------------------------------------------------
     def _input(self, label, msg_type, topic, callback, with_info=False) -> Input:

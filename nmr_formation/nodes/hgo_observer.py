@@ -22,6 +22,9 @@ Inputs older than `parent_timeout` are stale: the node stops publishing estimate
 times out too; ERROR diagnostics) and re-initialises the observer when they come back.  Non-finite
 messages are ignored and counted.  An own cmd_vel older than `parent_timeout` counts as v = w = 0, which
 is what the robot's sim holds after its cmd_timeout.
+
+Writable while running: `epsilon` (the estimate is kept, the discretisation redone), `v_bound`,
+`w_bound`, `sigma_bound`, `parent_timeout`; observer type, geometry and rates are read-only.
 """
 from __future__ import annotations
 
@@ -50,23 +53,26 @@ PARAMS = [
     *geometry_params(),
     Param('observer_type', 'extended', 'extended: lumped term of the error (HGO-B); parent_velocity: the '
           "parent's v, w (HGO-A)", choices=OBSERVER_TYPES),
-    Param('epsilon', 0.01, 'observer time scale eps [s] (poles at -1/eps)', min=1e-6),
+    Param('epsilon', 0.01, 'observer time scale eps [s] (poles at -1/eps)', min=1e-6, dynamic=True),
     rate_param(100.0, 'observer'),
-    Param('v_bound', V_BOUND, 'saturation of v_i^ [m/s] (nmr_formation.sim.observer_bounds)', min=1e-9),
-    Param('w_bound', W_BOUND, 'saturation of w_i^ [rad/s] (nmr_formation.sim.observer_bounds)', min=1e-9),
+    Param('v_bound', V_BOUND, 'saturation of v_i^ [m/s] (nmr_formation.sim.observer_bounds)', min=1e-9,
+          dynamic=True),
+    Param('w_bound', W_BOUND, 'saturation of w_i^ [rad/s] (nmr_formation.sim.observer_bounds)', min=1e-9,
+          dynamic=True),
     Param('sigma_bound', SIGMA_BOUND, 'saturation of sigma^ [m/s] (nmr_formation.sim.observer_bounds)',
-          min=1e-9),
+          min=1e-9, dynamic=True),
     pose_rate_param(),
     Param('parent_timeout', 0.35, 'an input older than this [s] is stale: stop publishing estimates',
-          min=1e-3),
+          min=1e-3, dynamic=True),
 ]
 
 
 class HgoObserverNode(ShellNode):
     DEFAULT_NAME = 'observer'
+    PARAMS = PARAMS
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
-        super().__init__(node_name, PARAMS, **kwargs)
+        super().__init__(node_name, **kwargs)
         p = self.p
         self.extended = p.observer_type == 'extended'
         self.geometry = Geometry(p.separation, p.bearing, p.offset)
@@ -92,11 +98,25 @@ class HgoObserverNode(ShellNode):
         self.timer = self.create_timer(WATCHDOG_PERIOD, self._tick)
         self.get_logger().info(f'{p.observer_type} observer, eps = {p.epsilon:g} s, {p.rate:g} Hz')
 
-    def _make_observer(self):
-        p = self.p
+    def _make_observer(self, p=None):
+        p = p or self.p
         if self.extended:
             return ExtendedErrorObserver(p.epsilon, p.sigma_bound)
         return ParentVelocityObserver(p.epsilon, p.v_bound, p.w_bound)
+
+    def prepare_parameters(self, p, changed):
+        base = super().prepare_parameters(p, changed)
+        self._make_observer(p)               # what the observer refuses is refused here
+
+        def commit():
+            base()
+            self.observer.set_epsilon(p.epsilon)     # the running estimate is kept
+            if self.extended:
+                self.observer.bound = p.sigma_bound
+            else:
+                self.observer.v_bound, self.observer.w_bound = p.v_bound, p.w_bound
+            self.timeout = p.parent_timeout
+        return commit
 
     def _pose_input(self, label: str, topic: str) -> Input:
         inp = Input(label, self.resolve_topic_name(topic))

@@ -3,6 +3,7 @@
 At `rate` it evaluates `make_trajectory` at the scenario time t (seconds since the start), clips (v, w)
 by the limits and publishes it on `cmd_vel` (geometry_msgs/Twist) and `reference`
 (geometry_msgs/TwistStamped, header stamp = now).  Before the start it publishes nothing.
+Writable while running: `v_max`, `w_max`.
 """
 from __future__ import annotations
 
@@ -42,9 +43,10 @@ def build_trajectory(kind: str, params_json: str):
 
 class LeaderReference(ShellNode):
     DEFAULT_NAME = 'reference'
+    PARAMS = PARAMS
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
-        super().__init__(node_name, PARAMS, **kwargs)
+        super().__init__(node_name, **kwargs)
         p = self.p
         self.trajectory = build_trajectory(p.trajectory, p.trajectory_params)
         self.limits = limits_from(p.v_max, p.w_max)
@@ -52,6 +54,15 @@ class LeaderReference(ShellNode):
         self.ref_pub = self.create_publisher(TwistStamped, 'reference', PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         self.get_logger().info(f'trajectory {p.trajectory} {p.trajectory_params} at {p.rate:g} Hz')
+
+    def prepare_parameters(self, p, changed):
+        base = super().prepare_parameters(p, changed)
+        limits = limits_from(p.v_max, p.w_max)
+
+        def commit():
+            base()
+            self.limits = limits
+        return commit
 
     def _tick(self) -> None:
         now = self.now()

@@ -4,6 +4,11 @@
 the node, spin, and on SIGINT or SIGTERM a clean shutdown with exit status 0; status 2 when the node
 refuses its parameters (`ConfigError`), 1 on any other error.
 
+* The arguments before `--ros-args` (and after its closing `--`) are the executable's own (`parse_args`):
+  `-h` / `--help` prints what the node does and its parameters (`node_cls.parameter_specs()`, the specs
+  it declares: type, default, constraints, writable or read-only) and exits 0 before anything touches
+  ROS (no rclpy.init, no DDS participant); any other argument is an error (usage, exit status 2).
+
 * The executor is rclpy's EventsExecutor where it exists (rclpy.experimental, Jazzy 7.1), else the
   SingleThreadedExecutor; `NMR_FORMATION_EXECUTOR=single` forces the latter.  bench/bench_executor.py
   measures why: the SingleThreadedExecutor costs nearly three times the CPU per received message (288
@@ -21,6 +26,7 @@ refuses its parameters (`ConfigError`), 1 on any other error.
 """
 from __future__ import annotations
 
+import argparse
 import faulthandler
 import os
 import signal
@@ -34,7 +40,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from nmr_formation.nodes import exit_timer
-from nmr_formation.nodes.common import ConfigError
+from nmr_formation.nodes.common import ConfigError, parameters_help
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_STEP = 0.1           # s: longest wait of one spin_once, i.e. the latest a stop signal is acted upon
@@ -136,8 +142,26 @@ def shutdown(node: Optional[Node], status: int) -> None:
         rclpy.try_shutdown()
 
 
+def parse_args(node_cls, args=None) -> None:
+    """The executable's own arguments (see the module doc): --help exits 0, anything else exits 2; the ROS
+    arguments are left to rclpy.init."""
+    from rclpy.utilities import remove_ros_args      # a string operation of rcl, no context needed
+    argv = list(sys.argv if args is None else args)
+    own = remove_ros_args(args=argv)
+    prog = os.path.splitext(os.path.basename(own[0]))[0] if own else getattr(node_cls, 'DEFAULT_NAME', '')
+    module = sys.modules.get(node_cls.__module__)
+    doc = (getattr(module, '__doc__', None) or node_cls.__doc__ or '').strip().split('\n\n')[0]
+    parser = argparse.ArgumentParser(
+        prog=prog, description=doc, formatter_class=argparse.RawDescriptionHelpFormatter,
+        usage=f'{prog} [-h] [--ros-args [-r __ns:=/NS] [-r __node:=NAME] [-p NAME:=VALUE ...] '
+              '[--params-file FILE] ...]',
+        epilog=parameters_help(node_cls.parameter_specs()))
+    parser.parse_args(own[1:])
+
+
 def run_node(node_cls, args=None, **kwargs) -> None:
     """The main() of a node executable (see the module doc)."""
+    parse_args(node_cls, args)
     stop = install_stop_handlers()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None

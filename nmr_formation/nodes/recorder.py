@@ -30,22 +30,30 @@ import time
 
 import rclpy
 import rclpy.logging
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import ParameterType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from nmr_formation.bag import BagError, BagWriter, load_message_class, qos_profiles_yaml
-from nmr_formation.nodes.common import subscribe_with_info
+from nmr_formation.nodes.common import Param, declare_parameters, subscribe_with_info
 
 DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
 QUEUE_DEPTH = 100  # subscription history depth
 LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
+
+# All read-only: what is recorded where is fixed for the recording.
+PARAMS = [
+    Param('output', '', 'path of the .mcap file to write; empty = rosbag2_<date>-<time>.mcap here'),
+    # unset (the empty default) = record all topics
+    Param('topics', [], 'topics to record; empty or unset = all', type=ParameterType.PARAMETER_STRING_ARRAY),
+    Param('exclude', DEFAULT_EXCLUDE, "regex of topics not to record (searched in the name); '' = none"),
+    Param('include_hidden', False, 'also record hidden topics'),
+]
 
 
 def default_output() -> str:
@@ -77,6 +85,12 @@ def publishers_type_hash(publishers) -> str:
 class Recorder(Node):
     """Subscribe to the graph's topics and write their messages to an MCAP bag."""
 
+    DEFAULT_NAME = 'recorder'
+
+    @classmethod
+    def parameter_specs(cls) -> list:
+        return list(PARAMS)
+
     def __init__(self, node_name: str = 'recorder', **kwargs):
         super().__init__(node_name, **kwargs)
         self._declare_parameters()
@@ -98,18 +112,7 @@ class Recorder(Node):
     # -- setup
 
     def _declare_parameters(self) -> None:
-        self.declare_parameter('output', '', ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING, description='path of the .mcap file to write'))
-        # An empty-list default would make the parameter a byte array: declare it typed
-        # and without a value instead (unset = record all topics).
-        self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING_ARRAY,
-            description='topics to record; empty or unset = all'))
-        self.declare_parameter('exclude', DEFAULT_EXCLUDE, ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING,
-            description='regex of topics not to record (searched in the name)'))
-        self.declare_parameter('include_hidden', False, ParameterDescriptor(
-            type=ParameterType.PARAMETER_BOOL, description='also record hidden topics'))
+        declare_parameters(self, PARAMS)
 
     def _string_array(self, name: str) -> list:
         try:

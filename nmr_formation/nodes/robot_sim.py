@@ -29,6 +29,9 @@ Before the start it publishes the initial pose, stamped now, at `publish_rate`.
 Watchdog: without a cmd_vel for `cmd_timeout` the robot holds v = w = 0 (it
 stops, as a real base does) from exactly that instant, with WARN diagnostics, until the next cmd_vel.
 A cmd_vel with a non-finite field is ignored and counted.
+
+Writable while running: `v_max`, `w_max` (the held command is clipped by the new limits at once) and
+`cmd_timeout`; the rest is read-only.
 """
 from __future__ import annotations
 
@@ -60,15 +63,16 @@ PARAMS = [
     Param('noise_heading_std', 0.0, 'std of the noise on the published pose heading [rad]', min=0.0),
     Param('noise_seed', 0, 'seed of the measurement noise', min=0, max=2**31 - 1),
     Param('cmd_timeout', 0.35, 'stop (hold v = w = 0) when no cmd_vel arrives within this [s]',
-          min=1e-3),
+          min=1e-3, dynamic=True),
 ]
 
 
 class RobotSim(ShellNode):
     DEFAULT_NAME = 'sim'
+    PARAMS = PARAMS
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
-        super().__init__(node_name, PARAMS, **kwargs)
+        super().__init__(node_name, **kwargs)
         p = self.p
         self.plant_dt = p.plant_dt
         self.limits = limits_from(p.v_max, p.w_max)
@@ -78,6 +82,7 @@ class RobotSim(ShellNode):
         self.state = np.array([p.initial_pose], dtype=float)     # (1, 3), theta unwrapped
         self.steps = 0                                           # plant steps since the start
         self.cmd = (0.0, 0.0)                                    # applied (clipped) v, w
+        self.raw_cmd = None                                      # the latest cmd_vel's (v, w), unclipped
         self.last_cmd_time: Time | None = None
         self.timed_out = False
         self.period_ns = sample_period_ns(p.publish_rate)
@@ -144,12 +149,36 @@ class RobotSim(ShellNode):
         if self.gate.started(now):
             self._watchdog(now)
             self._advance_to(self.gate.elapsed(now))
-        self.cmd = self.limits.clip(msg.linear.x, msg.angular.z)[:2]
+        self.raw_cmd = (msg.linear.x, msg.angular.z)
+        self.cmd = self.limits.clip(*self.raw_cmd)[:2]
         self._publish_applied(now)
         self.last_cmd_time = now
         if self.timed_out:
             self.timed_out = False
             self.health.set(OK, 'running', 'cmd_vel resumed')
+
+    def prepare_parameters(self, p, changed):
+        base = super().prepare_parameters(p, changed)
+        limits = limits_from(p.v_max, p.w_max)
+
+        def commit():
+            base()
+            self.cmd_timeout = p.cmd_timeout
+            if limits != self.limits:
+                self._set_limits(limits)
+        return commit
+
+    def _set_limits(self, limits) -> None:
+        """New limits act at once: the plant advances to now with the held command, which is then the
+        latest cmd_vel clipped by the new limits (unless the watchdog holds v = w = 0)."""
+        now = self.now()
+        if self.gate.started(now):
+            self._watchdog(now)
+            self._advance_to(self.gate.elapsed(now))
+        self.limits = limits
+        if self.raw_cmd is not None and not self.timed_out:
+            self.cmd = self.limits.clip(*self.raw_cmd)[:2]
+            self._publish_applied(now)
 
     def on_start(self) -> None:
         self._align_timer()

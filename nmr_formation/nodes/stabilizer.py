@@ -4,13 +4,15 @@ At `rate` it calls `ChainedFormSMC` on the latest `pose` (geometry_msgs/Pose2D),
 limits and publishes `cmd_vel` and `stabilizer/error` (Vector3Stamped: x, y, x0 = wrapped heading).
 Before the start it publishes nothing; while the pose is stale (older than `pose_timeout`) it publishes
 v = w = 0 and, after a stop longer than 1 s, restarts the law (its kick logic) on the next fresh pose.
+Writable while running: the gains `k0`, `eps0`, `lam`, `a`, `phi` (lam > k0, as at start-up), `v_max`,
+`w_max`, `pose_timeout`.
 """
 from __future__ import annotations
 
 from geometry_msgs.msg import Vector3Stamped
 
 from nmr_formation.core.kinematics import wrap
-from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains
+from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains, check_gains
 from nmr_formation.nodes.common import (RESET_AFTER_STOP, PUBLISHER_QOS, ConfigError, Param, SingleRobotNode,
                                         all_finite, limit_params, limits_from, rate_param)
 from nmr_formation.nodes.process import run_node
@@ -18,30 +20,47 @@ from nmr_formation.nodes.process import run_node
 _D = StabilizerGains()
 
 PARAMS = [
-    Param('k0', _D.k0, 'heading rate gain k0 [1/s]', min=1e-9),
-    Param('eps0', _D.eps0, 'heading saturation eps0 [rad]: |w| <= k0 eps0', min=1e-9),
-    Param('lam', _D.lam, 'sliding-surface slope lambda [1/s], > k0', min=1e-9),
-    Param('a', _D.a, 'switching gain a [m/s]', min=1e-9),
-    Param('phi', _D.phi, 'boundary layer phi [m]', min=1e-9),
+    Param('k0', _D.k0, 'heading rate gain k0 [1/s]', min=1e-9, dynamic=True),
+    Param('eps0', _D.eps0, 'heading saturation eps0 [rad]: |w| <= k0 eps0', min=1e-9, dynamic=True),
+    Param('lam', _D.lam, 'sliding-surface slope lambda [1/s], > k0', min=1e-9, dynamic=True),
+    Param('a', _D.a, 'switching gain a [m/s]', min=1e-9, dynamic=True),
+    Param('phi', _D.phi, 'boundary layer phi [m]', min=1e-9, dynamic=True),
     rate_param(100.0),
     *limit_params(),
 ]
 
 
+def gains_from(p) -> StabilizerGains:
+    return StabilizerGains(k0=p.k0, eps0=p.eps0, lam=p.lam, a=p.a, phi=p.phi)
+
+
 class StabilizerNode(SingleRobotNode):
     DEFAULT_NAME = 'stabilizer'
+    PARAMS = PARAMS
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
-        super().__init__(node_name, PARAMS, **kwargs)
+        super().__init__(node_name, **kwargs)
         p = self.p
         try:
-            self.law = ChainedFormSMC(StabilizerGains(k0=p.k0, eps0=p.eps0, lam=p.lam, a=p.a, phi=p.phi))
+            self.law = ChainedFormSMC(gains_from(p))
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         self.limits = limits_from(p.v_max, p.w_max)
         self.error_pub = self.create_publisher(Vector3Stamped, 'stabilizer/error', PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         self.get_logger().info(f'chained-form SMC to the origin at {p.rate:g} Hz')
+
+    def prepare_parameters(self, p, changed):
+        base = super().prepare_parameters(p, changed)
+        gains = gains_from(p)
+        check_gains(gains)                   # what the law refuses (lam > k0) is refused here
+        limits = limits_from(p.v_max, p.w_max)
+
+        def commit():
+            base()
+            self.law.set_gains(gains)
+            self.limits = limits
+        return commit
 
     def on_resume(self, stopped_for: float) -> None:
         if stopped_for > RESET_AFTER_STOP:

@@ -7,6 +7,7 @@ with the latest `pose`, the reference pose and (v_r, v_r', w_r), clips (v, w) by
 publishes `cmd_vel`, `tracking/error` (Vector3Stamped: e_x, e_y, e_theta) and `tracking/sliding`
 (s1, s2, 0).  Before the start it publishes only the (still) reference pose; while the pose is stale
 (older than `pose_timeout`) it publishes v = w = 0 and the reference keeps moving.
+Writable while running: the gains `k1`, `k2`, `phi`, `d_min`, `v_max`, `w_max`, `pose_timeout`.
 """
 from __future__ import annotations
 
@@ -25,10 +26,10 @@ REFERENCE_DT = 0.001      # s, RK4 step of the reference unicycle (the plant's d
 _D = TrackerGains()
 
 PARAMS = [
-    Param('k1', _D.k1, 'gain K1 of s1 = e_x', min=1e-9),
-    Param('k2', _D.k2, 'gain K2 of s2 = e_theta + atan(v_r e_y)', min=1e-9),
-    Param('phi', _D.phi, 'boundary layer phi', min=1e-9),
-    Param('d_min', _D.d_min, 'divide by D = 1 - b_y e_x only while D >= d_min', min=1e-9),
+    Param('k1', _D.k1, 'gain K1 of s1 = e_x', min=1e-9, dynamic=True),
+    Param('k2', _D.k2, 'gain K2 of s2 = e_theta + atan(v_r e_y)', min=1e-9, dynamic=True),
+    Param('phi', _D.phi, 'boundary layer phi', min=1e-9, dynamic=True),
+    Param('d_min', _D.d_min, 'divide by D = 1 - b_y e_x only while D >= d_min', min=1e-9, dynamic=True),
     rate_param(100.0),
     Param('reference_pose', [0.0, 0.0, 0.0], 'initial pose of the reference unicycle [x m, y m, theta rad]',
           length=3),
@@ -38,13 +39,18 @@ PARAMS = [
 ]
 
 
+def gains_from(p) -> TrackerGains:
+    return TrackerGains(k1=p.k1, k2=p.k2, phi=p.phi, d_min=p.d_min)
+
+
 class TrackerNode(SingleRobotNode):
     DEFAULT_NAME = 'tracker'
+    PARAMS = PARAMS
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
-        super().__init__(node_name, PARAMS, **kwargs)
+        super().__init__(node_name, **kwargs)
         p = self.p
-        self.law = SlidingModeTracker(TrackerGains(k1=p.k1, k2=p.k2, phi=p.phi, d_min=p.d_min))
+        self.law = SlidingModeTracker(gains_from(p))
         self.trajectory = build_trajectory(p.trajectory, p.trajectory_params)
         self.limits = limits_from(p.v_max, p.w_max)
         self.ref_state = np.array([p.reference_pose], dtype=float)    # (1, 3), theta unwrapped
@@ -56,6 +62,16 @@ class TrackerNode(SingleRobotNode):
         self.sliding_pub = self.create_publisher(Vector3Stamped, 'tracking/sliding', PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         self.get_logger().info(f'sliding-mode tracker of a {p.trajectory} reference at {p.rate:g} Hz')
+
+    def prepare_parameters(self, p, changed):
+        base = super().prepare_parameters(p, changed)
+        law = SlidingModeTracker(gains_from(p))      # the law has no state: a new one
+        limits = limits_from(p.v_max, p.w_max)
+
+        def commit():
+            base()
+            self.law, self.limits = law, limits
+        return commit
 
     def _advance_reference(self, t: float):
         """Move the reference unicycle to scenario time t with the held (v_r, w_r); return traj(t)."""
