@@ -34,7 +34,10 @@ ORCHESTRATOR = '/orchestrator'           # FQN of the orchestrator's own node
 START_TOPIC = '/formation/start'
 SCENARIO_TOPIC = '/formation/scenario'
 DIAGNOSTICS = '/diagnostics'
-RECORDER_DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
+PARAMETER_EVENTS = '/parameter_events'  # rclpy publishes every accepted parameter set here (every node)
+# /rosout is in the nodes' logs already; /parameter_events is recorded, so a bag shows every live parameter
+# change (which node, which value, when): the runs' record of what was tuned
+RECORDER_DEFAULT_EXCLUDE = r'^/rosout$'
 
 # executable -> default node name (docs/interfaces.md)
 EXECUTABLES = {
@@ -202,7 +205,7 @@ def bag_path(scenario: Scenario, out_dir) -> Path:
 
 
 def recorder_exclude(scenario: Scenario) -> str:
-    """The recorder's exclude regex: rosout/parameter_events always, plus the scenario's `recording.exclude`."""
+    """The recorder's exclude regex: /rosout always, plus the scenario's `recording.exclude`."""
     extra = scenario.recording.get('exclude') or ''
     return f'{RECORDER_DEFAULT_EXCLUDE}|{extra}' if extra else RECORDER_DEFAULT_EXCLUDE
 
@@ -277,6 +280,11 @@ def plan(scenario: Scenario, out_dir, python: str | None = None) -> list[NodeSpe
         published += [(START_TOPIC, ORCHESTRATOR), (SCENARIO_TOPIC, ORCHESTRATOR)]
         rec.pairs = [Pair(t, pub, rec.fqn) for t, pub in published if not pattern.search(t)]
         rec.subscribes = sorted({p.topic for p in rec.pairs})
+        # Every node has a /parameter_events publisher from its creation on (rclpy's), so waiting for the
+        # recorder's subscription to each costs nothing and a parameter set from the start on is recorded.
+        # Not in `subscribes`: that topic carries messages only when a parameter is set.
+        if not pattern.search(PARAMETER_EVENTS):
+            rec.pairs += [Pair(PARAMETER_EVENTS, s.fqn, rec.fqn) for s in specs]
         specs.append(rec)
 
     directory = Path(out_dir) / 'params'
