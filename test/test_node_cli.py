@@ -11,9 +11,9 @@
 import importlib
 import math
 import os
-import select
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -83,7 +83,7 @@ def test_help_ignores_ros_arguments_and_a_node_needs_dds(tmp_path):
     proc = _exe('robot_sim', '-h', *args, cwd=tmp_path, ROS_DOMAIN_ID='999')
     assert proc.returncode == 0 and 'v_max' in proc.stdout, proc.stderr
     proc = _exe('robot_sim', *args, cwd=tmp_path, ROS_DOMAIN_ID='999')
-    assert proc.returncode != 0
+    assert proc.returncode != 0 and 'domainId' in proc.stdout + proc.stderr
 
 
 @pytest.mark.parametrize('exe', ['recorder', 'stabilizer'])
@@ -294,12 +294,13 @@ def test_parameter_set_during_run_is_in_the_bag(tmp_path):
                              '--domain-id', str(domain), '--no-progress'], cwd=tmp_path, env=env,
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)   # line by line
+    reader.start()
     try:
         deadline = time.monotonic() + 120.0
         while not any(ln.startswith('ready:') for ln in lines):
             assert proc.poll() is None and time.monotonic() < deadline, ''.join(lines)
-            if select.select([proc.stdout], [], [], 1.0)[0]:
-                lines.append(proc.stdout.readline())
+            time.sleep(0.05)
         context = Context()
         rclpy.init(context=context, domain_id=domain)
         try:
@@ -319,12 +320,12 @@ def test_parameter_set_during_run_is_in_the_bag(tmp_path):
             node.destroy_node()
         finally:
             rclpy.try_shutdown(context=context)
-        rest, _ = proc.communicate(timeout=180)
-        lines.append(rest)
+        proc.wait(timeout=180)
+        reader.join(timeout=10)
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate()
+            proc.wait()
     text = ''.join(lines)
     assert proc.returncode == 0, text                      # the analysis of the bag included
     bag = out / 'short.mcap'

@@ -271,13 +271,13 @@ def watch_parameters(node: Node, specs: Sequence[Param], prepare: Callable) -> N
     node.add_post_set_parameters_callback(post_set)
 
 
-def _format_default(value, ptype: int) -> str:
+def _format_default(value) -> str:
     if isinstance(value, bool):
         return 'true' if value else 'false'
     if isinstance(value, str):
         return repr(value)
     if isinstance(value, (list, tuple)):
-        return '[' + ', '.join(_format_default(v, ptype) for v in value) + ']' if value else 'unset ([])'
+        return '[' + ', '.join(_format_default(v) for v in value) + ']' if value else 'unset ([])'
     return f'{value!r}'
 
 
@@ -292,7 +292,7 @@ def parameters_help(specs: Sequence[Param]) -> str:
                           '/<ns>/<node> NAME VALUE`, checked against the same constraints):', HELP_WIDTH)
     for spec in specs:
         ptype = spec.ptype
-        facts = [TYPE_NAMES.get(ptype, str(ptype)), f'default {_format_default(spec.default, ptype)}']
+        facts = [TYPE_NAMES.get(ptype, str(ptype)), f'default {_format_default(spec.default)}']
         if spec.min is not None and spec.max is not None:
             facts.append(f'in [{spec.min:g}, {spec.max:g}]')
         elif spec.min is not None:
