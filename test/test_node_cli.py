@@ -33,9 +33,11 @@ from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 from nmr_formation.nodes.common import SENSOR_QOS, quaternion_from_yaw  # noqa: E402
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
+from nmr_formation.nodes.leader_reference import LeaderReference  # noqa: E402
 from nmr_formation.nodes.process import make_executor  # noqa: E402
 from nmr_formation.nodes.robot_sim import RobotSim  # noqa: E402
 from nmr_formation.nodes.stabilizer import StabilizerNode  # noqa: E402
+from nmr_formation.nodes.tracker import TrackerNode  # noqa: E402
 from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -151,7 +153,7 @@ def ros():
 
 
 def accepted(results):
-    assert len(results) == 1 and results[0].successful, results[0].reason
+    assert results and all(r.successful for r in results), [r.reason for r in results]
     return True
 
 
@@ -187,6 +189,10 @@ def test_sim_v_max_set_while_running_clips_odom_twist(ros):
     assert refused(ros.set('/r/sim', initial_pose=[1.0, 2.0, 0.0]), 'read-only')
     assert sim.get_parameter('v_max').value == 1.0 and sim.limits.v_max == 1.0
     assert accepted(ros.set('/r/sim', cmd_timeout=2.0)) and sim.cmd_timeout == 2.0
+    # what `ros2 param describe` shows
+    future = ros.clients['/r/sim'].describe_parameters(['v_max', 'cmd_timeout', 'publish_rate', 'robot'])
+    assert ros.spin_until(future.done)
+    assert [d.read_only for d in future.result().descriptors] == [False, False, True, True]
 
 
 def _odom(x, y, th, stamp):
@@ -255,7 +261,7 @@ def test_ism_gain_change_keeps_the_sliding_variable():
     assert ctl.g.k == (2.0, 4.0)
 
 
-def test_stabilizer_and_observer_sets(ros):
+def test_sets_on_the_other_nodes(ros):
     stab = ros.add(StabilizerNode, '/s')
     assert refused(ros.set('/s/stabilizer', lam=4.0), 'must exceed k0')           # lam <= k0 = 5
     assert stab.law.g.lam == 6.0 and stab.get_parameter('lam').value == 6.0
@@ -269,6 +275,14 @@ def test_stabilizer_and_observer_sets(ros):
     assert accepted(ros.set('/o/observer', v_bound=3.0)) and obs.observer.v_bound == 3.0
     assert refused(ros.set('/o/observer', epsilon=0.0), 'out of range')
     assert refused(ros.set('/o/observer', observer_type='extended'), 'read-only')
+
+    tracker = ros.add(TrackerNode, '/t')
+    assert accepted(ros.set('/t/tracker', k1=3.0, w_max=1.0))
+    assert tracker.law.g.k1 == 3.0 and tracker.limits.w_max == 1.0
+    assert refused(ros.set('/t/tracker', trajectory='line'), 'read-only')
+    reference = ros.add(LeaderReference, '/l')
+    assert accepted(ros.set('/l/reference', v_max=0.5)) and reference.limits.v_max == 0.5
+    assert refused(ros.set('/l/reference', trajectory_params='{"v": 2.0}'), 'read-only')
 
 
 # -- a set in a recorded run ---------------------------------------------------------------------------------
