@@ -5,8 +5,16 @@ reads it whether pip builds the wheel or colcon runs this file.  Here: the data_
 the `ros2 run` layout.  `colcon build` puts the console scripts in <prefix>/lib/nmr_formation (setup.cfg's
 install_scripts), where `ros2 run` looks for them.  A wheel puts console scripts in <prefix>/bin instead, so
 install_data also writes a small launcher per executable into lib/nmr_formation.
+
+A PEP 517 build (pip, python -m build) runs in the source tree: its build/ and *.egg-info go to a scratch
+directory instead, removed when the build ends.  colcon runs this file itself, with its own --build-base and
+--egg-base in its build directory.
 """
+import atexit
 import os
+import shutil
+import sys
+import tempfile
 from glob import glob
 
 from setuptools import setup
@@ -41,6 +49,15 @@ class InstallDataWithLaunchers(install_data):
         super().run()
 
 
+def scratch_options():
+    """build/ and egg-info outside the source tree when a PEP 517 frontend (pip, build) runs this file."""
+    if 'setuptools.build_meta' not in sys.modules:
+        return {}       # `setup.py ...` run directly (colcon, including `develop` for --symlink-install)
+    scratch = tempfile.mkdtemp(prefix=PACKAGE + '-build-')
+    atexit.register(shutil.rmtree, scratch, ignore_errors=True)
+    return {'build': {'build_base': os.path.join(scratch, 'build')}, 'egg_info': {'egg_base': scratch}}
+
+
 setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
@@ -48,5 +65,6 @@ setup(
         ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml'))),
     ],
     cmdclass={'install_data': InstallDataWithLaunchers},
+    options=scratch_options(),
     license='Apache-2.0',   # here, not in pyproject.toml: see its `dynamic`
 )
