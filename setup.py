@@ -49,6 +49,15 @@ class InstallDataWithLaunchers(install_data):
         super().run()
 
 
+def tree_data_files(top, dest):
+    """(dest/<dir>, [files]) for every file under `top`, sub-directories kept; none if `top` is empty or absent."""
+    by_dir = {}
+    for path in sorted(glob(os.path.join(top, '**', '*'), recursive=True)):
+        if os.path.isfile(path):
+            by_dir.setdefault(os.path.dirname(path), []).append(path)
+    return [(os.path.join(dest, d), files) for d, files in by_dir.items()]
+
+
 def scratch_options():
     """build/ and egg-info outside the source tree when a PEP 517 frontend (pip, build) runs this file."""
     if 'setuptools.build_meta' not in sys.modules:
@@ -63,6 +72,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml'))),
+        *tree_data_files('launch', 'share/' + PACKAGE),
     ],
     cmdclass={'install_data': InstallDataWithLaunchers},
     options=scratch_options(),
