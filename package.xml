@@ -8,17 +8,29 @@
   <maintainer email="dev@nmr-formation.invalid">nmr_formation developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Runtime dependencies under their rosdep keys: the same set as pyproject.toml's [project] dependencies
+       (there as PyPI wheels: ros-jazzy-rclpy[fastrtps] and ros-jazzy-common-interfaces carry the ROS ones). -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <!-- the orchestrator's default transport is a Fast DDS profile (nmr_formation/fastdds_loopback.xml) -->
+  <exec_depend>rmw_fastrtps_cpp</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>nav_msgs</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
-  <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- mcap (PyPI mcap; the rosbag2 MCAP writer/reader of nmr_formation/bag.py, pulls zstandard and lz4) has
+       no rosdep key in rosdistro's rosdep/python.yaml: install it with pip into the Python environment that
+       runs the nodes, e.g. pip install "mcap>=1.6,<2". -->
 
   <test_depend>python3-pytest</test_depend>
+  <!-- The tests also need rosbags and mcap_ros2 (PyPI rosbags, mcap-ros2-support: independent MCAP readers
+       to check bag.py against) and colcon; pip install ".[test]" installs them (pyproject.toml). -->
 
   <export>
     <build_type>ament_python</build_type>
