@@ -23,18 +23,29 @@ def ros2_run_path(prefix: Path, exe: str) -> Path:
     return prefix / 'lib' / 'nmr_formation' / exe
 
 
-def check_layout(prefix: Path):
+def copy_checkout(dst: Path, src: Path = ROOT) -> Path:
+    """The checkout's sources, without what a build, a run or a venv left in it."""
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns('.venv', '.git', 'out', 'build', 'install', 'log',
+                                                            '__pycache__', '*.mcap', '*.egg-info'))
+    return dst
+
+
+def check_layout(prefix: Path, src: Path = ROOT):
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'nmr_formation').is_file()
     assert (prefix / 'share' / 'nmr_formation' / 'package.xml').is_file()
     assert (prefix / 'share' / 'nmr_formation' / 'config' / 'v_formation.yaml').is_file()
+    for path in (src / 'launch').rglob('*'):        # every launch file, sub-directories kept
+        if path.is_file():
+            assert (prefix / 'share' / 'nmr_formation' / path.relative_to(src)).is_file(), path
     for exe in EXECUTABLES:
         path = ros2_run_path(prefix, exe)
         assert path.is_file() and os.access(path, os.X_OK), path
 
 
-def run_like_ros2_run(prefix: Path, env_extra: dict, domain: int):
+def run_like_ros2_run(prefix: Path, env_extra: dict, domain: int, base_env: dict | None = None):
     """Start robot_sim the way `ros2 run nmr_formation robot_sim` would, check it runs, stop it with SIGINT."""
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', **env_extra)
+    env = dict(os.environ if base_env is None else base_env, ROS_DOMAIN_ID=str(domain),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', **env_extra)
     proc = subprocess.Popen([str(ros2_run_path(prefix, 'robot_sim')), '--ros-args', '-r', '__ns:=/pkgtest'],
                             env=env, cwd='/', stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
@@ -63,15 +74,13 @@ def test_colcon_build_layout(tmp_path):
     colcon = shutil.which('colcon') or str(Path(sys.prefix) / 'bin' / 'colcon')
     if not Path(colcon).exists():
         pytest.skip('colcon not installed')
-    src = tmp_path / 'src' / 'nmr_formation'
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns('.venv', '.git', 'out', 'build', 'install', 'log',
-                                                             '__pycache__', '*.mcap'))
+    src = copy_checkout(tmp_path / 'src' / 'nmr_formation')
     env = dict(os.environ, AMENT_PREFIX_PATH=sys.prefix, PATH=f'{Path(sys.prefix) / "bin"}:{os.environ["PATH"]}')
     res = subprocess.run([colcon, 'build', '--base-paths', 'src'], cwd=tmp_path, env=env, capture_output=True,
                          text=True, timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     prefix = tmp_path / 'install' / 'nmr_formation'
-    check_layout(prefix)
+    check_layout(prefix, src)
     site = next((prefix / 'lib').glob('python3*/site-packages'))
     run_like_ros2_run(prefix, {'PYTHONPATH': str(site), 'AMENT_PREFIX_PATH': f'{prefix}:{sys.prefix}'},
                       pick_domain_id(seed=os.getpid() + 1))
