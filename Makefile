@@ -17,11 +17,11 @@ $(VENV)/.deps: requirements.txt
 	$(PY) -m pip install -q -r requirements.txt
 	touch $@
 
-# (re)install the package itself, non-editable, so that data_files put the `ros2 run` launchers,
-# the ament index marker and package.xml under the venv prefix
+# (re)install the package itself with its test extra, non-editable, so that data_files put the `ros2 run`
+# launchers, the ament index marker and package.xml under the venv prefix.  pip resolves the dependencies
+# against the pins (and fails if one is outside pyproject.toml's ranges); the source tree stays clean.
 install: $(VENV)/.deps
-	$(PY) -m pip install -q --no-deps --no-build-isolation --force-reinstall .
-	rm -rf build *.egg-info
+	$(PY) -m pip install -q --no-build-isolation -r requirements.txt '.[test]'
 
 venv: install
 
