@@ -3,11 +3,13 @@
 `ros2 run PKG EXE` resolves PKG's prefix through the ament index and executes <prefix>/lib/PKG/EXE.
 """
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -84,3 +86,15 @@ def test_colcon_build_layout(tmp_path):
     site = next((prefix / 'lib').glob('python3*/site-packages'))
     run_like_ros2_run(prefix, {'PYTHONPATH': str(site), 'AMENT_PREFIX_PATH': f'{prefix}:{sys.prefix}'},
                       pick_domain_id(seed=os.getpid() + 1))
+
+
+def test_declared_dependencies_are_pinned():
+    """Every dependency pyproject.toml declares, runtime or test, has its tested version in requirements.txt
+    (`make install` resolves against the pins and fails if one is outside the declared range)."""
+    def name(req):
+        return re.sub(r'[-_.]+', '-', re.match(r'\s*([A-Za-z0-9._-]+)', req).group(1)).lower()
+    project = tomllib.loads((ROOT / 'pyproject.toml').read_text())['project']
+    declared = {name(r) for r in project['dependencies'] + project['optional-dependencies']['test']}
+    pinned = {name(line) for line in (ROOT / 'requirements.txt').read_text().splitlines()
+              if '==' in line.split('#')[0]}
+    assert declared - pinned == set(), 'declared in pyproject.toml, not pinned in requirements.txt'
