@@ -1,8 +1,8 @@
 """`pip install <checkout>` into a fresh venv, with nothing else, gives a working package (README, "Set-up").
 
 One test, the way a Python user installs: a wheel built from a copy of the checkout (pip's build isolation, as
-`pip install <checkout>` does) installed into a new virtual environment, then `nmr-formation run` and
-`nmr-formation analyze` there, from an environment that holds nothing of this one (no PYTHONPATH, no ROS
+`pip install <checkout>` does) installed into a new virtual environment, then `nmr-formation check`, `sim`,
+`run`, `analyze` and `replay` there, from an environment that holds nothing of this one (no PYTHONPATH, no ROS
 libraries of this venv).  The pins of requirements.txt constrain the versions only; they add no package.
 """
 import os
@@ -107,14 +107,23 @@ def test_pip_install_into_fresh_venv(tmp_path):
 
         exe = venv / 'bin' / 'nmr-formation'
         out = tmp_path / 'out'
+        res = run([exe, 'check', 'config/v_formation.yaml'], 60, env=env, cwd=src)
+        assert res.returncode == 0, res.stdout
+        res = run([exe, 'sim', 'config/v_formation.yaml', '--duration', '3', '--out', out / 'sim'], 120, env=env,
+                  cwd=src)
+        assert res.returncode == 0, res.stdout
+        assert (out / 'sim' / 'summary.json').is_file(), res.stdout
         res = run([exe, 'run', 'config/v_formation.yaml', '--duration', '3', '--no-progress', '--out', out / 'run',
                    '--domain-id', pick_domain_id()], RUN_TIMEOUT, env=env, cwd=src)
         assert res.returncode == 0, res.stdout
         assert (out / 'run' / 'summary.json').is_file(), res.stdout
-        res = run([exe, 'analyze', out / 'run' / 'v_formation.mcap', '--out', out / 'analysis'], RUN_TIMEOUT,
-                  env=env, cwd=tmp_path)
+        bag = out / 'run' / 'v_formation.mcap'
+        res = run([exe, 'analyze', bag, '--out', out / 'analysis'], RUN_TIMEOUT, env=env, cwd=tmp_path)
         assert res.returncode == 0, res.stdout
         assert (out / 'analysis' / 'summary.json').is_file(), res.stdout
+        res = run([exe, 'replay', bag, '--rate', '4', '--domain-id', pick_domain_id(seed=os.getpid() + 3)],
+                  RUN_TIMEOUT, env=env, cwd=tmp_path)
+        assert res.returncode == 0, res.stdout
 
         # `ros2 run nmr_formation robot_sim` resolves to the launcher the wheel installed
         run_like_ros2_run(venv, {}, pick_domain_id(seed=os.getpid() + 2), base_env=env)
