@@ -23,11 +23,11 @@ from distutils.command.install_data import install_data  # setuptools' distutils
 PACKAGE = 'nmr_formation'
 
 LAUNCHER = '''#!/bin/sh
-# `ros2 run {pkg} {exe}` launcher, installed by pip through data_files.
+# `ros2 run {pkg} {exe}` launcher, installed by pip through data_files: calls {target} as the console script does.
 here=$(dirname "$(readlink -f "$0")")
 py="$here/../../bin/python3"
 [ -x "$py" ] || py=python3
-exec "$py" -m {module} "$@"
+exec "$py" -c 'import sys; from {module} import {func}; sys.argv[0] = "{exe}"; sys.exit({func}())' "$@"
 '''
 
 
@@ -40,9 +40,10 @@ class InstallDataWithLaunchers(install_data):
         paths = []
         for ep in self.distribution.entry_points.get('console_scripts', []):
             exe, target = (s.strip() for s in ep.split('=', 1))
+            module, func = (s.strip() for s in target.split(':', 1))
             path = os.path.join(out_dir, exe)
             with open(path, 'w') as f:
-                f.write(LAUNCHER.format(pkg=PACKAGE, exe=exe, module=target.split(':')[0].strip()))
+                f.write(LAUNCHER.format(pkg=PACKAGE, exe=exe, target=target, module=module, func=func))
             os.chmod(path, 0o755)
             paths.append(path)
         self.data_files = list(self.data_files or []) + [('lib/' + PACKAGE, paths)]
