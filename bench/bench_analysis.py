@@ -150,9 +150,9 @@ def main() -> int:
         d = Path(args.keep or tmp)
         d.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
-        made = bagfactory.write_bag(d / 'v_formation_60s.mcap', duration=args.duration, keep_records=True)
+        made = bagfactory.write_bag(d / 'v_formation_60s', duration=args.duration, keep_records=True)
         n = sum(made.counts.values())
-        size = os.path.getsize(made.path) / 1e6
+        size = os.path.getsize(made.file) / 1e6
         print(f'analysis benchmark: {args.duration:g} s, {len(made.scenario.robots)} robots at 100 Hz: {n} messages, '
               f'{size:.1f} MB (generated in {time.perf_counter() - t0:.1f} s)')
         bench_analysis(made.path, str(d / 'analysis'))

@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from nmr_formation.bag import bag_info, read_bag  # noqa: E402
-from nmr_formation.launch_plan import plan  # noqa: E402
+from nmr_formation.launch_plan import bag_path, plan  # noqa: E402
 from nmr_formation.orchestrator import child_env, pick_domain_id  # noqa: E402
 from nmr_formation.scenario import load_scenario  # noqa: E402
 
@@ -337,7 +337,7 @@ def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
     rtts = [r for sent, r in rtts if ready_ns is not None and ready_ns <= sent <= end_ns]
     text = ''.join(lines)
     run = json.loads((out / 'run.json').read_text())
-    bag = out / 'v_formation.mcap'
+    bag = bag_path(scn, out)                       # the run's bag directory
     lat = latency(scn, bag)
     rows, siblings = losses(scn, bag, observer.stamps if count else {}, run['start_ns'])
     return {'feedback': feedback, 'rc': proc.returncode, 'output': text, 'ready_external_s': ready_ext,

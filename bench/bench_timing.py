@@ -1,6 +1,8 @@
 """Timing figures of the machine and of recorded runs (docs/control.md section 6).
 
-    PYTHONPATH=. .venv/bin/python bench/bench_timing.py [--probe 12] [BAG.mcap ...]
+    PYTHONPATH=. .venv/bin/python bench/bench_timing.py [--probe 12] [BAG ...]
+
+BAG: a recording, its bag directory (e.g. out/bench_stack/state/v_formation) or its .mcap file.
 
 (a) Stall probe: a Python loop that sleeps 1 ms, alone, for --probe seconds; prints every gap > 20 ms.
     On a VM that steals the CPU now and then, these are the stalls every process of a run also sees.

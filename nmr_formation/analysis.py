@@ -1,7 +1,8 @@
 """Post-run analysis of a recording: time series, summary.json, paper figures and a report.
 
-`load_run(bag)` reads any rosbag2 MCAP of this stack (written by the recorder or `ros2 bag record`) through
-`nmr_formation.bag.read_bag` (CDR bytes deserialized by rclpy) and rebuilds the run:
+`load_run(bag)` reads any rosbag2 MCAP bag of this stack (written by the recorder or `ros2 bag record -s mcap`),
+given as its bag directory or as its .mcap file, through `nmr_formation.bag.read_bag` (CDR bytes deserialized
+by rclpy) and rebuilds the run:
 
 * the scenario from ``/formation/scenario`` (digraph, geometry, feedback; JSON of docs/interfaces.md), when
   present; otherwise robots are the ``/<r>/odom`` topics and followers those with ``/<f>/formation/error``;
@@ -36,7 +37,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import yaml
 
-from .bag import BagError, load_message_class, read_bag
+from .bag import METADATA_FILE, BagError, has_footer, load_message_class, locate_bag, read_bag
 from .core.formation import Geometry, offset_point_error, parent_term
 from .core.kinematics import wrap
 from .core.metrics import SETTLE_ABS, SETTLE_REL, build_summary
@@ -59,7 +60,6 @@ T_VEC = 'geometry_msgs/msg/Vector3Stamped'
 T_STRING = 'std_msgs/msg/String'
 T_HEADER = 'std_msgs/msg/Header'
 T_DIAG = 'diagnostic_msgs/msg/DiagnosticArray'
-MCAP_MAGIC = b'\x89MCAP0\r\n'
 
 
 class AnalysisError(Exception):
@@ -105,7 +105,7 @@ class RunData:
     diagnostics: List[dict]                    # one entry per DiagnosticStatus received
     rates: Dict[str, dict]                     # topic -> {type, count, span_s, rate_hz}
     latencies: Dict[str, dict]                 # topic -> {count, median_ms, p95_ms, max_ms, mean_ms}
-    complete: bool                             # the file ends with the MCAP footer/magic
+    complete: bool                             # the MCAP file ends with its footer/magic
     notes: List[str] = field(default_factory=list)
 
     @property
@@ -114,7 +114,7 @@ class RunData:
 
     @property
     def name(self) -> str:
-        return os.path.basename(self.path)
+        return os.path.basename(os.path.normpath(self.path))
 
 
 # ------------------------------------------------------------------------------------------- reading
@@ -188,15 +188,6 @@ class _Topic:
 
 def _short(err: Exception) -> str:
     return str(err).splitlines()[0] if str(err) else type(err).__name__
-
-
-def _file_complete(path: str) -> bool:
-    try:
-        with open(path, 'rb') as f:
-            f.seek(-len(MCAP_MAGIC), os.SEEK_END)
-            return f.read() == MCAP_MAGIC
-    except OSError:
-        return False
 
 
 def _read_topics(path: str, notes: List[str]) -> Dict[str, _Topic]:
@@ -380,10 +371,17 @@ def load_run(bag_path) -> RunData:
     """Read a recording of this stack into a RunData (raises AnalysisError)."""
     path = os.fspath(bag_path)
     notes: List[str] = []
+    try:
+        where = locate_bag(path)
+    except BagError as err:
+        raise AnalysisError(_short(err)) from None
     topics = _read_topics(path, notes)
-    complete = _file_complete(path)
+    complete = has_footer(where.file)
     if not complete:
         notes.append('the file has no MCAP footer (recorder killed?): analysed its complete chunks only')
+    if where.directory is not None and where.metadata is None:
+        notes.append(f'the bag directory has no {METADATA_FILE} (the recorder did not close it: killed?); '
+                     f'`ros2 bag reindex {where.directory}` rebuilds it for rosbag2')
 
     odom_topics = {t.split('/')[1]: t for t, tp in topics.items()
                    if tp.type == T_ODOM and len(t.split('/')) == 3 and t.endswith('/odom') and tp.rows}
@@ -640,8 +638,8 @@ def _recovers_claim(runs, comparing: bool) -> dict:
     rule = (f"rule: every follower's OF t1cm within max({RECOVER_REL:.0%} of SF, {RECOVER_ABS_S:g} s) of its SF "
             "t1cm, and both final errors < 1 cm")
     if not comparing:
-        return dict(base, status='N/A', detail='needs a state- and an output-feedback bag (analyze SF.mcap '
-                                                '--compare OF.mcap); ' + rule)
+        return dict(base, status='N/A', detail='needs a state- and an output-feedback bag (analyze SF_BAG '
+                                                '--compare OF_BAG); ' + rule)
     formation = [(r, s) for r, s in runs if r.task == 'formation']
     main = formation[0] if formation else None
     sf = next(((r, s) for r, s in formation if r.feedback == 'state'), None)
@@ -1029,14 +1027,23 @@ def _claim_line(c: dict) -> str:
     return f"**{c['claim']}**: {c['status']} — {c['detail']}"
 
 
+def default_out_dir(bag_path) -> Path:
+    """Where `analyze` writes by default: the directory that holds the bag directory (the run's directory
+    of `nmr-formation run`), or a bare .mcap file's directory.  Never inside a bag directory."""
+    where = locate_bag(bag_path)
+    return Path(os.path.dirname(os.path.abspath(where.directory or where.file)))
+
+
 def analyze(bag_path, out_dir=None, compare: Sequence = ()) -> dict:
-    """Analyse a recording (and optional comparison recordings) into out_dir; returns what was written."""
+    """Analyse a recording (and optional comparison recordings) into out_dir; returns what was written.
+
+    Each recording is a bag directory or an .mcap file; out_dir defaults to `default_out_dir(bag_path)`."""
     bag_path = os.fspath(bag_path)
     run = load_run(bag_path)
     summary = summary_from_run(run)
     others = [load_run(os.fspath(p)) for p in compare]
     runs = [(run, summary)] + [(r, summary_from_run(r)) for r in others]
-    out = Path(out_dir) if out_dir else Path(os.path.dirname(os.path.abspath(bag_path)))
+    out = Path(out_dir) if out_dir else default_out_dir(bag_path)
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / '.nmr_formation_write_test'
@@ -1091,7 +1098,8 @@ def analyze(bag_path, out_dir=None, compare: Sequence = ()) -> dict:
     return {'summary': summary, 'claims': claims, 'figures': {k: str(v) for k, v in figures.items()},
             'summary_json': str(summary_path), 'timeseries_csv': str(csv_path), 'report_md': str(md_path),
             'report_html': str(html_path),
-            'runs': [{'path': r.path, 'feedback': r.feedback, 'summary': s} for r, s in runs]}
+            'runs': [{'path': r.path, 'feedback': r.feedback, 'summary': s, 'notes': list(r.notes)}
+                     for r, s in runs]}
 
 
 def write_timeseries(run: RunData, path) -> Path:

@@ -1,6 +1,17 @@
-"""rosbag2 (Jazzy) compatible MCAP bag files: writing, reading and summarising.
+"""rosbag2 (Jazzy) compatible MCAP bags: writing, reading and summarising.
 
-The files follow the conventions of ``rosbag2_storage_mcap``:
+A bag is a rosbag2 bag directory, as ``ros2 bag record -s mcap -o BAG`` writes it::
+
+    BAG/metadata.yaml     rosbag2_bagfile_information (version 9), written when the bag is closed
+    BAG/BAG_0.mcap        the messages (one storage file: this writer never splits)
+
+:func:`storage_path` and :func:`metadata_path` name the two files; :func:`locate_bag` finds the MCAP file
+of a bag given as its directory or as the file itself.  ``metadata.yaml`` holds the same metadata as the
+file's final ``rosbag2`` metadata record.  A bag whose writer was killed has no ``metadata.yaml`` (and an
+MCAP file without summary and footer): it is still read here, and ``ros2 bag reindex BAG`` rebuilds the
+file for rosbag2.
+
+The MCAP files follow the conventions of ``rosbag2_storage_mcap``:
 
 * header profile ``ros2``; one schema per message type, encoded ``ros2msg`` with the
   "full dependency text" (the type's ``.msg`` followed, for each nested type, recursively
@@ -15,7 +26,8 @@ Writing needs no rclpy.  The writer closes a chunk at least every ``flush_interv
 seconds and hands it to the OS, so a writer killed with SIGKILL leaves a file whose
 complete chunks can still be read: :func:`read_bag` and :func:`bag_info` scan the records
 themselves and stop quietly where a truncated file ends.  Files that are missing, empty,
-not MCAP, or MCAP without the ``ros2`` profile raise :class:`BagError`.
+not MCAP, or MCAP without the ``ros2`` profile, and directories that hold no such bag raise
+:class:`BagError`.
 """
 from __future__ import annotations
 
@@ -44,6 +56,10 @@ MESSAGE_ENCODING = 'cdr'
 ROS_DISTRO = 'jazzy'
 METADATA_NAME = 'rosbag2'
 METADATA_VERSION = 9
+METADATA_FILE = 'metadata.yaml'                  # in the bag directory, as rosbag2 names it
+METADATA_KEY = 'rosbag2_bagfile_information'     # metadata.yaml's top-level key
+STORAGE_ID = 'mcap'
+STORAGE_SUFFIX = '.mcap'
 LIBRARY = 'nmr_formation.bag'
 SEPARATOR = '=' * 80 + '\n'
 MCAP_MAGIC = b'\x89MCAP0\r\n'
@@ -219,6 +235,130 @@ def _full_type_name(type_name: str) -> str:
     return f'{package}/{namespace}/{name}'
 
 
+# -------------------------------------------------------------------------------- layout
+
+def storage_path(bag_dir: Any) -> str:
+    """The MCAP file of the bag directory ``bag_dir``: ``<bag_dir>/<name>_0.mcap`` (rosbag2's naming)."""
+    bag_dir = os.path.normpath(os.fspath(bag_dir))
+    return os.path.join(bag_dir, f'{os.path.basename(bag_dir)}_0{STORAGE_SUFFIX}')
+
+
+def metadata_path(bag_dir: Any) -> str:
+    """``<bag_dir>/metadata.yaml``."""
+    return os.path.join(os.path.normpath(os.fspath(bag_dir)), METADATA_FILE)
+
+
+class BagLocation(NamedTuple):
+    """Where a bag's data is: see :func:`locate_bag`."""
+
+    file: str                          # the MCAP file to read
+    directory: Optional[str]           # the rosbag2 bag directory holding it; None for a bare file
+    metadata: Optional[Dict[str, Any]]  # metadata.yaml's rosbag2_bagfile_information; None if absent
+
+
+class _MetadataDumper(yaml.SafeDumper):
+    """PyYAML's safe dumper laid out as yaml-cpp writes rosbag2's files: null as ``~``, sequences
+    indented under their key."""
+
+    def increase_indent(self, flow: bool = False, indentless: bool = False) -> None:
+        return super().increase_indent(flow, False)
+
+
+_MetadataDumper.add_representer(
+    type(None), lambda dumper, _: dumper.represent_scalar('tag:yaml.org,2002:null', '~'))
+
+
+def dump_metadata(metadata: Dict[str, Any]) -> str:
+    """YAML text of bag metadata (block style, rosbag2's key order)."""
+    return yaml.dump(metadata, Dumper=_MetadataDumper, sort_keys=False, default_flow_style=False)
+
+
+def read_metadata(bag_dir: Any) -> Optional[Dict[str, Any]]:
+    """``rosbag2_bagfile_information`` of a bag directory's metadata.yaml; None when there is none."""
+    path = metadata_path(bag_dir)
+    try:
+        with open(path, encoding='utf-8') as f:
+            data = yaml.safe_load(f)
+    except FileNotFoundError:
+        return None
+    except OSError as err:
+        raise BagError(f'{path}: cannot read: {err.strerror}') from None
+    except yaml.YAMLError as err:
+        raise BagError(f'{path}: not YAML ({str(err).splitlines()[0]})') from None
+    info = data.get(METADATA_KEY) if isinstance(data, dict) else None
+    if not isinstance(info, dict):
+        raise BagError(f'{path}: no {METADATA_KEY} mapping: not rosbag2 metadata')
+    return info
+
+
+def _metadata_files(bag_dir: str, info: Dict[str, Any]) -> List[str]:
+    meta = metadata_path(bag_dir)
+    storage = info.get('storage_identifier')
+    if storage != STORAGE_ID:
+        raise BagError(f'{meta}: storage {storage!r}, not an MCAP bag')
+    names = info.get('relative_file_paths')
+    if not isinstance(names, list) or not names:
+        raise BagError(f'{meta}: no relative_file_paths')
+    return [os.path.join(bag_dir, os.path.basename(str(n))) for n in names]
+
+
+def locate_bag(path: Any) -> BagLocation:
+    """The MCAP file of a bag given as its directory or as the MCAP file itself (BagError otherwise).
+
+    A directory: the file its metadata.yaml lists (a bag split into several files is refused), or without
+    metadata.yaml (the writer was killed) ``<name>_0.mcap``, else its only ``.mcap`` file.  A file: read as
+    it is; it belongs to a bag directory when that directory's metadata.yaml lists it or its name is the
+    directory's storage file name.
+    """
+    path = os.path.normpath(os.fspath(path))
+    if os.path.isdir(path):
+        info = read_metadata(path)
+        if info is not None:
+            files = _metadata_files(path, info)
+            if len(files) > 1:
+                raise BagError(f'{path}: the bag is split into {len(files)} files; not supported here')
+            if not os.path.isfile(files[0]):
+                raise BagError(f'{path}: {os.path.basename(files[0])}, listed in {METADATA_FILE}, is missing')
+            return BagLocation(files[0], path, info)
+        candidates = sorted(n for n in os.listdir(path) if n.endswith(STORAGE_SUFFIX))
+        own = os.path.basename(storage_path(path))
+        if own in candidates:
+            return BagLocation(os.path.join(path, own), path, None)
+        if len(candidates) == 1:
+            return BagLocation(os.path.join(path, candidates[0]), path, None)
+        if not candidates:
+            raise BagError(f'{path}: a directory without {METADATA_FILE} or {STORAGE_SUFFIX} file: not a bag')
+        raise BagError(f'{path}: no {METADATA_FILE} and {len(candidates)} {STORAGE_SUFFIX} files: '
+                       'which one is the bag?')
+    if not os.path.exists(path):
+        raise BagError(f'{path}: no such file or directory')
+    parent = os.path.dirname(os.path.abspath(path))
+    name = os.path.basename(path)
+    try:
+        info = read_metadata(parent)
+    except BagError:
+        info = None                        # a foreign metadata.yaml beside a bare file
+    try:
+        listed = info is not None and name in {os.path.basename(f) for f in _metadata_files(parent, info)}
+    except BagError:
+        listed = False
+    if listed:
+        return BagLocation(path, parent, info)
+    if name == os.path.basename(storage_path(parent)):
+        return BagLocation(path, parent, None)
+    return BagLocation(path, None, None)
+
+
+def has_footer(file: Any) -> bool:
+    """Whether an MCAP file ends with the closing magic (its writer finished it)."""
+    try:
+        with open(file, 'rb') as f:
+            f.seek(-len(MCAP_MAGIC), os.SEEK_END)
+            return f.read() == MCAP_MAGIC
+    except OSError:
+        return False
+
+
 # -------------------------------------------------------------------------------- writer
 
 class _TopicStats:
@@ -233,7 +373,11 @@ class _TopicStats:
 
 
 class BagWriter:
-    """Write a rosbag2-compatible MCAP file.
+    """Write a rosbag2 bag directory ``path``: ``storage_path(path)`` now, ``metadata.yaml`` at close().
+
+    The directory is created if needed.  An existing bag of that name is replaced: its storage file is
+    overwritten and its metadata.yaml removed at once, so that a recording that is then killed is never
+    described by the old one's metadata.
 
     Chunks close when they exceed ``chunk_size`` bytes or when ``flush_interval`` seconds
     have passed since the last flush (checked on each :meth:`write`; callers that may go
@@ -247,11 +391,16 @@ class BagWriter:
                         'none': CompressionType.NONE, '': CompressionType.NONE}
         if compression not in compressions:
             raise BagError(f'unknown compression {compression!r} (use zstd, lz4 or none)')
-        self.path = os.fspath(path)
+        self.path = os.path.normpath(os.fspath(path))
+        self.file = storage_path(self.path)
+        self.metadata_file = metadata_path(self.path)
         try:
-            self._file = open(self.path, 'wb')
+            os.makedirs(self.path, exist_ok=True)
+            if os.path.lexists(self.metadata_file):
+                os.remove(self.metadata_file)
+            self._file = open(self.file, 'wb')
         except OSError as err:
-            raise BagError(f'cannot create {self.path}: {err.strerror}') from None
+            raise BagError(f'cannot create the bag {self.path}: {err.strerror}') from None
         self._writer = Writer(self._file, chunk_size=chunk_size,
                               compression=compressions[compression])
         self._flush_interval = flush_interval
@@ -315,16 +464,30 @@ class BagWriter:
             self._last_flush = time.monotonic()
 
     def close(self) -> None:
-        """Write the final rosbag2 metadata record and the MCAP summary; idempotent."""
+        """Write the final rosbag2 metadata record and the MCAP summary, then metadata.yaml; idempotent.
+
+        metadata.yaml goes last (written to a temporary file, then renamed): when it exists, the MCAP file
+        it describes is complete.
+        """
         with self._lock:
             if self._closed:
                 return
+            metadata = self.metadata()
             try:
-                self._write_metadata_record()
+                self._write_metadata_record(metadata)
                 self._writer.finish()
+                self._file.flush()
+                os.fsync(self._file.fileno())
             finally:
                 self._closed = True
                 self._file.close()
+            temporary = self.metadata_file + '.tmp'
+            try:
+                with open(temporary, 'w', encoding='utf-8') as f:
+                    f.write(dump_metadata({METADATA_KEY: metadata}))
+                os.replace(temporary, self.metadata_file)
+            except OSError as err:
+                raise BagError(f'cannot write {self.metadata_file}: {err.strerror}') from None
 
     @property
     def closed(self) -> bool:
@@ -355,18 +518,20 @@ class BagWriter:
             self._schemas[full_type] = schema_id
         return schema_id
 
-    def _write_metadata_record(self) -> None:
+    def _write_metadata_record(self, metadata: Optional[Dict[str, Any]] = None) -> None:
+        """The ``rosbag2`` metadata record: ``metadata`` (default: as of now) as rosbag2 serializes it."""
+        text = dump_metadata(self.metadata() if metadata is None else metadata).rstrip('\n')
         self._writer.add_metadata(METADATA_NAME, {
-            'serialized_metadata': self._serialized_metadata(),
+            'serialized_metadata': text,
             'ROS_DISTRO': ROS_DISTRO,
         })
 
-    def _serialized_metadata(self) -> str:
-        """Bag metadata (version 9) as rosbag2 stores it in the ``rosbag2`` record."""
+    def metadata(self) -> Dict[str, Any]:
+        """Bag metadata (version 9) as of now: metadata.yaml's ``rosbag2_bagfile_information``."""
         start = self._first_ns if self._first_ns is not None else INFINITE_NS
         duration = (self._last_ns - self._first_ns) if self._first_ns is not None else 0
         count = self.message_count
-        name = os.path.basename(self.path)
+        name = os.path.basename(self.file)
         topics = [{
             'topic_metadata': {
                 'name': topic,
@@ -379,7 +544,7 @@ class BagWriter:
         } for topic, stats in self._topics.items()]
         metadata = {
             'version': METADATA_VERSION,
-            'storage_identifier': 'mcap',
+            'storage_identifier': STORAGE_ID,
             'duration': {'nanoseconds': duration},
             'starting_time': {'nanoseconds_since_epoch': start},
             'message_count': count,
@@ -392,7 +557,7 @@ class BagWriter:
             'custom_data': None,
             'ros_distro': ROS_DISTRO,
         }
-        return yaml.safe_dump(metadata, sort_keys=False, default_flow_style=False).rstrip('\n')
+        return metadata
 
 
 def _load_yaml_list(text: str) -> List[Any]:
@@ -456,7 +621,7 @@ def _iter_records(f: Any, end: int) -> Iterator[Tuple[int, int, bytes]]:
 
 
 def _open_bag(path: Any) -> Tuple[Any, int]:
-    """Open a bag, check magic and ros2 profile; returns (file at first record, size)."""
+    """Open an MCAP file, check magic and ros2 profile; returns (file at first record, size)."""
     path = os.fspath(path)
     try:
         f = open(path, 'rb')
@@ -656,6 +821,7 @@ def load_message_class(type_name: str) -> Any:
 
 
 def _index_bag(path: Any) -> _Index:
+    """Index of the MCAP file ``path`` (a file, as :func:`locate_bag` gives it)."""
     f, size = _open_bag(path)
     try:
         return _scan(path, f, size)
@@ -667,12 +833,12 @@ def read_bag(path: Any, topics: Optional[Iterable[str]] = None,
              raw: bool = False) -> Iterator[BagMessage]:
     """Iterate a bag's messages in log-time order (file order breaks ties).
 
-    Works on closed bags and on bags whose writer was killed (complete chunks are read,
+    ``path`` is a bag directory or an MCAP file (:func:`locate_bag`).  Works on closed bags and on bags whose writer was killed (complete chunks are read,
     the truncated tail is ignored).  ``topics`` limits the topics; ``raw`` yields the CDR
     bytes instead of deserialized messages (no rclpy needed then).  The file is checked
     and indexed by this call, so a missing or foreign file raises BagError right away.
     """
-    path = os.fspath(path)
+    path = locate_bag(path).file
     index = _index_bag(path)
     channels = _selected_channels(index, topics)
     deserialize = None if raw else _Deserializer()
@@ -697,10 +863,10 @@ def _iter_bag_messages(path: str, index: _Index, channels: Dict[int, Channel],
 def bag_info(path: Any) -> Dict[str, Dict[str, Any]]:
     """Per-topic summary: {topic: {type, count, qos, type_hash, first_ns, last_ns}}.
 
-    ``qos`` is the stored ``offered_qos_profiles`` YAML text; ``first_ns``/``last_ns``
-    are log times (None for a topic without messages).
+    ``path`` is a bag directory or an MCAP file.  ``qos`` is the stored ``offered_qos_profiles``
+    YAML text; ``first_ns``/``last_ns`` are log times (None for a topic without messages).
     """
-    index = _index_bag(path)
+    index = _index_bag(locate_bag(path).file)
     info = {}
     for cid, channel in sorted(index.channels.items()):
         info[channel.topic] = {
@@ -715,7 +881,8 @@ def bag_info(path: Any) -> Dict[str, Dict[str, Any]]:
 
 
 __all__ = [
-    'BagError', 'BagMessage', 'BagWriter', 'DEFAULT_QOS_PROFILES', 'bag_info',
-    'load_message_class', 'message_definition', 'qos_profiles_yaml', 'read_bag',
-    'type_description_hash',
+    'BagError', 'BagLocation', 'BagMessage', 'BagWriter', 'DEFAULT_QOS_PROFILES', 'METADATA_FILE',
+    'METADATA_KEY', 'bag_info', 'dump_metadata', 'has_footer', 'load_message_class', 'locate_bag',
+    'message_definition', 'metadata_path', 'qos_profiles_yaml', 'read_bag', 'read_metadata',
+    'storage_path', 'type_description_hash',
 ]

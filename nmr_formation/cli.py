@@ -54,6 +54,9 @@ def cmd_analyze(args) -> int:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
     print(format_table(result['summary']))
+    for run in result['runs']:
+        for note in run['notes']:
+            print(f"note: {run['path']}: {note}")
     for claim in result['claims']:
         print(f"{claim['claim']}: {claim['status']} ({claim['detail'].split(';')[0]})")
     print(f"wrote {result['report_md']}, {result['report_html']}, {result['summary_json']} and "
@@ -96,14 +99,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--respawn', action='store_true', help='restart a node that dies (up to 3 times)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')
     r.set_defaults(func=cmd_run)
-    a = sub.add_parser('analyze', help='figures, summary.json and a report from a recording (.mcap)')
-    a.add_argument('bag', help='rosbag2 MCAP recording of a run')
-    a.add_argument('--out', help="output directory (default: the bag's directory)")
-    a.add_argument('--compare', nargs='+', action='extend', default=[], metavar='OTHER.mcap',
-                   help='other recordings to compare with (e.g. output vs state feedback)')
+    a = sub.add_parser('analyze', help='figures, summary.json and a report from a recording (a rosbag2 bag)')
+    a.add_argument('bag', help='recording of a run: its bag directory (OUT/<scenario>) or its .mcap file')
+    a.add_argument('--out', help='output directory (default: the directory holding the bag directory, i.e. '
+                                 "the run's OUT; for a bare .mcap file, the file's directory)")
+    a.add_argument('--compare', nargs='+', action='extend', default=[], metavar='OTHER',
+                   help='other recordings (bag directories or .mcap files) to compare with (e.g. output vs '
+                        'state feedback)')
     a.set_defaults(func=cmd_analyze)
     y = sub.add_parser('replay', help='publish a recording again, like ros2 bag play')
-    y.add_argument('bag', help='rosbag2 MCAP recording')
+    y.add_argument('bag', help='recording: a rosbag2 bag directory (MCAP storage) or its .mcap file')
     y.add_argument('--rate', type=float, default=1.0, help='playback speed factor (default 1)')
     y.add_argument('--topics', nargs='+', action='extend', metavar='T', help='replay only these topics')
     y.add_argument('--clock', type=float, nargs='?', const=100.0, metavar='HZ',

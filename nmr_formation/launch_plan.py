@@ -14,7 +14,8 @@ on every topic it must record, and every node on `/formation/start`), see docs/i
 
 Formation: a robot_sim per robot, a leader_reference for the leader, a formation_controller per follower,
 in output feedback also an hgo_observer per follower.  Stabilization / tracking: robot_sim + stabilizer /
-tracker.  Plus one recorder writing `out_dir/<scenario-stem>.mcap` (unless `recording.enabled: false`).
+tracker.  Plus one recorder writing the bag directory `out_dir/<scenario-stem>/` (`bag_path`; its files are
+named by `nmr_formation.bag`) unless `recording.enabled: false`.
 """
 from __future__ import annotations
 
@@ -198,7 +199,8 @@ def _single(scn: Scenario, robot) -> NodeSpec:
 
 
 def bag_path(scenario: Scenario, out_dir) -> Path:
-    return Path(out_dir) / f'{Path(scenario.path).stem}.mcap'
+    """The run's bag directory: `out_dir/<scenario-stem>` (metadata.yaml and `<stem>_0.mcap` inside)."""
+    return Path(out_dir) / Path(scenario.path).stem
 
 
 def recorder_exclude(scenario: Scenario) -> str:

@@ -4,9 +4,11 @@
 waits until the ROS graph shows every node and every expected publisher/subscriber pair (the recorder's
 subscriptions on every topic included), then publishes `/formation/scenario` and `/formation/start`
 (reliable, transient_local) so that all robots start at one instant, shows the progress, and stops at the
-scenario's `duration`, on Ctrl-C / SIGTERM, or when a node dies.  Afterwards it writes
-`out_dir/summary.json` (``analysis.summary_from_bag``), prints the per-follower table and runs
-``analysis.analyze`` on the bag.
+scenario's `duration`, on Ctrl-C / SIGTERM, or when a node dies.  The recording is the rosbag2 bag
+directory `out_dir/<scenario-stem>/` (`launch_plan.bag_path`: `metadata.yaml`, written when the recorder
+closes the bag, and `<scenario-stem>_0.mcap`).  Afterwards it writes `out_dir/summary.json`
+(``analysis.summary_from_bag``), `out_dir/run.json` (`bag`: that directory), prints the per-follower table
+and runs ``analysis.analyze`` on the bag.
 
 Processes
     Every child runs `python -m nmr_formation.nodes.<exe> --ros-args ...` in its own process group (so a
@@ -48,6 +50,7 @@ from pathlib import Path
 
 from .launch_plan import (ORCHESTRATOR, SCENARIO_TOPIC, START_TOPIC, NodeSpec, bag_path, error_topics,
                           expected_pairs, plan)
+from .bag import storage_path
 from .scenario import Scenario
 
 SHUTDOWN_TIMEOUT = 5.0        # s per stage (SIGINT, SIGTERM) of the shutdown
@@ -566,7 +569,7 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
     if stack.bag is None:
         log('recording disabled: no summary')
         return True
-    if not stack.bag.exists():
+    if not Path(storage_path(stack.bag)).exists():
         log(f'error: no bag was written ({stack.bag})')
         return False
     try:

@@ -1,4 +1,5 @@
-"""Replay a recording onto the ROS graph, like ``ros2 bag play`` (`nmr-formation replay BAG.mcap`).
+"""Replay a recording onto the ROS graph, like ``ros2 bag play`` (`nmr-formation replay BAG`, BAG a bag
+directory or its .mcap file).
 
 One node ``replay`` gets a publisher per recorded topic with the recorded QoS (the ``offered_qos_profiles``
 YAML of the channel metadata: reliability, durability, history and depth; several offered profiles are

@@ -1,7 +1,8 @@
 """Synthetic recordings for tests and benchmarks, made without running the ROS stack.
 
 `write_bag` runs the headless reference `nmr_formation.sim.simulate` on a scenario and writes what the
-distributed stack would have recorded into a rosbag2 MCAP with `nmr_formation.bag.BagWriter`: properly
+distributed stack would have recorded into a rosbag2 bag directory (MCAP storage) with
+`nmr_formation.bag.BagWriter`: properly
 serialized (rclpy) messages on the topics of docs/interfaces.md with consistent stamps.
 
 Timing model (per control sample t_k = k T, stamps = start_ns + t_k):
@@ -27,7 +28,7 @@ from rclpy.serialization import serialize_message
 
 from nmr_formation.analysis import (T_DIAG, T_HEADER, T_ODOM, T_POSE2D as T_POSE, T_STRING, T_TWIST, T_TWIST_ST,
                                     T_VEC)
-from nmr_formation.bag import DEFAULT_QOS_PROFILES, BagWriter, qos_profiles_yaml
+from nmr_formation.bag import DEFAULT_QOS_PROFILES, BagWriter, qos_profiles_yaml, storage_path
 from nmr_formation.scenario import parse_scenario
 from nmr_formation.sim import simulate
 
@@ -41,12 +42,17 @@ LATCHED_QOS = qos_profiles_yaml([{'history': 'keep_last', 'depth': 1, 'reliabili
 
 @dataclass
 class FactoryBag:
-    path: str
+    path: str                 # the bag directory
     scenario: object          # the Scenario simulated
     sim: object               # its SimResult
     start_ns: int
     counts: dict              # topic -> messages written
     records: list             # (log_ns, topic, cdr bytes, publish_ns), in log order
+
+    @property
+    def file(self) -> str:
+        """The bag's MCAP file."""
+        return storage_path(self.path)
 
 
 def _stamp(msg, ns: int) -> None:
@@ -56,7 +62,8 @@ def _stamp(msg, ns: int) -> None:
 def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: str | None = None,
               observer_type: str | None = None, start_ns: int = START_NS, seed: int = 0,
               compression: str = 'zstd', keep_records: bool = False, omit_topics=()) -> FactoryBag:
-    """Simulate `scenario` (path) headless and write it as a recording at `path`; returns a FactoryBag.
+    """Simulate `scenario` (path) headless and write it as a recording, the bag directory `path`; returns a
+    FactoryBag.
 
     `omit_topics` leaves those topics out (e.g. a bag without /formation/scenario).
     """
@@ -213,7 +220,7 @@ def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: 
 
 
 def write_foreign_bag(path) -> str:
-    """A valid ROS 2 MCAP with a topic that is not of this stack (/chatter std_msgs/String)."""
+    """A valid ROS 2 bag (directory `path`) with a topic that is not of this stack (/chatter std_msgs/String)."""
     from std_msgs.msg import String
     with BagWriter(os.fspath(path)) as bag:
         bag.add_topic('/chatter', T_STRING)

@@ -48,8 +48,8 @@ def _listener(topics, salt):
 @pytest.fixture(scope='module')
 def bags(tmp_path_factory):
     d = tmp_path_factory.mktemp('bags')
-    sf = bagfactory.write_bag(d / 'sf.mcap', duration=6.0)
-    of = bagfactory.write_bag(d / 'of.mcap', duration=6.0, feedback='output', observer_type='parent_velocity')
+    sf = bagfactory.write_bag(d / 'sf', duration=6.0)
+    of = bagfactory.write_bag(d / 'of', duration=6.0, feedback='output', observer_type='parent_velocity')
     return {'dir': d, 'sf': sf, 'of': of}
 
 
@@ -114,7 +114,7 @@ def test_load_run_series(bags):
 
 
 def test_extended_observer_error(tmp_path):
-    made = bagfactory.write_bag(tmp_path / 'ext.mcap', duration=2.0, feedback='output', observer_type='extended')
+    made = bagfactory.write_bag(tmp_path / 'ext', duration=2.0, feedback='output', observer_type='extended')
     run = load_run(made.path)
     for f in run.followers:
         e = run.observer_errors[f]['sigma']
@@ -122,7 +122,7 @@ def test_extended_observer_error(tmp_path):
 
 
 def test_bag_without_scenario_uses_recorded_errors(tmp_path):
-    made = bagfactory.write_bag(tmp_path / 'bare.mcap', duration=2.0,
+    made = bagfactory.write_bag(tmp_path / 'bare', duration=2.0,
                                 omit_topics=('/formation/scenario', '/formation/start'))
     run = load_run(made.path)
     assert run.scenario is None and run.start_source == 'first odom message'
@@ -138,7 +138,7 @@ def test_bag_without_scenario_uses_recorded_errors(tmp_path):
 
 @pytest.mark.parametrize('scenario', ['stabilization', 'tracking_circle'])
 def test_single_robot_tasks(tmp_path, scenario):
-    made = bagfactory.write_bag(tmp_path / f'{scenario}.mcap', scenario=REPO / 'config' / f'{scenario}.yaml',
+    made = bagfactory.write_bag(tmp_path / scenario, scenario=REPO / 'config' / f'{scenario}.yaml',
                                 duration=5.0)
     got = summary_from_bag(made.path)
     want = made.sim.summary
@@ -206,10 +206,20 @@ def test_single_bag_claims_not_applicable(bags, tmp_path):
     assert not (tmp_path / 'compare.png').exists()
 
 
-def test_default_out_is_bag_directory(tmp_path):
-    made = bagfactory.write_bag(tmp_path / 'run' / 'v.mcap', duration=1.0)
-    assert cli.main(['analyze', made.path]) == 0
-    assert (tmp_path / 'run' / 'report.html').is_file() and (tmp_path / 'run' / 'summary.json').is_file()
+def test_default_out_is_the_run_directory(tmp_path):
+    """`analyze OUT/<bag>` and `analyze OUT/<bag>/<bag>_0.mcap` write into OUT, never into the bag directory;
+    a bare .mcap file's analysis goes beside it."""
+    made = bagfactory.write_bag(tmp_path / 'run' / 'v', duration=1.0)
+    before = sorted(os.listdir(made.path))
+    for given in (made.path, made.file):
+        assert cli.main(['analyze', given]) == 0
+        assert (tmp_path / 'run' / 'report.html').is_file() and (tmp_path / 'run' / 'summary.json').is_file()
+        assert sorted(os.listdir(made.path)) == before
+    bare = tmp_path / 'loose' / 'v.mcap'
+    bare.parent.mkdir()
+    bare.write_bytes(Path(made.file).read_bytes())
+    assert cli.main(['analyze', str(bare)]) == 0
+    assert (bare.parent / 'summary.json').is_file()
 
 
 # ---------------------------------------------------------------------------------- bad input
@@ -223,13 +233,16 @@ def _bad_files(d: Path, good: Path) -> dict:
         p = d / f'{name}.mcap'
         p.write_bytes(content)
         paths[name] = p
-    paths['foreign'] = Path(bagfactory.write_foreign_bag(d / 'foreign.mcap'))
+    paths['foreign'] = Path(bagfactory.write_foreign_bag(d / 'foreign'))
     paths['missing'] = d / 'missing.mcap'
+    paths['missing-dir'] = d / 'missing'
+    paths['empty-dir'] = d / 'empty'
+    paths['empty-dir'].mkdir()
     return paths
 
 
 def test_bad_bags_exit_2(bags, tmp_path, capsys):
-    for name, path in _bad_files(tmp_path, Path(bags['sf'].path)).items():
+    for name, path in _bad_files(tmp_path, Path(bags['sf'].file)).items():
         with pytest.raises(AnalysisError):
             load_run(path)
         assert cli.main(['analyze', str(path), '--out', str(tmp_path / 'out')]) == 2, name
@@ -239,7 +252,7 @@ def test_bad_bags_exit_2(bags, tmp_path, capsys):
 
 
 def test_bad_bag_cli_subprocess(bags, tmp_path):
-    path = _bad_files(tmp_path, Path(bags['sf'].path))['random']
+    path = _bad_files(tmp_path, Path(bags['sf'].file))['random']
     proc = subprocess.run([PY, '-m', 'nmr_formation.cli', 'analyze', str(path)], capture_output=True, text=True,
                           env=_env(), timeout=120)
     assert proc.returncode == 2
@@ -248,12 +261,23 @@ def test_bad_bag_cli_subprocess(bags, tmp_path):
 
 
 def test_partial_bag_still_analysed(bags, tmp_path):
-    data = Path(bags['sf'].path).read_bytes()
-    part = tmp_path / 'killed.mcap'
-    part.write_bytes(data[:len(data) * 2 // 3])        # a recorder killed mid-run: complete chunks remain
-    run = load_run(part)
-    assert not run.complete and any('no MCAP footer' in n for n in run.notes)
-    assert 0.5 < run.t[-1] < 6.0
+    """A recorder killed mid-run leaves a bag directory without metadata.yaml and an MCAP file without
+    footer: its complete chunks are analysed, given as the directory or the file, and the notes say so."""
+    from nmr_formation.bag import metadata_path, storage_path
+    data = Path(bags['sf'].file).read_bytes()
+    killed = tmp_path / 'killed'
+    part = Path(storage_path(killed))
+    killed.mkdir()
+    part.write_bytes(data[:len(data) * 2 // 3])        # complete chunks remain
+    assert not os.path.exists(metadata_path(killed))
+    for given in (killed, part):
+        run = load_run(given)
+        assert not run.complete and any('no MCAP footer' in n for n in run.notes)
+        assert any('no metadata.yaml' in n and 'ros2 bag reindex' in n for n in run.notes), run.notes
+        assert 0.5 < run.t[-1] < 6.0
+    result = analyze(killed, tmp_path / 'out')
+    assert any('no metadata.yaml' in line for line in (tmp_path / 'out' / 'report.md').read_text().splitlines())
+    assert result['summary']['followers']
 
 
 def test_qos_from_yaml():
@@ -317,7 +341,7 @@ class _Listener:
 
 
 def test_replay_delivers_in_order_with_timing(tmp_path):
-    made = bagfactory.write_bag(tmp_path / 'short.mcap', duration=2.0, keep_records=True)
+    made = bagfactory.write_bag(tmp_path / 'short', duration=2.0, keep_records=True)
     watched = {'/f1/odom': ('nav_msgs/msg/Odometry', False), '/leader/cmd_vel': ('geometry_msgs/msg/Twist', False),
                '/formation/scenario': ('std_msgs/msg/String', True),
                '/formation/markers': ('visualization_msgs/msg/MarkerArray', False),
@@ -365,7 +389,7 @@ def test_replay_delivers_in_order_with_timing(tmp_path):
 
 
 def test_replay_ctrl_c_exits_0(tmp_path):
-    made = bagfactory.write_bag(tmp_path / 'loop.mcap', duration=1.0)
+    made = bagfactory.write_bag(tmp_path / 'loop', duration=1.0)
     dom, listener = _listener({'/leader/odom': ('nav_msgs/msg/Odometry', False)}, 2)
     try:
         proc = subprocess.Popen([PY, '-m', 'nmr_formation.cli', 'replay', made.path, '--domain-id', str(dom),

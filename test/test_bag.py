@@ -1,7 +1,8 @@
-"""Tests of nmr_formation.bag (rosbag2-compatible MCAP I/O) and the recorder node.
+"""Tests of nmr_formation.bag (rosbag2 bag directories, MCAP storage) and the recorder node.
 
-(a) round trips read back by our reader, rosbags and mcap_ros2; (b) truncated and foreign
-files; (c) the recorder as a process, stopped by SIGINT, SIGTERM and SIGKILL.
+(a) round trips read back by our reader, rosbags (as a rosbag2 bag directory) and mcap_ros2;
+(b) truncated and foreign files and directories; (c) the recorder as a process, stopped by SIGINT,
+SIGTERM and SIGKILL.
 """
 import json
 import os
@@ -25,8 +26,9 @@ from rclpy.serialization import serialize_message  # noqa: E402
 
 from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
 from nmr_formation.bag import (  # noqa: E402
-    BagError, BagWriter, DEFAULT_QOS_PROFILES, bag_info, message_definition, qos_profiles_yaml,
-    read_bag, type_description_hash)
+    METADATA_FILE, METADATA_KEY, BagError, BagWriter, DEFAULT_QOS_PROFILES, bag_info, locate_bag,
+    message_definition, metadata_path, qos_profiles_yaml, read_bag, storage_path,
+    type_description_hash)
 
 T0 = 1_700_000_000_000_000_000
 TOPICS = {
@@ -70,7 +72,8 @@ def key_of(topic, msg):
 
 
 def write_sample_bag(path, n=40, chunk_size=1024 * 1024, shuffle_times=True):
-    """Write ``n`` messages per topic; returns the expected [(log_ns, topic, i)] sorted."""
+    """Write ``n`` messages per topic into the bag directory ``path``; returns the expected
+    [(log_ns, topic, i)] sorted."""
     expected = []
     with BagWriter(str(path), chunk_size=chunk_size) as writer:
         for topic, type_name in TOPICS.items():
@@ -88,7 +91,7 @@ def write_sample_bag(path, n=40, chunk_size=1024 * 1024, shuffle_times=True):
 
 @pytest.fixture(scope='module')
 def sample_bag(tmp_path_factory):
-    path = tmp_path_factory.mktemp('bag') / 'sample.mcap'
+    path = tmp_path_factory.mktemp('bag') / 'sample'
     # A small chunk size gives several chunks whose time ranges overlap.
     expected = write_sample_bag(path, chunk_size=2048)
     return path, expected
@@ -152,9 +155,9 @@ def test_mcap_ros2_reads_our_bag(sample_bag):
 
     path, expected = sample_bag
     got = [(m.log_time_ns, m.channel.topic, key_of(m.channel.topic, m.ros_msg))
-           for m in read_ros2_messages(str(path))]
+           for m in read_ros2_messages(storage_path(path))]
     assert got == expected
-    with open(path, 'rb') as f:
+    with open(storage_path(path), 'rb') as f:
         reader = make_reader(f)
         assert reader.get_header().profile == 'ros2'
         summary = reader.get_summary()
@@ -174,6 +177,71 @@ def test_mcap_ros2_reads_our_bag(sample_bag):
     counts = {t['topic_metadata']['name']: t['message_count']
               for t in final['topics_with_message_count']}
     assert counts == {topic: 40 for topic in TOPICS}
+
+
+def final_metadata_record(file):
+    """The serialized_metadata of the last ``rosbag2`` metadata record of an MCAP file, parsed."""
+    from mcap.reader import make_reader
+
+    with open(file, 'rb') as f:
+        records = [m for m in make_reader(f).iter_metadata() if m.name == 'rosbag2']
+    return yaml.safe_load(records[-1].metadata['serialized_metadata'])
+
+
+def test_bag_directory_layout_and_metadata_yaml(sample_bag):
+    """A bag is a rosbag2 directory: metadata.yaml + <name>_0.mcap; metadata.yaml is the final record."""
+    path, expected = sample_bag
+    assert sorted(os.listdir(path)) == [METADATA_FILE, 'sample_0.mcap']
+    text = Path(metadata_path(path)).read_text()
+    assert text.startswith(METADATA_KEY + ':\n  version: 9\n')
+    assert '  custom_data: ~\n  ros_distro: jazzy\n' in text       # as rosbag2 (yaml-cpp) writes them
+    info = yaml.safe_load(text)[METADATA_KEY]
+    assert info == final_metadata_record(storage_path(path))
+    assert info['relative_file_paths'] == ['sample_0.mcap'] and info['files'][0]['path'] == 'sample_0.mcap'
+    assert info['storage_identifier'] == 'mcap' and info['message_count'] == len(expected)
+    assert info['starting_time']['nanoseconds_since_epoch'] == expected[0][0]
+    assert info['duration']['nanoseconds'] == expected[-1][0] - expected[0][0]
+    assert (info['compression_format'], info['compression_mode']) == ('', '')
+    assert info['custom_data'] is None and info['ros_distro'] == 'jazzy'
+    qos = info['topics_with_message_count'][0]['topic_metadata']['offered_qos_profiles']
+    assert isinstance(qos, list) and qos[0]['reliability'] == 'reliable'   # version 9: a YAML list
+    # directory, storage file and the file inside its directory: the same bag
+    for given in (path, storage_path(path), str(path) + os.sep):
+        where = locate_bag(given)
+        assert (where.file, where.directory, where.metadata) == (storage_path(path), str(path), info)
+        assert [(m.log_time_ns, m.topic) for m in read_bag(given, raw=True)] == [e[:2] for e in expected]
+
+
+def test_rosbags_rosbag2_reader_opens_the_directory(sample_bag):
+    """rosbags' rosbag2 Reader (metadata.yaml first, as ros2 bag info) opens the directory."""
+    from rosbags.rosbag2 import Reader
+
+    path, expected = sample_bag
+    with Reader(path) as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == TOPICS
+        assert {c.topic: c.msgcount for c in reader.connections} == {t: 40 for t in TOPICS}
+        assert reader.message_count == len(expected)
+        assert reader.start_time == expected[0][0] and reader.end_time == expected[-1][0] + 1
+        assert reader.ros_distro == 'jazzy'
+        assert type(reader.storage).__name__ == 'DirectoryReader'     # it went by metadata.yaml
+        assert [(t, c.topic) for c, t, _ in reader.messages()] == [e[:2] for e in expected]
+        for c in reader.connections:
+            assert c.digest == type_description_hash(c.msgtype)
+            assert c.ext.offered_qos_profiles[0].reliability.name == 'RELIABLE'
+
+
+def test_reopened_bag_drops_the_old_metadata(tmp_path):
+    """Writing a bag again over an old one removes the old metadata.yaml at once (a killed second
+    recording is never described by the first one's metadata) and writes the new one at close()."""
+    path = tmp_path / 'again'
+    write_sample_bag(path, n=3)
+    writer = BagWriter(str(path))
+    assert not os.path.exists(metadata_path(path))
+    writer.add_topic('/pose', TOPICS['/pose'])
+    writer.write('/pose', serialize_message(sample('/pose', 1)), T0, T0)
+    writer.close()
+    info = yaml.safe_load(Path(metadata_path(path)).read_text())[METADATA_KEY]
+    assert info['message_count'] == 1 and info == final_metadata_record(storage_path(path))
 
 
 def test_message_definition_is_full_dependency_text():
@@ -209,7 +277,7 @@ def test_qos_yaml_matches_rosbag2_format():
 
 
 def test_writer_misuse_raises_bag_error(tmp_path):
-    writer = BagWriter(str(tmp_path / 'w.mcap'))
+    writer = BagWriter(str(tmp_path / 'w'))
     writer.add_topic('/pose', 'geometry_msgs/msg/Pose2D')
     with pytest.raises(BagError):
         writer.add_topic('/pose', 'geometry_msgs/msg/Twist')
@@ -221,9 +289,10 @@ def test_writer_misuse_raises_bag_error(tmp_path):
     writer.close()  # idempotent
     with pytest.raises(BagError):
         writer.write('/pose', serialize_message(Pose2D()), 1, 1)
+    (tmp_path / 'a_file').write_text('')
     with pytest.raises(BagError):
-        BagWriter(str(tmp_path / 'missing_dir' / 'w.mcap'))
-    assert bag_info(tmp_path / 'w.mcap')['/pose']['count'] == 0
+        BagWriter(str(tmp_path / 'a_file' / 'w'))
+    assert bag_info(tmp_path / 'w')['/pose']['count'] == 0
 
 
 # ------------------------------------------------------------ (b) truncated / foreign
@@ -259,8 +328,8 @@ def chunk_ends(path):
 
 
 def test_truncated_bags_read_complete_prefix(tmp_path):
-    full = tmp_path / 'full.mcap'
-    expected = write_sample_bag(full, n=30, chunk_size=1024, shuffle_times=False)
+    full = Path(storage_path(tmp_path / 'full'))
+    expected = write_sample_bag(full.parent, n=30, chunk_size=1024, shuffle_times=False)
     data = full.read_bytes()
     cut_path = tmp_path / 'cut.mcap'
 
@@ -291,8 +360,8 @@ def test_truncated_bags_read_complete_prefix(tmp_path):
 
 
 def test_killed_writer_file_is_readable(tmp_path):
-    """A writer process killed without close() leaves the flushed chunks readable."""
-    path = tmp_path / 'killed.mcap'
+    """A writer process killed without close() leaves the flushed chunks readable, and no metadata.yaml."""
+    path = tmp_path / 'killed'
     script = (
         'import sys, time\n'
         f'sys.path.insert(0, {str(REPO)!r})\n'
@@ -311,6 +380,8 @@ def test_killed_writer_file_is_readable(tmp_path):
     got = list(read_bag(path, raw=True))
     assert len(got) >= 100
     assert [m.log_time_ns for m in got] == list(range(len(got)))
+    assert not os.path.exists(metadata_path(path))
+    assert locate_bag(path) == (storage_path(path), os.path.normpath(path), None)
 
 
 @pytest.mark.parametrize('content', [b'', b'\x89MCA', os.urandom(4096),
@@ -325,7 +396,7 @@ def test_missing_directory_and_non_ros2_mcap_raise_bag_error(tmp_path):
     from mcap.writer import Writer
 
     assert_one_line_bag_error(tmp_path / 'missing.mcap')
-    assert_one_line_bag_error(tmp_path)
+    assert_one_line_bag_error(tmp_path)                    # a directory without a bag
     path = tmp_path / 'other.mcap'
     with open(path, 'wb') as f:
         writer = Writer(f)
@@ -335,6 +406,19 @@ def test_missing_directory_and_non_ros2_mcap_raise_bag_error(tmp_path):
         writer.add_message(channel, 1, b'{}', 1)
         writer.finish()
     assert_one_line_bag_error(path)
+
+
+@pytest.mark.parametrize('metadata', [None, 'not: [yaml', 'other: 1\n',
+                                      METADATA_KEY + ':\n  storage_identifier: sqlite3\n'
+                                      '  relative_file_paths: [x_0.db3]\n',
+                                      METADATA_KEY + ':\n  storage_identifier: mcap\n'
+                                      '  relative_file_paths: [gone_0.mcap]\n'])
+def test_directories_that_are_not_bags_raise_bag_error(tmp_path, metadata):
+    bag = tmp_path / 'x'
+    bag.mkdir()
+    if metadata is not None:
+        (bag / METADATA_FILE).write_text(metadata)
+    assert_one_line_bag_error(bag)
 
 
 # --------------------------------------------------------------------- (c) live tests
@@ -437,7 +521,7 @@ def start_recording(processes, tmp_path):
     """Start publisher and recorder; return (recorder, bag path) once the bag holds data."""
     script = tmp_path / 'pose_publisher.py'
     script.write_text(PUBLISHER)
-    bag = tmp_path / 'live.mcap'
+    bag = tmp_path / 'live'
     publisher = processes(str(script))
     recorder = processes('-m', 'nmr_formation.nodes.recorder',
                          '--ros-args', '-p', f'output:={bag}')
@@ -479,8 +563,9 @@ def test_recorder_finalizes_on_signal(processes, tmp_path, sig):
     assert info['count'] == len(poses)
     assert 'reliability: reliable' in info['qos'] and 'durability: volatile' in info['qos']
     assert info['type_hash'] == type_description_hash('geometry_msgs/msg/Pose2D')
-    with AnyReader([bag]) as reader:  # rosbags needs a finalized file (summary, footer)
+    with AnyReader([bag]) as reader:  # rosbags needs a finalized bag (metadata.yaml, summary, footer)
         assert reader.message_count == len(poses)
+    assert sorted(os.listdir(bag)) == sorted([METADATA_FILE, os.path.basename(storage_path(bag))])
     assert stop(publisher, signal.SIGINT)[0] == 0
 
 
@@ -492,6 +577,7 @@ def test_recorder_killed_keeps_all_but_last_second(processes, tmp_path):
     assert code == -signal.SIGKILL
     poses = check_recording(bag, MIN_MESSAGES)
     assert poses[-1].log_time_ns >= killed_ns - 1_000_000_000
+    assert not os.path.exists(metadata_path(bag))          # written at close() only
     assert stop(publisher, signal.SIGINT)[0] == 0
 
 
@@ -529,7 +615,7 @@ def test_recorder_reports_lost_messages(tmp_path):
     them (message_lost) and the recorder logs each loss and totals them per topic in its final line."""
     script = tmp_path / 'burst_publisher.py'
     script.write_text(BURST_PUBLISHER)
-    bag, burst = tmp_path / 'burst.mcap', 2000
+    bag, burst = tmp_path / 'burst', 2000
     recorder = subprocess.Popen([sys.executable, '-m', 'nmr_formation.nodes.recorder', '--ros-args',
                                  '-p', f'output:={bag}'], cwd=str(REPO), env=ros_env(),
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -586,7 +672,7 @@ def test_recorder_topic_selection(tmp_path):
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         for name, params in options.items():
-            output = Parameter('output', value=str(tmp_path / f'{name}.mcap'))
+            output = Parameter('output', value=str(tmp_path / name))
             recorders[name] = Recorder(f'rec_{name}', context=context,
                                        parameter_overrides=[output, *params])
             executor.add_node(recorders[name])
@@ -605,6 +691,6 @@ def test_recorder_topic_selection(tmp_path):
     assert set(recorders['only_b'].counts) == {'/b'}
     hidden = set(recorders['hidden'].counts)
     assert {'/b', '/ns/_hidden', '/rosout'} <= hidden and '/a' not in hidden
-    info = bag_info(tmp_path / 'hidden.mcap')
+    info = bag_info(tmp_path / 'hidden')
     assert info['/rosout']['type'] == 'rcl_interfaces/msg/Log'
     assert info['/b']['count'] == recorders['hidden'].counts['/b'] > 0

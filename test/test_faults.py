@@ -52,6 +52,7 @@ import yaml
 from launch_harness import launched
 from nmr_formation.bag import bag_info, read_bag
 from nmr_formation.core.formation import Geometry, offset_point_error
+from nmr_formation.launch_plan import bag_path
 from nmr_formation.orchestrator import pid_alive
 from nmr_formation.scenario import load_scenario
 
@@ -187,7 +188,7 @@ class CliRun:
         self.out = out
         self.started_at, self.ended_at = boot_now(), None
         self.scenario = load_scenario(scenario)
-        self.bag = out / f'{scenario.stem}.mcap'
+        self.bag = bag_path(self.scenario, out)        # the bag directory
         self.proc = subprocess.Popen(
             [sys.executable, '-m', 'nmr_formation.cli', 'run', str(scenario), '--duration', str(duration),
              '--out', str(out), '--no-progress', *args],
@@ -690,7 +691,8 @@ def cli(tmp_path):
 
 
 def _open_with_rosbags(bag: Path) -> int:
-    """Message count of a bag opened with rosbags' AnyReader (needs a finalized MCAP: summary and footer)."""
+    """Message count of a bag opened with rosbags' AnyReader (needs a finalized bag: metadata.yaml, and the
+    MCAP's summary and footer)."""
     from rosbags.highlevel import AnyReader
     with AnyReader([bag]) as reader:
         assert {'/formation/start', '/diagnostics'} <= {c.topic for c in reader.connections}

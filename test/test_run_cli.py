@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from launch_harness import node_processes_of, summary_of_run
-from nmr_formation.bag import bag_info
+from nmr_formation.bag import METADATA_FILE, bag_info, storage_path
+from nmr_formation.launch_plan import bag_path
 from nmr_formation.scenario import load_scenario
 from nmr_formation.sim import simulate
 
@@ -57,8 +58,8 @@ def test_run_state_end_to_end(cli_run):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert 'ROS_DOMAIN_ID=' in proc.stdout
     assert 'ready:' in proc.stdout
-    bag = out / 'v_formation.mcap'
-    assert bag.is_file()
+    bag = bag_path(load_scenario(SCENARIO), out)            # the rosbag2 bag directory OUT/v_formation
+    assert sorted(os.listdir(bag)) == sorted([METADATA_FILE, os.path.basename(storage_path(bag))])
     info = bag_info(bag)
     assert info['/formation/start']['count'] == 1
     assert info['/f4/cmd_vel']['count'] > 0
@@ -66,6 +67,7 @@ def test_run_state_end_to_end(cli_run):
     assert set(summary['followers']) == {'f1', 'f2', 'f3', 'f4'}
     run = json.loads((out / 'run.json').read_text())
     assert run['ok'] and all(rc == 0 for rc in run['exit_codes'].values()), run
+    assert run['bag'] == str(bag.resolve()) and f'bag: {bag.resolve()}' in proc.stdout
     assert sorted(p.name for p in (out / 'logs').iterdir()) == sorted(
         f'{k}.log' for k in ['recorder', 'leader_sim', 'leader_reference']
         + [f'f{i}_{n}' for i in range(1, 5) for n in ('sim', 'controller')])
@@ -81,7 +83,7 @@ def _agreement(cli_run, feedback, out=None):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     scn = load_scenario(SCENARIO).with_overrides(feedback=feedback, duration=DURATION)
     reference = simulate(scn).summary['followers']
-    summary, source = summary_of_run(out / 'v_formation.mcap', scn)
+    summary, source = summary_of_run(bag_path(scn, out), scn)
     print(f'{feedback} feedback, run vs headless ({source}):')
     for name, ref in reference.items():
         got = summary['followers'][name]

@@ -1,4 +1,4 @@
-"""Recorder node: writes every topic to a rosbag2-compatible MCAP file, like ``ros2 bag record -a``.
+"""Recorder node: writes every topic to a rosbag2 bag (MCAP storage), like ``ros2 bag record -a -s mcap``.
 
 Every ``DISCOVERY_PERIOD`` seconds the node looks at the ROS graph and subscribes, raw
 (CDR bytes, no deserialization), to each new topic that has a publisher and passes the
@@ -9,7 +9,8 @@ its publish time the publisher's source timestamp.
 
 Parameters:
 
-* ``output`` (string): path of the .mcap file; default ``rosbag2_<date>-<time>.mcap``.
+* ``output`` (string): the bag directory to write (``OUTPUT/metadata.yaml`` and ``OUTPUT/<name>_0.mcap``,
+  see ``nmr_formation.bag``); default ``rosbag2_<date>-<time>`` in the working directory, as rosbag2.
 * ``topics`` (string array): record only these topics; empty (default) = all topics.
 * ``exclude`` (string): regex (searched) of topics not to record; default
   ``^/(rosout|parameter_events)$``; set it to '' to record those too.
@@ -19,8 +20,9 @@ Messages that DDS reports lost to a subscription (a reliable writer that had to 
 reader acknowledged it; a best-effort gap) are counted per topic (``lost``), logged as a warning as they
 happen and totalled in the final log line, so that a recording with a hole says so.
 
-The file is finalized on SIGINT / SIGTERM (both end the spin loop of ``nodes.process.run_node``, which
-then calls ``close()``) and stays readable up to the last ~0.5 s if the process is killed outright.
+The bag is finalized on SIGINT / SIGTERM (both end the spin loop of ``nodes.process.run_node``, which
+then calls ``close()``: MCAP summary, then metadata.yaml) and its MCAP file stays readable up to the last
+~0.5 s if the process is killed outright (no metadata.yaml then).
 """
 import datetime
 import functools
@@ -38,7 +40,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
-from nmr_formation.bag import BagError, BagWriter, load_message_class, qos_profiles_yaml
+from nmr_formation.bag import BagError, BagWriter, load_message_class, qos_profiles_yaml, storage_path
 from nmr_formation.nodes.common import subscribe_with_info
 
 DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
@@ -49,8 +51,8 @@ LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
 
 
 def default_output() -> str:
-    """rosbag2-style file name from the current local time."""
-    return datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S.mcap')
+    """rosbag2-style bag directory name from the current local time."""
+    return datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
 
 
 def request_qos(publishers) -> QoSProfile:
@@ -99,7 +101,7 @@ class Recorder(Node):
 
     def _declare_parameters(self) -> None:
         self.declare_parameter('output', '', ParameterDescriptor(
-            type=ParameterType.PARAMETER_STRING, description='path of the .mcap file to write'))
+            type=ParameterType.PARAMETER_STRING, description='the bag directory to write'))
         # An empty-list default would make the parameter a byte array: declare it typed
         # and without a value instead (unset = record all topics).
         self.declare_parameter('topics', Parameter.Type.STRING_ARRAY, ParameterDescriptor(
@@ -118,10 +120,8 @@ class Recorder(Node):
             return []
 
     def _open_bag(self, path: str) -> BagWriter:
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        if os.path.exists(path):
-            self.get_logger().warning(f'{path} exists and will be overwritten')
+        if os.path.exists(storage_path(path)):
+            self.get_logger().warning(f'the bag {path} exists and will be overwritten')
         return BagWriter(path)
 
     def _absolute(self, topic: str) -> str:
