@@ -31,8 +31,8 @@ demo: install
 	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback output --out $(OUT)/sim_paper_output
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback state --out $(OUT)/v_formation_state
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback output --out $(OUT)/v_formation_output
-	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation.mcap \
-		--compare $(OUT)/v_formation_state/v_formation.mcap --out $(OUT)/v_formation_compare
+	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation \
+		--compare $(OUT)/v_formation_state/v_formation --out $(OUT)/v_formation_compare
 
 test: install
 	$(PY) -m pytest -q -p no:cacheprovider
