@@ -1,4 +1,4 @@
-"""`nmr-formation`: check, sim, run, analyze and replay scenarios.  See README.md."""
+"""`nmr-formation`: check, sim, run, analyze and replay scenarios, and plan their launch files.  See README.md."""
 from __future__ import annotations
 
 import argparse
@@ -43,6 +43,18 @@ def cmd_run(args) -> int:
 
     out = args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
     return run(scn, out, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress)
+
+
+def cmd_plan(args) -> int:
+    from .launch_plan import LaunchFileError, launch_params_dir, write_launch
+    scn = _load(args)
+    try:
+        written = write_launch(scn, args.launch, share=args.share)
+    except (LaunchFileError, OSError) as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f'wrote {written[0]} and {len(written) - 1} parameter files in {launch_params_dir(args.launch)}')
+    return 0
 
 
 def cmd_analyze(args) -> int:
@@ -99,6 +111,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--respawn', action='store_true', help='restart a node that dies (up to 3 times)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')
     r.set_defaults(func=cmd_run)
+    pl = sub.add_parser('plan', help='write a ROS 2 launch file (XML) starting the nodes of `run`, for ros2 launch')
+    pl.add_argument('scenario')
+    pl.add_argument('--feedback', choices=['state', 'output'])
+    pl.add_argument('--launch', required=True, metavar='FILE',
+                    help='the launch file to write, e.g. launch/v_formation_state.launch.xml; its parameter files '
+                         'go to <its dir>/params/<stem>/ (stem: the name without .launch.xml)')
+    pl.add_argument('--share', action='store_true',
+                    help='name the parameter files $(find-pkg-share nmr_formation)/launch/params/<stem>/... (for a '
+                         "launch file installed in the package's share/launch) instead of $(dirname)/params/<stem>/...")
+    pl.set_defaults(func=cmd_plan)
     a = sub.add_parser('analyze', help='figures, summary.json and a report from a recording (a rosbag2 bag)')
     a.add_argument('bag', help='recording of a run: its bag directory (OUT/<scenario>) or its .mcap file')
     a.add_argument('--out', help='output directory (default: the directory holding the bag directory, i.e. '

@@ -1,0 +1,11 @@
+/robot/stabilizer:
+  ros__parameters:
+    wait_for_start: false
+    robot: robot
+    k0: 5.0
+    eps0: 0.5
+    lam: 6.0
+    a: 6.0
+    phi: 0.05
+    rate: 100.0
+    pose_rate: 100.0

@@ -1,0 +1,16 @@
+/f1/observer:
+  ros__parameters:
+    wait_for_start: false
+    robot: f1
+    parent: leader
+    observer_type: parent_velocity
+    epsilon: 0.04
+    rate: 100.0
+    separation: 1.0
+    bearing: 4.1887902047863905
+    offset: 0.6
+    v_bound: 1.7999999999999998
+    w_bound: 3.5999999999999996
+    sigma_bound: 9.05
+    parent_timeout: 0.35
+    pose_rate: 100.0

@@ -1,0 +1,16 @@
+/f4/observer:
+  ros__parameters:
+    wait_for_start: false
+    robot: f4
+    parent: f2
+    observer_type: parent_velocity
+    epsilon: 0.04
+    rate: 100.0
+    separation: 2.0
+    bearing: 2.0943951023931953
+    offset: 0.6
+    v_bound: 1.7999999999999998
+    w_bound: 3.5999999999999996
+    sigma_bound: 9.05
+    parent_timeout: 0.35
+    pose_rate: 100.0

@@ -1,0 +1,9 @@
+/leader/reference:
+  ros__parameters:
+    wait_for_start: false
+    robot: leader
+    trajectory: paper_sine
+    trajectory_params: '{}'
+    rate: 100.0
+    v_max: 0.0
+    w_max: 0.0
