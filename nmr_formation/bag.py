@@ -320,7 +320,10 @@ def locate_bag(path: Any) -> BagLocation:
             if not os.path.isfile(files[0]):
                 raise BagError(f'{path}: {os.path.basename(files[0])}, listed in {METADATA_FILE}, is missing')
             return BagLocation(files[0], path, info)
-        candidates = sorted(n for n in os.listdir(path) if n.endswith(STORAGE_SUFFIX))
+        try:
+            candidates = sorted(n for n in os.listdir(path) if n.endswith(STORAGE_SUFFIX))
+        except OSError as err:
+            raise BagError(f'{path}: cannot list the directory: {err.strerror}') from None
         own = os.path.basename(storage_path(path))
         if own in candidates:
             return BagLocation(os.path.join(path, own), path, None)
