@@ -31,8 +31,8 @@ demo: install
 	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback output --out $(OUT)/sim_paper_output
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback state --out $(OUT)/v_formation_state
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback output --out $(OUT)/v_formation_output
-	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation.mcap \
-		--compare $(OUT)/v_formation_state/v_formation.mcap --out $(OUT)/v_formation_compare
+	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation \
+		--compare $(OUT)/v_formation_state/v_formation --out $(OUT)/v_formation_compare
 
 test: install
 	$(PY) -m pytest -q -p no:cacheprovider
@@ -41,7 +41,7 @@ bench: install
 	$(PY) bench/bench_core.py
 	$(PY) bench/bench_executor.py
 	$(PY) bench/bench_stack.py --feedback both --duration 8
-	$(PY) bench/bench_timing.py out/bench_stack/state/v_formation.mcap out/bench_stack/output/v_formation.mcap
+	$(PY) bench/bench_timing.py out/bench_stack/state/v_formation out/bench_stack/output/v_formation
 	$(PY) bench/bench_analysis.py
 	$(PY) bench/profile_controller.py --feedback output --top 15
 	$(PY) bench/bench_agreement.py --scenario config/v_formation.yaml

@@ -8,13 +8,15 @@ per process, writes each node's parameter file to `out_dir/params/<robot>_<node>
         --params-file FILE -r parent/pose:=/<parent>/pose ...
 
 Every node gets `wait_for_start: true`, so nothing moves before the orchestrator's `/formation/start`.
+`write_launch` writes the same processes as a ROS 2 launch file (XML) instead, for `ros2 launch`.
 Each spec also lists the endpoints the orchestrator waits for before it starts the run: `pairs`, the
 (topic, publisher FQN, subscriber FQN) triples in which that node is the subscriber (including the recorder
 on every topic it must record, and every node on `/formation/start`), see docs/interfaces.md.
 
 Formation: a robot_sim per robot, a leader_reference for the leader, a formation_controller per follower,
 in output feedback also an hgo_observer per follower.  Stabilization / tracking: robot_sim + stabilizer /
-tracker.  Plus one recorder writing `out_dir/<scenario-stem>.mcap` (unless `recording.enabled: false`).
+tracker.  Plus one recorder writing the bag directory `out_dir/<scenario-stem>/` (`bag_path`; its files are
+named by `nmr_formation.bag`) unless `recording.enabled: false`.
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from pathlib import Path
 
 import yaml
 
+from .bag import DEFAULT_EXCLUDE
 from .scenario import Scenario
 from .sim import observer_bounds
 
@@ -35,9 +38,8 @@ START_TOPIC = '/formation/start'
 SCENARIO_TOPIC = '/formation/scenario'
 DIAGNOSTICS = '/diagnostics'
 PARAMETER_EVENTS = '/parameter_events'  # rclpy publishes every accepted parameter set here (every node)
-# /rosout is in the nodes' logs already; /parameter_events is recorded, so a bag shows every live parameter
-# change (which node, which value, when): the runs' record of what was tuned
-RECORDER_DEFAULT_EXCLUDE = r'^/rosout$'
+# the recorder leaves out bag.DEFAULT_EXCLUDE (/rosout, in the nodes' logs already); /parameter_events is
+# recorded, so a bag shows every live parameter change (which node, which value, when)
 
 # executable -> default node name (docs/interfaces.md)
 EXECUTABLES = {
@@ -201,13 +203,14 @@ def _single(scn: Scenario, robot) -> NodeSpec:
 
 
 def bag_path(scenario: Scenario, out_dir) -> Path:
-    return Path(out_dir) / f'{Path(scenario.path).stem}.mcap'
+    """The run's bag directory: `out_dir/<scenario-stem>` (metadata.yaml and `<stem>_0.mcap` inside)."""
+    return Path(out_dir) / Path(scenario.path).stem
 
 
 def recorder_exclude(scenario: Scenario) -> str:
     """The recorder's exclude regex: /rosout always, plus the scenario's `recording.exclude`."""
     extra = scenario.recording.get('exclude') or ''
-    return f'{RECORDER_DEFAULT_EXCLUDE}|{extra}' if extra else RECORDER_DEFAULT_EXCLUDE
+    return f'{DEFAULT_EXCLUDE}|{extra}' if extra else DEFAULT_EXCLUDE
 
 
 def error_topics(scenario: Scenario) -> dict:
@@ -244,8 +247,8 @@ def _write_params(spec: NodeSpec, directory: Path) -> str:
     return str(path)
 
 
-def plan(scenario: Scenario, out_dir, python: str | None = None) -> list[NodeSpec]:
-    """The node processes of a scenario, parameter files written under out_dir/params.  See module doc."""
+def node_specs(scenario: Scenario, out_dir) -> list[NodeSpec]:
+    """The node processes of a scenario (nothing written: no params_file, no cmd).  See module doc."""
     scn = scenario
     specs: list[NodeSpec] = []
     if scn.task == 'formation':
@@ -286,7 +289,12 @@ def plan(scenario: Scenario, out_dir, python: str | None = None) -> list[NodeSpe
         if not pattern.search(PARAMETER_EVENTS):
             rec.pairs += [Pair(PARAMETER_EVENTS, s.fqn, rec.fqn) for s in specs]
         specs.append(rec)
+    return specs
 
+
+def plan(scenario: Scenario, out_dir, python: str | None = None) -> list[NodeSpec]:
+    """The node processes of a scenario, parameter files written under out_dir/params.  See module doc."""
+    specs = node_specs(scenario, out_dir)
     directory = Path(out_dir) / 'params'
     directory.mkdir(parents=True, exist_ok=True)
     python = python or sys.executable
@@ -294,3 +302,120 @@ def plan(scenario: Scenario, out_dir, python: str | None = None) -> list[NodeSpe
         s.params_file = _write_params(s, directory)
         s.cmd = _command(s, python)
     return specs
+
+
+# -- ROS 2 launch files ------------------------------------------------------------------------------------------
+#
+# `nmr-formation plan SCENARIO --launch DIR/<stem>.launch.xml` writes a launch file (XML frontend) that starts
+# the processes of `plan()` for users of a full ROS 2 install (`ros2 launch`), with their parameter files in
+# DIR/params/<stem>/<robot>_<node>.yaml and the same remaps.  There is no orchestrator, hence two launch
+# arguments and two differences from `run`'s parameter files, each set by a <param> after the file's:
+#   wait_for_start  (default false) every node but the recorder: false = each node starts as soon as it is up;
+#                   true = all hold until someone publishes /formation/start (docs/interfaces.md).
+#   bag             the recorder's `output`, the bag directory; default out/<stem>/<scenario-stem>, relative to
+#                   the working directory of `ros2 launch`, as `run`'s default OUT.
+# Nodes are listed in `run`'s launch order (the recorder first).
+
+LAUNCH_SUFFIX = '.launch.xml'
+PACKAGE = 'nmr_formation'
+BAG_ARG = 'bag'
+START_ARG = 'wait_for_start'
+LAUNCH_WAIT_FOR_START = False           # the default of the launch argument wait_for_start
+LAUNCH_OUT = 'out'                      # the default bag is LAUNCH_OUT/<launch stem>/<scenario stem>
+
+
+def launch_stem(launch_file) -> str:
+    """'v_formation_state' for '.../v_formation_state.launch.xml' (or '.xml')."""
+    name = Path(launch_file).name
+    for suffix in (LAUNCH_SUFFIX, '.xml'):
+        if name.endswith(suffix) and len(name) > len(suffix):
+            return name[:-len(suffix)]
+    return name
+
+
+def launch_params_dir(launch_file) -> Path:
+    """Where the parameter files of a launch file go: <its dir>/params/<stem>/."""
+    return Path(launch_file).parent / 'params' / launch_stem(launch_file)
+
+
+def launch_bag_default(scenario: Scenario, launch_file) -> str:
+    """The default of the launch argument `bag`: out/<launch stem>/<scenario stem> (relative)."""
+    return str(bag_path(scenario, Path(LAUNCH_OUT) / launch_stem(launch_file)))
+
+
+def launch_node_specs(scenario: Scenario, launch_file) -> list[NodeSpec]:
+    """`node_specs` as a launch file runs them: the recorder first, wait_for_start = the launch default,
+    no recorder `output` in the parameter files (the launch argument `bag` sets it)."""
+    specs = node_specs(scenario, Path(LAUNCH_OUT) / launch_stem(launch_file))
+    specs.sort(key=lambda s: s.executable != 'recorder')
+    for s in specs:
+        if START_ARG in s.parameters:
+            s.parameters[START_ARG] = LAUNCH_WAIT_FOR_START
+        if s.executable == 'recorder':
+            s.parameters.pop('output', None)
+    return specs
+
+
+GENERATED_MARK = 'Generated by nmr-formation plan'
+
+
+class LaunchFileError(Exception):
+    """A launch file cannot be written; str() is one line."""
+
+
+def _launch_xml(scenario: Scenario, specs, params_ref, bag_default: str) -> str:
+    import xml.etree.ElementTree as ET
+    root = ET.Element('launch')
+    root.append(ET.Comment(
+        f' {GENERATED_MARK} from the scenario {Path(scenario.path).name}, feedback {scenario.feedback}: '
+        'regenerate it rather than edit it (docs/interfaces.md, Launch files). '))
+    if any(s.executable == 'recorder' for s in specs):
+        ET.SubElement(root, 'arg', {'name': BAG_ARG, 'default': bag_default,
+                                    'description': "the recorder's bag directory (relative: to the working "
+                                                   'directory)'})
+    waiting = sum(any(p.topic == START_TOPIC for p in s.pairs) for s in specs)
+    ET.SubElement(root, 'arg', {'name': START_ARG, 'default': str(LAUNCH_WAIT_FOR_START).lower(),
+                                'description': f'true: the nodes hold still until {START_TOPIC} is published '
+                                               f'({waiting} subscribers wait for it, the recorder included)'})
+    for s in specs:
+        node = ET.SubElement(root, 'node', {'pkg': PACKAGE, 'exec': s.executable, 'name': s.name,
+                                            'namespace': s.namespace, 'output': 'screen'})
+        ET.SubElement(node, 'param', {'from': params_ref(s)})
+        if START_ARG in s.parameters:
+            ET.SubElement(node, 'param', {'name': START_ARG, 'value': f'$(var {START_ARG})'})
+        if s.executable == 'recorder':
+            ET.SubElement(node, 'param', {'name': 'output', 'value': f'$(var {BAG_ARG})'})
+        for src, dst in s.remaps:
+            ET.SubElement(node, 'remap', {'from': src, 'to': dst})
+    ET.indent(root, '  ')
+    return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding='unicode') + '\n'
+
+
+def write_launch(scenario: Scenario, launch_file, share: bool = False) -> list[Path]:
+    """Write the launch file of a scenario and its parameter files; the paths written (launch file first).
+
+    The launch file names its parameter files `$(dirname)/params/<stem>/<key>.yaml` (beside it, wherever it
+    is), or with `share` `$(find-pkg-share nmr_formation)/launch/params/<stem>/<key>.yaml` (the files shipped
+    in the package's launch/ directory).  An existing launch file that `plan` did not write is left alone
+    (LaunchFileError)."""
+    launch_file = Path(launch_file)
+    if launch_file.exists():
+        try:
+            mine = GENERATED_MARK in launch_file.read_text(errors='replace')[:1000]
+        except OSError as err:
+            raise LaunchFileError(f'{launch_file}: cannot read it: {err.strerror}') from None
+        if not mine:
+            raise LaunchFileError(f'{launch_file} exists and was not written by nmr-formation plan: not '
+                                  'overwriting it')
+    stem = launch_stem(launch_file)
+    specs = launch_node_specs(scenario, launch_file)
+    directory = launch_params_dir(launch_file)
+    directory.mkdir(parents=True, exist_ok=True)
+    base = f'$(find-pkg-share {PACKAGE})/launch' if share else '$(dirname)'
+    written = [launch_file]
+    for s in specs:
+        written.append(Path(_write_params(s, directory)))
+    text = _launch_xml(scenario, specs, lambda s: f'{base}/params/{stem}/{s.key}.yaml',
+                       launch_bag_default(scenario, launch_file))
+    launch_file.write_text(text)
+    return written

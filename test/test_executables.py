@@ -146,8 +146,11 @@ def test_ros2_run_executable(exe, args, name, publishes, subscribes, tmp_path):
     assert took <= STOP_WITHIN, f'{exe} took {took:.2f} s to stop'
     assert 'Traceback' not in out, out[-3000:]
     if exe == 'recorder':
-        bags = list(tmp_path.rglob('*.mcap'))
-        assert len(bags) == 1, f'the recorder wrote {bags} in its working directory'
+        from nmr_formation.bag import locate_bag
+        dirs = [p for p in tmp_path.iterdir() if p.is_dir()]
+        assert len(dirs) == 1 and (dirs[0] / 'metadata.yaml').is_file(), \
+            f'the recorder wrote {list(tmp_path.rglob("*"))} in its working directory, not one bag directory'
+        bags = [locate_bag(str(dirs[0])).file]
         from mcap.reader import make_reader
         with open(bags[0], 'rb') as fh:
             topics = [channel.topic for _, channel, _ in make_reader(fh).iter_messages()]

@@ -1,4 +1,4 @@
-"""Recorder node: writes every topic to a rosbag2-compatible MCAP file, like ``ros2 bag record -a``.
+"""Recorder node: writes every topic to a rosbag2 bag (MCAP storage), like ``ros2 bag record -a -s mcap``.
 
 Every ``DISCOVERY_PERIOD`` seconds the node looks at the ROS graph and subscribes, raw
 (CDR bytes, no deserialization), to each new topic that has a publisher and passes the
@@ -9,18 +9,20 @@ its publish time the publisher's source timestamp.
 
 Parameters:
 
-* ``output`` (string): path of the .mcap file; default ``rosbag2_<date>-<time>.mcap``.
+* ``output`` (string): the bag directory to write (``OUTPUT/metadata.yaml`` and ``OUTPUT/<name>_0.mcap``,
+  see ``nmr_formation.bag``); default ``rosbag2_<date>-<time>`` in the working directory, as rosbag2.
 * ``topics`` (string array): record only these topics; empty (default) = all topics.
 * ``exclude`` (string): regex (searched) of topics not to record; default
-  ``^/(rosout|parameter_events)$``; set it to '' to record those too.
+  ``nmr_formation.bag.DEFAULT_EXCLUDE`` (``^/rosout$``); set it to '' to record everything.
 * ``include_hidden`` (bool, false): also record hidden topics (a name part starting with _).
 
 Messages that DDS reports lost to a subscription (a reliable writer that had to drop a sample before this
 reader acknowledged it; a best-effort gap) are counted per topic (``lost``), logged as a warning as they
 happen and totalled in the final log line, so that a recording with a hole says so.
 
-The file is finalized on SIGINT / SIGTERM (both end the spin loop of ``nodes.process.run_node``, which
-then calls ``close()``) and stays readable up to the last ~0.5 s if the process is killed outright.
+The bag is finalized on SIGINT / SIGTERM (both end the spin loop of ``nodes.process.run_node``, which
+then calls ``close()``: MCAP summary, then metadata.yaml) and its MCAP file stays readable up to the last
+~0.5 s if the process is killed outright (no metadata.yaml then).
 """
 import datetime
 import functools
@@ -37,10 +39,10 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
-from nmr_formation.bag import BagError, BagWriter, load_message_class, qos_profiles_yaml
+from nmr_formation.bag import (DEFAULT_EXCLUDE, BagError, BagWriter, load_message_class, qos_profiles_yaml,
+                               storage_path)
 from nmr_formation.nodes.common import Param, declare_parameters, subscribe_with_info
 
-DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
 QUEUE_DEPTH = 100  # subscription history depth
@@ -48,7 +50,7 @@ LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
 
 # All read-only: what is recorded where is fixed for the recording.
 PARAMS = [
-    Param('output', '', 'path of the .mcap file to write; empty = rosbag2_<date>-<time>.mcap here'),
+    Param('output', '', 'the bag directory to write; empty = rosbag2_<date>-<time> here'),
     # unset (the empty default) = record all topics
     Param('topics', [], 'topics to record; empty or unset = all', type=ParameterType.PARAMETER_STRING_ARRAY),
     Param('exclude', DEFAULT_EXCLUDE, "regex of topics not to record (searched in the name); '' = none"),
@@ -57,8 +59,8 @@ PARAMS = [
 
 
 def default_output() -> str:
-    """rosbag2-style file name from the current local time."""
-    return datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S.mcap')
+    """rosbag2-style bag directory name from the current local time."""
+    return datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
 
 
 def request_qos(publishers) -> QoSProfile:
@@ -121,10 +123,8 @@ class Recorder(Node):
             return []
 
     def _open_bag(self, path: str) -> BagWriter:
-        directory = os.path.dirname(os.path.abspath(path))
-        os.makedirs(directory, exist_ok=True)
-        if os.path.exists(path):
-            self.get_logger().warning(f'{path} exists and will be overwritten')
+        if os.path.exists(storage_path(path)):
+            self.get_logger().warning(f'the bag {path} exists and will be overwritten')
         return BagWriter(path)
 
     def _absolute(self, topic: str) -> str:
