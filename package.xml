@@ -24,6 +24,11 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <!-- the shipped launch files (share/nmr_formation/launch/*.launch.xml): `ros2 launch`, its XML frontend and
+       the <node> action; not on PyPI, and not needed by `nmr-formation run`, which starts the nodes itself -->
+  <exec_depend>ros2launch</exec_depend>
+  <exec_depend>launch_xml</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <!-- mcap (PyPI mcap; the rosbag2 MCAP writer/reader of nmr_formation/bag.py, pulls zstandard and lz4) has
        no rosdep key in rosdistro's rosdep/python.yaml: install it with pip into the Python environment that
        runs the nodes, e.g. pip install "mcap>=1.6,<2". -->
