@@ -687,7 +687,7 @@ def test_recorder_topic_selection(tmp_path):
         for recorder in recorders.values():
             recorder.close()
         rclpy.try_shutdown(context=context)
-    assert set(recorders['all'].counts) == {'/a', '/b'}
+    assert set(recorders['all'].counts) == {'/a', '/b', '/parameter_events'}   # bag.DEFAULT_EXCLUDE: /rosout
     assert set(recorders['only_b'].counts) == {'/b'}
     hidden = set(recorders['hidden'].counts)
     assert {'/b', '/ns/_hidden', '/rosout'} <= hidden and '/a' not in hidden

@@ -17,19 +17,16 @@ from pathlib import Path
 
 import pytest
 
-import rclpy
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
-from rclpy.context import Context
 from std_msgs.msg import String
 
 from nmr_formation.nodes.common import PUBLISHER_QOS, SENSOR_QOS
-from nmr_formation.nodes.process import make_executor
 from nmr_formation.orchestrator import pick_domain_id, use_fleet_transport
+from node_harness import Harness
 
 PREFIX = Path(sys.prefix)
 NS = '/r1'
-TIMEOUT = 30.0           # s of wall time for the graph to show a node's endpoints
 STOP_WITHIN = 3.0        # s from SIGINT to the exit
 
 POSE, ODOM, TWIST = 'geometry_msgs/msg/Pose2D', 'nav_msgs/msg/Odometry', 'geometry_msgs/msg/Twist'
@@ -67,36 +64,16 @@ EXECUTABLES = [
 IDS = [exe + ('-' + args[-1].split(':=')[1] if args else '') for exe, args, *_ in EXECUTABLES]
 
 
-class Probe:
-    """A node of the test on the executable's domain, spun here between checks."""
-
-    def __init__(self, domain: int):
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node('probe', context=self.context)
-        self.executor = make_executor(self.context)
-        self.executor.add_node(self.node)
-
-    def spin_until(self, predicate, timeout: float = TIMEOUT) -> bool:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if predicate():
-                return True
-            self.executor.spin_once(timeout_sec=0.05)
-        return bool(predicate())
+class Probe(Harness):
+    """node_harness.Harness on the executable's domain, with the graph as the probe sees it."""
 
     def endpoints(self, name: str, namespace: str):
         try:
-            pubs = self.node.get_publisher_names_and_types_by_node(name, namespace)
-            subs = self.node.get_subscriber_names_and_types_by_node(name, namespace)
+            pubs = self.probe.get_publisher_names_and_types_by_node(name, namespace)
+            subs = self.probe.get_subscriber_names_and_types_by_node(name, namespace)
         except Exception:                 # the node is not in the graph yet
             return {}, {}
         return ({t: types[0] for t, types in pubs}, {t: types[0] for t, types in subs})
-
-    def close(self):
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.context.try_shutdown()
 
 
 def _env(domain: int) -> dict:
@@ -160,19 +137,19 @@ def test_ros2_run_executable(exe, args, name, publishes, subscribes, tmp_path):
 
 def _robot_sim_moves(probe: Probe) -> None:
     odom = []
-    probe.node.create_subscription(Odometry, f'{NS}/odom', odom.append, SENSOR_QOS)
-    pub = probe.node.create_publisher(Twist, f'{NS}/cmd_vel', PUBLISHER_QOS)
+    probe.probe.create_subscription(Odometry, f'{NS}/odom', odom.append, SENSOR_QOS)
+    pub = probe.probe.create_publisher(Twist, f'{NS}/cmd_vel', PUBLISHER_QOS)
     cmd = Twist()
     cmd.linear.x = 0.5
-    probe.node.create_timer(0.05, lambda: pub.publish(cmd))
+    probe.probe.create_timer(0.05, lambda: pub.publish(cmd))
     assert probe.spin_until(lambda: odom and odom[-1].pose.pose.position.x > 0.1), \
         f'robot_sim did not move on cmd_vel (last odom x = {odom[-1].pose.pose.position.x if odom else None})'
     assert odom[-1].twist.twist.linear.x == pytest.approx(0.5)
 
 
 def _recorder_records(probe: Probe, name: str) -> None:
-    pub = probe.node.create_publisher(String, '/probe/chatter', PUBLISHER_QOS)
-    probe.node.create_timer(0.05, lambda: pub.publish(String(data='hello')))
+    pub = probe.probe.create_publisher(String, '/probe/chatter', PUBLISHER_QOS)
+    probe.probe.create_timer(0.05, lambda: pub.publish(String(data='hello')))
     assert probe.spin_until(lambda: probe.endpoints(name, NS)[1].get('/probe/chatter') == 'std_msgs/msg/String'), \
         f'the recorder did not subscribe to a discovered topic: {probe.endpoints(name, NS)}'
     probe.spin_until(lambda: False, 1.0)   # some messages reach it

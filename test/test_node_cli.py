@@ -22,6 +22,7 @@ import pytest
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # before any rclpy context exists
 
 import rclpy  # noqa: E402
+from node_harness import TIMEOUT, Harness  # noqa: E402
 import yaml  # noqa: E402
 from geometry_msgs.msg import Twist  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
@@ -30,18 +31,17 @@ from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 
+from nmr_formation.nodes.process import make_executor  # noqa: E402
 from nmr_formation.nodes.common import SENSOR_QOS, quaternion_from_yaw  # noqa: E402
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
 from nmr_formation.nodes.leader_reference import LeaderReference  # noqa: E402
-from nmr_formation.nodes.process import make_executor  # noqa: E402
 from nmr_formation.nodes.robot_sim import RobotSim  # noqa: E402
 from nmr_formation.nodes.stabilizer import StabilizerNode  # noqa: E402
 from nmr_formation.nodes.tracker import TrackerNode  # noqa: E402
 from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-TIMEOUT = 30.0                 # s of wall time for any one event; generous on a shared machine
 EXECUTABLES = {'robot_sim': 'RobotSim', 'leader_reference': 'LeaderReference',
                'formation_controller': 'FormationControllerNode', 'hgo_observer': 'HgoObserverNode',
                'stabilizer': 'StabilizerNode', 'tracker': 'TrackerNode', 'recorder': 'Recorder'}
@@ -98,35 +98,12 @@ def test_unknown_argument_exits_2(exe, tmp_path):
 
 # -- live parameters ---------------------------------------------------------------------------------------
 
-class Ros:
-    """A context on its own domain, the node processes' executor, a probe node, and parameter sets."""
+class Ros(Harness):
+    """node_harness.Harness with parameter sets through the nodes' parameter services."""
 
     def __init__(self):
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=pick_domain_id(seed=os.getpid()))
-        self.executor = make_executor(self.context)
-        self.nodes = []
-        self.probe = self.add_node(Node('probe', context=self.context))
+        super().__init__(pick_domain_id(seed=os.getpid()))
         self.clients = {}
-
-    def add_node(self, node):
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def add(self, cls, namespace, params=None, remap=None):
-        overrides = [Parameter(k, value=v) for k, v in (params or {}).items()]
-        cli = ['--ros-args'] + [a for src, dst in (remap or {}).items() for a in ('-r', f'{src}:={dst}')]
-        return self.add_node(cls(context=self.context, namespace=namespace, parameter_overrides=overrides,
-                                 cli_args=cli if remap else None))
-
-    def spin_until(self, predicate, timeout=TIMEOUT) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            self.executor.spin_once(timeout_sec=0.02)
-        return bool(predicate())
 
     def set(self, node_fqn, **values):
         """Set parameters through `node_fqn`'s set_parameters service; the results, one per parameter."""
@@ -137,12 +114,6 @@ class Ros:
         future = client.set_parameters([Parameter(k, value=v) for k, v in values.items()])
         assert self.spin_until(future.done)
         return future.result().results
-
-    def close(self):
-        self.executor.shutdown(timeout_sec=1.0)
-        for node in self.nodes:
-            node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
 
 @pytest.fixture
@@ -342,7 +313,7 @@ def test_parameter_set_during_run_is_in_the_bag(tmp_path):
             proc.wait()
     text = ''.join(lines)
     assert proc.returncode == 0, text                      # the analysis of the bag included
-    bag = out / 'short.mcap'
+    bag = out / scenario.stem                              # the run's bag directory (launch_plan.bag_path)
     events = [m for m in read_bag(bag, topics=['/parameter_events']) if m.msg.node == '/f1/controller']
     changes = [(m, p) for m in events for p in m.msg.changed_parameters if p.name == 'reaching_gain']
     assert len(changes) == 1, [m.msg for m in events]

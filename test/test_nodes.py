@@ -17,13 +17,10 @@ import pytest
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # before any rclpy context exists
 
-import rclpy  # noqa: E402
+import node_harness  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.node import Node  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.time import Duration, Time  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Header  # noqa: E402
@@ -33,7 +30,6 @@ from nmr_formation.nodes.common import (LATCHED_QOS, SENSOR_QOS, pose_from_odom,
                                         quaternion_from_yaw)
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
-from nmr_formation.nodes.process import make_executor  # noqa: E402
 from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
 from nmr_formation.nodes.leader_reference import LeaderReference  # noqa: E402
 from nmr_formation.nodes.robot_sim import RobotSim  # noqa: E402
@@ -41,7 +37,6 @@ from nmr_formation.nodes.stabilizer import StabilizerNode  # noqa: E402
 from nmr_formation.nodes.tracker import TrackerNode  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
-TIMEOUT = 30.0                 # s of wall time for any one event; generous on a shared machine
 _domains = itertools.count()
 OK, WARN, ERROR = 0, 1, 2
 
@@ -50,30 +45,12 @@ def unique_domain() -> int:
     return pick_domain_id(seed=os.getpid() + 7 * next(_domains))
 
 
-class Harness:
-    """A context, an executor and a probe node; nodes under test are added to the same executor, the one
-    node processes spin (`nodes.process.make_executor`: rclpy's EventsExecutor), so that a node is tested
-    as it runs."""
+class Harness(node_harness.Harness):
+    """node_harness.Harness with recording boxes and the start message."""
 
     def __init__(self):
-        self.domain = unique_domain()
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=self.domain)
-        self.executor = make_executor(self.context)
-        self.nodes = []
-        self.probe = self.add_node(Node('probe', context=self.context))
+        super().__init__(unique_domain())
         self.received = {}
-
-    def add_node(self, node):
-        self.nodes.append(node)
-        self.executor.add_node(node)
-        return node
-
-    def add(self, cls, namespace, params=None, remap=None):
-        overrides = [Parameter(k, value=v) for k, v in (params or {}).items()]
-        cli = ['--ros-args'] + [a for src, dst in (remap or {}).items() for a in ('-r', f'{src}:={dst}')]
-        return self.add_node(cls(context=self.context, namespace=namespace, parameter_overrides=overrides,
-                                 cli_args=cli if remap else None))
 
     def record(self, msg_type, topic, qos=SENSOR_QOS):
         """Keep every message on `topic` in self.received[topic] (as (wall time, msg))."""
@@ -81,27 +58,10 @@ class Harness:
         self.probe.create_subscription(msg_type, topic, lambda m: box.append((time.monotonic(), m)), qos)
         return box
 
-    def spin_until(self, predicate, timeout=TIMEOUT) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            self.executor.spin_once(timeout_sec=0.02)
-        return bool(predicate())
-
-    def spin_for(self, seconds):
-        self.spin_until(lambda: False, seconds)
-
     def start(self, run_id='test'):
         pub = self.probe.create_publisher(Header, '/formation/start', LATCHED_QOS)
         pub.publish(Header(stamp=self.probe.get_clock().now().to_msg(), frame_id=run_id))
         return pub
-
-    def close(self):
-        self.executor.shutdown(timeout_sec=1.0)
-        for node in self.nodes:
-            node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
 
 
 @pytest.fixture
