@@ -1,3 +1,3 @@
 /recorder:
   ros__parameters:
-    exclude: ^/(rosout|parameter_events)$
+    exclude: ^/rosout$
