@@ -36,3 +36,45 @@ def test_native_timer_exits_with_status_0_while_gil_is_held():
 def test_native_timer_exits_with_the_given_status():
     rc, _, err = run_child(0.5, 3)
     assert rc == 3, err
+
+
+# A node whose close() (what it must save, as the recorder's bag) takes longer than the stop deadline.
+SLOW_CLOSE_CHILD = '''
+import pathlib, sys, time
+from nmr_formation.nodes import process
+from nmr_formation.nodes.common import ShellNode
+
+class SlowClose(ShellNode):
+    def __init__(self):
+        super().__init__('slow_close')
+        self.create_timer(0.05, lambda: pathlib.Path({started!r}).touch())
+
+    def close(self):
+        time.sleep(process.STOP_DEADLINE + 1.0)
+        pathlib.Path({saved!r}).write_text('saved')
+
+process.run_node(SlowClose)
+'''
+
+
+def test_close_runs_to_its_end_past_the_stop_deadline(tmp_path):
+    """SIGINT arms the stop deadline (a node hung in a callback still exits); once close() has begun it has
+    its own, longer one: a close() slower than the stop deadline is not cut short (a recorder finalizing its
+    bag on a loaded machine was, and exited 0 with the bag unfinished)."""
+    import os
+    import signal
+    from nmr_formation.nodes import process
+    from nmr_formation.orchestrator import child_env, pick_domain_id
+    assert process.CLOSE_DEADLINE > process.STOP_DEADLINE + 1.0
+    started, saved = tmp_path / 'started', tmp_path / 'saved'
+    env = child_env(pick_domain_id())
+    proc = subprocess.Popen([sys.executable, '-c', SLOW_CLOSE_CHILD.format(started=str(started), saved=str(saved))],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 30
+    while not started.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert started.exists(), proc.communicate()[0]
+    os.kill(proc.pid, signal.SIGINT)
+    out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert saved.read_text() == 'saved', out

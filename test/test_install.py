@@ -117,7 +117,7 @@ def test_pip_install_into_fresh_venv(tmp_path):
                    '--domain-id', pick_domain_id()], RUN_TIMEOUT, env=env, cwd=src)
         assert res.returncode == 0, res.stdout
         assert (out / 'run' / 'summary.json').is_file(), res.stdout
-        bag = out / 'run' / 'v_formation.mcap'
+        bag = out / 'run' / 'v_formation'             # the run's bag directory
         res = run([exe, 'analyze', bag, '--out', out / 'analysis'], RUN_TIMEOUT, env=env, cwd=tmp_path)
         assert res.returncode == 0, res.stdout
         assert (out / 'analysis' / 'summary.json').is_file(), res.stdout

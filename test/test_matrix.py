@@ -122,7 +122,9 @@ def test_cell(cell, matrix):
     for log in logs:
         assert 'Traceback' not in log.read_text(errors='replace'), f'{log.name}:\n{log.read_text()[-3000:]}'
     # the recording is complete, and analyze reads it
-    assert info.get('recording_lost') == 'none', info.get('recording_lost')
+    recorder_log = out / 'run' / 'logs' / 'recorder.log'
+    assert info.get('recording_lost') == 'none', \
+        (info.get('recording_lost'), recorder_log.read_text()[-3000:] if recorder_log.exists() else 'no log')
     assert res['analyze'] is not None and res['analyze'].returncode == 0, \
         res['analyze'] and res['analyze'].stdout + res['analyze'].stderr
     from nmr_formation.analysis import load_run, summary_from_run

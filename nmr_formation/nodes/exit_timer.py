@@ -44,6 +44,16 @@ class _Itimerspec(ctypes.Structure):
 _armed = []                               # keep the timers (and their structs) alive while armed
 
 
+def disarm() -> None:
+    """Delete every timer `arm` armed (and the pending stack dump): a later `arm` sets the new deadline."""
+    if _armed:
+        libc = ctypes.CDLL(None, use_errno=True)
+        while _armed:
+            timer_id, _, _ = _armed.pop()
+            libc.timer_delete(timer_id)
+    faulthandler.cancel_dump_traceback_later()
+
+
 def arm(seconds: float, code: int = 0, dump_stacks: bool = True) -> bool:
     """In `seconds`, end the process with status `code` from a native thread, whatever Python is doing.
 

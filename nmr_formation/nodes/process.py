@@ -44,16 +44,34 @@ from nmr_formation.nodes.common import ConfigError, parameters_help
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_STEP = 0.1           # s: longest wait of one spin_once, i.e. the latest a stop signal is acted upon
-STOP_DEADLINE = 4.0       # s from the first stop signal to the exit, clean-up finished or not
+STOP_DEADLINE = 4.0       # s from the first stop signal to the start of close(), or to the exit
+CLOSE_DEADLINE = 8.0      # s for close() (the recorder finalizing its bag), inside the orchestrator's
+                          # SIGINT + SIGTERM stages (2 x 5 s): on a loaded machine it took longer than the
+                          # rest of STOP_DEADLINE, and the process exited 0 with the bag unfinished
 CLEANUP_DEADLINE = 3.0    # s from the end of close() to the exit, clean-up finished or not
 EXECUTOR_ENV = 'NMR_FORMATION_EXECUTOR'
 
 
 class StopRequest:
-    """Set by SIGINT / SIGTERM; read by the spin loop."""
+    """Set by SIGINT / SIGTERM; read by the spin loop.  Also arms the stop deadline, once."""
 
     def __init__(self):
         self.signal: Optional[int] = None
+        self._deadline_lock = threading.Lock()
+        self._deadline_done = False          # armed already, or close() has begun (its own deadline)
+
+    def arm_deadline(self) -> None:
+        """STOP_DEADLINE from now, unless armed before or close() has begun (`close_begins`)."""
+        with self._deadline_lock:
+            if not self._deadline_done:
+                self._deadline_done = True
+                arm_exit_watchdog(0, STOP_DEADLINE)
+
+    def close_begins(self) -> None:
+        """From here close() has its own deadline: the stop deadline is disarmed and not armed again."""
+        with self._deadline_lock:
+            self._deadline_done = True
+            exit_timer.disarm()
 
     @property
     def requested(self) -> bool:
@@ -95,7 +113,7 @@ def install_stop_handlers() -> StopRequest:
     def on_stop(signum, frame):
         if stop.signal is None:
             stop.signal = signum
-            arm_exit_watchdog(0, STOP_DEADLINE)
+            stop.arm_deadline()
     try:
         for sig in STOP_SIGNALS:
             signal.signal(sig, on_stop)
@@ -107,7 +125,7 @@ def install_stop_handlers() -> StopRequest:
 
     def watch():
         os.read(read_fd, 1)               # the first signal
-        arm_exit_watchdog(0, STOP_DEADLINE)
+        stop.arm_deadline()
     threading.Thread(target=watch, name='stop-watchdog', daemon=True).start()
     faulthandler.register(signal.SIGQUIT, file=sys.stderr, all_threads=True, chain=False)
     return stop
@@ -129,13 +147,16 @@ def arm_exit_watchdog(code: int, seconds: float) -> None:
     timer.start()
 
 
-def shutdown(node: Optional[Node], status: int) -> None:
-    """close() what the node must save, then destroy_node and shut the context down, within
-    CLEANUP_DEADLINE."""
+def shutdown(node: Optional[Node], status: int, stop: Optional[StopRequest] = None) -> None:
+    """close() what the node must save within CLOSE_DEADLINE (the stop deadline no longer applies once it
+    has begun), then destroy_node and shut the context down within CLEANUP_DEADLINE."""
     try:
         if node is not None and hasattr(node, 'close'):
+            (stop or StopRequest()).close_begins()
+            arm_exit_watchdog(status, CLOSE_DEADLINE)
             node.close()
     finally:
+        exit_timer.disarm()
         arm_exit_watchdog(status, CLEANUP_DEADLINE)
         if node is not None:
             node.destroy_node()
@@ -175,6 +196,6 @@ def run_node(node_cls, args=None, **kwargs) -> None:
         rclpy.logging.get_logger(getattr(node_cls, 'DEFAULT_NAME', node_cls.__name__)).fatal(
             f'cannot start: {exc}')
     finally:
-        shutdown(node, status)
+        shutdown(node, status, stop)
     if status:
         sys.exit(status)
