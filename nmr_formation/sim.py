@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .core.formation import FormationController, input_term, offset_point_error
+from .core.formation import FormationController
 from .core.kinematics import DISTURBANCES, MeasurementNoise, integrate_held
+from .core.step import controller_step, observer_step, plant_step, robot_noise
 from .core.metrics import build_summary
 from .core.observer import ExtendedErrorObserver, ParentVelocityObserver
 from .core.stabilization import ChainedFormSMC
@@ -86,10 +87,13 @@ def _simulate_formation(scn: Scenario) -> SimResult:
     output = scn.feedback == 'output'
     traj = make_trajectory(scn.trajectory)
     disturbance = DISTURBANCES[scn.disturbance] if scn.disturbance != 'none' else None
-    disturbed = np.array([name in scn.disturbed for name in names])
-    noise = MeasurementNoise(scn.noise_position_std, scn.noise_heading_std, scn.noise_seed)
+    disturbed = [name in scn.disturbed for name in names]
+    # one noise stream per robot (core.step.robot_noise), as each robot's sim draws its own
+    noises = [robot_noise(scn.noise_position_std, scn.noise_heading_std, scn.noise_seed, i)
+              for i in range(len(robots))]
     controllers = {f.name: make_controller(scn, f) for f in followers}
     observers = {f.name: make_observer(scn) for f in followers} if output else {}
+    extended = output and scn.observer_type == 'extended'
 
     cols = ['t']
     for name in names:
@@ -97,50 +101,41 @@ def _simulate_formation(scn: Scenario) -> SimResult:
     for f in followers:
         cols += [f'{f.name}.{q}' for q in ('e_x', 'e_y', 'e_theta', 's_x', 's_y')]
         if output:
-            cols += ([f'{f.name}.sigma_x', f'{f.name}.sigma_y'] if scn.observer_type == 'extended'
+            cols += ([f'{f.name}.sigma_x', f'{f.name}.sigma_y'] if extended
                      else [f'{f.name}.v_parent_hat', f'{f.name}.w_parent_hat'])
     rec = _Recorder(n, cols)
 
-    state = np.array([r.pose for r in robots], dtype=float)
-    applied = np.zeros((len(robots), 2))          # (v, w) held over the last interval
-    cmd = np.zeros((len(robots), 2))
+    # each robot's state is its own (x, y, theta), integrated alone (core.step.plant_step), as its sim does
+    states = [tuple(float(q) for q in r.pose) for r in robots]
+    applied = [(0.0, 0.0)] * len(robots)          # (v, w) held over the last interval
+    cmd = [(0.0, 0.0)] * len(robots)
     for k in range(n):
         t = k * T
-        measured = [noise.apply(state[i]) for i in range(len(robots))]
+        measured = [noises[i].apply(states[i]) for i in range(len(robots))]
         ref = traj(t)
         cmd[0] = scn.limits.clip(ref.v, ref.w)[:2]
         for f in followers:
             j, i = index[f.name], index[f.parent]
-            ctl = controllers[f.name]
-            if not output:
-                out = ctl.update(measured[j], measured[i], T, parent_velocity=(applied[i, 0], applied[i, 1]))
-            elif scn.observer_type == 'extended':
-                obs = observers[f.name]
-                e = offset_point_error(measured[j], measured[i], f.geometry)
-                sigma = obs.update(e, input_term(e, applied[j, 0], applied[j, 1], f.geometry), T)
-                out = ctl.update(measured[j], measured[i], T, lumped=sigma)
-                rec.put(k, f'{f.name}.sigma_x', sigma[0])
-                rec.put(k, f'{f.name}.sigma_y', sigma[1])
-            else:
-                vw_hat = observers[f.name].update(measured[i], T)
-                out = ctl.update(measured[j], measured[i], T, parent_velocity=vw_hat)
-                rec.put(k, f'{f.name}.v_parent_hat', vw_hat[0])
-                rec.put(k, f'{f.name}.w_parent_hat', vw_hat[1])
+            estimate = None
+            if output:
+                estimate = observer_step(observers[f.name], extended, measured[j], measured[i], applied[j],
+                                         f.geometry, T)
+                for q, val in zip(('sigma_x', 'sigma_y') if extended else ('v_parent_hat', 'w_parent_hat'),
+                                  estimate):
+                    rec.put(k, f'{f.name}.{q}', val)
+            out = controller_step(controllers[f.name], output, extended, measured[j], measured[i], applied[i],
+                                  estimate, T)
             cmd[j] = (out.v, out.w)
             for q, val in zip(('e_x', 'e_y', 'e_theta', 's_x', 's_y'), out.error + out.sliding):
                 rec.put(k, f'{f.name}.{q}', val)
         rec.put(k, 't', t)
         for i, name in enumerate(names):
-            for q, val in zip(('x', 'y', 'theta', 'v', 'w'), (*state[i], *cmd[i])):
+            for q, val in zip(('x', 'y', 'theta', 'v', 'w'), (*states[i], *cmd[i])):
                 rec.put(k, f'{name}.{q}', val)
-        delay = min(scn.latency, T)
-        if delay > 0:                     # the old command still acts for the pose -> cmd_vel latency
-            state = integrate_held(state, applied[:, 0], applied[:, 1], t, delay, scn.plant_dt, disturbance,
-                                   disturbed)
-        if delay < T:
-            state = integrate_held(state, cmd[:, 0], cmd[:, 1], t + delay, T - delay, scn.plant_dt,
-                                   disturbance, disturbed)
-        applied[:] = cmd
+        for i in range(len(robots)):
+            states[i] = plant_step(states[i], applied[i], cmd[i], t, T, scn.plant_dt, scn.latency, disturbance,
+                                   disturbed[i])
+        applied = list(cmd)
     for name in names:
         rec.data[f'{name}.theta'] = (rec.data[f'{name}.theta'] + math.pi) % (2 * math.pi) - math.pi
     summary = build_summary(scn.feedback, {f.name: f.parent for f in followers}, rec.data['t'], rec.data)
