@@ -20,6 +20,7 @@ NODES = {
     'stabilizer': 'nmr_formation.nodes.stabilizer',
     'tracker': 'nmr_formation.nodes.tracker',
     'recorder': 'nmr_formation.nodes.recorder',
+    'lockstep_clock': 'nmr_formation.nodes.lockstep_clock',
 }
 
 LAUNCHER = '''#!/bin/sh

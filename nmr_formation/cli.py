@@ -11,7 +11,8 @@ EXIT_BAD_INPUT = 2
 
 def _load(args):
     scn = load_scenario(args.scenario)
-    return scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None))
+    return scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None),
+                              clock=getattr(args, 'clock', None))
 
 
 def warn_infeasible(scn) -> None:
@@ -106,6 +107,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--out', help='output directory (default out/<scenario-stem>_<feedback>)')
     r.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the run (default: a free one in 1..101 or 215..232)')
     r.add_argument('--respawn', action='store_true', help='restart a node that dies (up to 3 times)')
+    r.add_argument('--clock', choices=['wall', 'lockstep'],
+                   help='wall-clock time, or lockstep simulation time on /clock (default: simulation.clock)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')
     r.set_defaults(func=cmd_run)
     a = sub.add_parser('analyze', help='figures, summary.json and a report from a recording (.mcap)')

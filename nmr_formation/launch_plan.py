@@ -45,7 +45,9 @@ EXECUTABLES = {
     'stabilizer': 'stabilizer',
     'tracker': 'tracker',
     'recorder': 'recorder',
+    'lockstep_clock': 'clock_source',
 }
+CLOCK_TOPIC = '/clock'
 
 
 @dataclass(frozen=True)
@@ -197,6 +199,42 @@ def _single(scn: Scenario, robot) -> NodeSpec:
                                f'{ns}/tracking/sliding'], subscribes=[f'{ns}/pose'])
 
 
+def steps(scn: Scenario) -> int:
+    """Samples of a run, k = 0 .. steps - 1 (as `sim._time_grid`)."""
+    return int(math.floor(scn.duration * scn.control_rate + 1e-9)) + 1
+
+
+def lockstep(scn: Scenario, specs) -> NodeSpec:
+    """Turn the node specs of a formation scenario into its lockstep run (docs/interfaces.md): every node on
+    simulation time (`use_sim_time`, `lockstep`), the sims sampling at the control rate, the state-feedback
+    controllers on the measured poses (as the reference) plus the parent's odom (its applied v, w); returns
+    the clock node's spec, which waits for every sim's `cmd_vel_out`."""
+    from .lockstep import STATUS_TOPIC
+    for s in specs:
+        s.parameters['use_sim_time'] = True
+        s.parameters['lockstep'] = True
+        if s.executable == 'robot_sim':
+            s.parameters['publish_rate'] = float(scn.control_rate)
+        if s.executable == 'formation_controller' and scn.feedback == 'state':
+            ns, parent = s.namespace, f"/{s.parameters['parent']}"
+            s.remaps = [('parent/pose', f'{parent}/pose'), ('parent/odom', f'{parent}/odom')]
+            subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim'),
+                    (f'{parent}/odom', f'{parent}/sim')]
+            s.subscribes = [t for t, _ in subs]
+            s.pairs = [Pair(t, pub, s.fqn) for t, pub in subs]
+    sims = [s for s in specs if s.executable == 'robot_sim']
+    clock = NodeSpec('lockstep_clock', 'clock_source', '/', None,
+                     {'wait_for_start': True, 'robots': [s.robot for s in sims], 'rate': float(scn.control_rate),
+                      'steps': steps(scn)},
+                     publishes=[CLOCK_TOPIC, STATUS_TOPIC, DIAGNOSTICS],
+                     subscribes=[f'{s.namespace}/cmd_vel_out' for s in sims])
+    clock.pairs = [Pair(f'{s.namespace}/cmd_vel_out', s.fqn, clock.fqn) for s in sims]
+    clock.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, clock.fqn))
+    for s in specs:                   # every node's TimeSource subscribes /clock
+        s.pairs.append(Pair(CLOCK_TOPIC, clock.fqn, s.fqn))
+    return clock
+
+
 def bag_path(scenario: Scenario, out_dir) -> Path:
     return Path(out_dir) / f'{Path(scenario.path).stem}.mcap'
 
@@ -204,7 +242,10 @@ def bag_path(scenario: Scenario, out_dir) -> Path:
 def recorder_exclude(scenario: Scenario) -> str:
     """The recorder's exclude regex: rosout/parameter_events always, plus the scenario's `recording.exclude`."""
     extra = scenario.recording.get('exclude') or ''
-    return f'{RECORDER_DEFAULT_EXCLUDE}|{extra}' if extra else RECORDER_DEFAULT_EXCLUDE
+    base = RECORDER_DEFAULT_EXCLUDE
+    if scenario.clock == 'lockstep':          # the clock's progress reports carry wall times
+        base = f'{base}|^/formation/lockstep$'
+    return f'{base}|{extra}' if extra else base
 
 
 def error_topics(scenario: Scenario) -> dict:
@@ -268,10 +309,15 @@ def plan(scenario: Scenario, out_dir, python: str | None = None) -> list[NodeSpe
         s.publishes.append(DIAGNOSTICS)
         s.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, s.fqn))
 
+    if scn.clock == 'lockstep':
+        specs.append(lockstep(scn, specs))
+
     if scn.recording.get('enabled', True):
         exclude = recorder_exclude(scn)
         rec = NodeSpec('recorder', 'recorder', '/', None,
                        {'output': str(bag_path(scn, out_dir)), 'exclude': exclude})
+        if scn.clock == 'lockstep':
+            rec.parameters['use_sim_time'] = True
         pattern = re.compile(exclude)
         published = [(t, s.fqn) for s in specs for t in s.publishes]
         published += [(START_TOPIC, ORCHESTRATOR), (SCENARIO_TOPIC, ORCHESTRATOR)]

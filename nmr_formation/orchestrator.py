@@ -281,6 +281,8 @@ class Stack:
         self.hurry = False
         self._shut = False
         self.failures: list[str] = []        # one line per node death / failure
+        self.lockstep = None                 # LockstepWatch of a lockstep run (after ros_init)
+        self.wall_start = None
 
     # processes
     def launch(self) -> None:
@@ -346,6 +348,8 @@ class Stack:
                         self.unmatched[status.name] = int(kv.value)
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics,
                                       QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+        if self.scenario.clock == 'lockstep':
+            self.lockstep = LockstepWatch(self)
 
     def ros_close(self) -> None:
         import rclpy
@@ -425,6 +429,12 @@ class Stack:
         all robots start at that one instant even though the message reaches them at different times.
         """
         from std_msgs.msg import Header, String
+        if self.scenario.clock == 'lockstep':      # simulation time starts at 0 with sample 0
+            self.start_ns = 0
+            self.wall_start = time.monotonic()
+            self._scenario_pub.publish(String(data=self.scenario_json(0)))
+            self._start_pub.publish(Header(frame_id=self.run_id))
+            return 0
         self.start_ns = self.node.get_clock().now().nanoseconds + int(lead * 1e9)
         self._scenario_pub.publish(String(data=self.scenario_json(self.start_ns)))
         header = Header(frame_id=self.run_id)
@@ -436,6 +446,8 @@ class Stack:
         """Scenario time t (s since the start stamp; negative just before it), 0 before the start."""
         if self.start_ns is None or self.node is None:
             return 0.0
+        if self.scenario.clock == 'lockstep':
+            return self.lockstep.t if self.lockstep is not None else 0.0
         return (self.node.get_clock().now().nanoseconds - self.start_ns) * 1e-9
 
     def shutdown(self) -> dict:
@@ -463,6 +475,80 @@ class Stack:
             return self.shutdown()
         finally:
             self.ros_close()
+
+
+def process_state(pid: int) -> str | None:
+    """The process state letter of /proc/<pid>/stat (R, S, T = stopped, Z, ...), None if it is gone."""
+    try:
+        with open(f'/proc/{pid}/stat') as fh:
+            return fh.read().rsplit(')', 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
+class LockstepWatch:
+    """The orchestrator's view of a lockstep run: the clock node's reports on /formation/lockstep (progress,
+    done, stalled; nodes/lockstep_clock.py), and which node a stall waits on."""
+
+    def __init__(self, stack: 'Stack'):
+        from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+        from std_msgs.msg import String
+
+        from .lockstep import STATUS_TOPIC
+        self.stack = stack
+        self.t, self.step = 0.0, 0
+        self.done = self.stalled = None
+        self.done_wall = None
+        self._printed = 0.0
+        stack.node.create_subscription(String, STATUS_TOPIC, self._on_status, QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+
+    def _on_status(self, msg) -> None:
+        report = json.loads(msg.data)
+        self.t, self.step = float(report.get('t', self.t)), int(report.get('step', self.step))
+        if report['state'] == 'done' and self.done is None:
+            self.done, self.done_wall = report, time.monotonic()
+        elif report['state'] == 'stalled':
+            self.stalled = report
+        elif report['state'] == 'running':
+            self.stalled = None
+
+    def progress(self, log, every: float = 5.0) -> None:
+        if self.t - self._printed >= every:
+            self._printed = self.t
+            log(f't = {self.t:6.2f} / {self.stack.scenario.duration:g} s (lockstep, step {self.step})')
+
+    def suspects(self, robots) -> tuple[list[str], list[str]]:
+        """(nodes of these robots that are dead or stopped (frozen), the other nodes of these robots)."""
+        bad, others = [], []
+        for c in self.stack.children:
+            if c.spec.robot not in robots or c.spec.executable == 'recorder':
+                continue
+            state = None if c.popen is None else process_state(c.popen.pid)
+            if c.popen is None or c.poll() is not None or state in (None, 'Z', 'X'):
+                bad.append(f'{c.name} (dead)')
+            elif state in ('T', 't'):
+                bad.append(f'{c.name} (frozen: stopped)')
+            else:
+                others.append(c.name)
+        return bad, others
+
+    def describe_stall(self) -> str:
+        report = self.stalled or {}
+        missing = report.get('missing', [])
+        bad, others = self.suspects(missing)
+        who = ', '.join(bad) if bad else 'no answer from ' + ', '.join(others)
+        return (f"lockstep stalled at step {report.get('step', self.step)} (t = {report.get('t', self.t):.2f} s): "
+                f"sample not acknowledged by {', '.join(missing)} for {report.get('idle_s', 0):.2f} s; {who}")
+
+    def rtf(self) -> dict:
+        """sim_s, wall_s (the orchestrator's: start published -> done received), real_time_factor."""
+        if self.done is None or self.stack.wall_start is None:
+            return {}
+        wall = self.done_wall - self.stack.wall_start
+        sim = float(self.done['sim_s'])
+        return {'sim_s': sim, 'wall_s': wall, 'real_time_factor': sim / wall if wall > 0 else None,
+                'clock_wall_s': self.done.get('wall_s')}
 
 
 def _fqn(endpoint) -> str:
@@ -605,8 +691,9 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
 
     stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log)
     log(f'ROS_DOMAIN_ID={stack.domain_id}')
-    log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s: {len(stack.specs)} processes, '
-        f'logs in {out_dir / "logs"}')
+    log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s, clock {scenario.clock}: '
+        f'{len(stack.specs)} processes, logs in {out_dir / "logs"}')
+    lockstep = scenario.clock == 'lockstep'
     completed = False
     ready_s = since_cmd = ran_s = None
     stop_reason = None
@@ -623,20 +710,34 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
             since_cmd = None if age0 is None else age0 + ready_s
             log(f'ready: {len(stack.specs)} nodes up and connected, {len(stack.pairs)} endpoint pairs matched in {ready_s:.2f} s'
                 + (f' ({since_cmd:.2f} s since the command)' if since_cmd is not None else ''))
-            prog = _Progress(stack, progress)
+            prog = _Progress(stack, progress and not lockstep)   # lockstep: the clock's reports instead
             stack.start()
             end = scenario.duration + END_MARGIN
             while True:
                 executor.spin_once(timeout_sec=POLL)
                 prog.update()
+                if lockstep and progress:
+                    stack.lockstep.progress(log)
                 stack.check_children()
                 if stack.any_dead():
                     stop_reason = 'node died'
+                    if lockstep:
+                        _await_stall(stack, executor, log)
                     break
                 if sig.reason is not None:
                     stop_reason = sig.reason
                     break
-                if stack.elapsed() >= end:
+                if lockstep:
+                    if stack.lockstep.done is not None:
+                        completed, stop_reason = True, 'duration'
+                        break
+                    if stack.lockstep.stalled is not None:
+                        line = stack.lockstep.describe_stall()
+                        stack.failures.append(line)
+                        log(f'error: {line}')
+                        stop_reason = 'stalled'
+                        break
+                elif stack.elapsed() >= end:
                     completed, stop_reason = True, 'duration'
                     break
             prog.end()
@@ -668,7 +769,13 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     lost = recorder_lost(stack)
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
-    _write_run_json(stack, out_dir, ready_s, since_cmd, stop_reason, codes, ok, lost)
+    extra = {'clock': scenario.clock}
+    if lockstep:
+        extra.update(stack.lockstep.rtf() if stack.lockstep is not None else {})
+        if extra.get('real_time_factor'):
+            log(f"real-time factor {extra['real_time_factor']:.2f}: {extra['sim_s']:g} s of simulation time in "
+                f"{extra['wall_s']:.2f} s of wall time (start to last sample)")
+    _write_run_json(stack, out_dir, ready_s, since_cmd, stop_reason, codes, ok, lost, extra)
     if stack.start_ns is not None and ran_s is not None and ran_s <= 0.0:
         log('stopped before the start instant: the bag holds no motion, so there is no summary or analysis')
     elif stack.start_ns is not None:
@@ -687,11 +794,23 @@ def recorder_lost(stack: Stack) -> str | None:
     return None
 
 
+def _await_stall(stack: Stack, executor, log, timeout: float = 1.6) -> None:
+    """A node died in a lockstep run: wait for the clock's stall report (<= its stall_timeout) to name the
+    step it stopped at."""
+    deadline = time.monotonic() + timeout
+    while stack.lockstep.stalled is None and stack.lockstep.done is None and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=POLL)
+    if stack.lockstep.stalled is not None:
+        line = stack.lockstep.describe_stall()
+        stack.failures.append(line)
+        log(f'error: {line}')
+
+
 def _write_run_json(stack: Stack, out_dir: Path, ready_s, since_cmd, stop_reason, codes, ok,
-                    lost: str | None = None) -> None:
+                    lost: str | None = None, extra: dict | None = None) -> None:
     info = {'run_id': stack.run_id, 'domain_id': stack.domain_id, 'start_ns': stack.start_ns,
             'ready_s': ready_s, 'ready_since_command_s': since_cmd, 'stop_reason': stop_reason,
             'bag': str(stack.bag) if stack.bag else None, 'ok': ok, 'exit_codes': codes,
             'failures': stack.failures, 'restarts': {c.name: c.restarts for c in stack.children if c.restarts},
-            'recording_lost': lost, 'commands': {s.fqn: s.cmd for s in stack.specs}}
+            'recording_lost': lost, 'commands': {s.fqn: s.cmd for s in stack.specs}, **(extra or {})}
     (out_dir / 'run.json').write_text(json.dumps(info, indent=2) + '\n')

@@ -48,6 +48,7 @@ FEEDBACKS = ('state', 'output')
 CONTROLLERS = ('ism', 'ism_world', 'desai')
 OBSERVERS = ('extended', 'parent_velocity')
 DISTURBANCES = ('paper', 'none')
+CLOCKS = ('wall', 'lockstep')       # simulation.clock: wall-clock time, or lockstep simulation time on /clock
 
 SECTION_DEFAULTS = {
     'controller': {'type': 'ism', 'offset': 0.6, 'k': [8.0, 8.0], 'switching_gain': 0.11,
@@ -59,7 +60,7 @@ SECTION_DEFAULTS = {
     'limits': {'v_max': None, 'w_max': None},
     'disturbance': {'type': 'paper', 'robots': 'followers'},
     'noise': {'position_std': 0.0, 'heading_std': 0.0, 'seed': 1},
-    'simulation': {'plant_dt': 0.001, 'publish_rate': 100.0, 'latency': 0.0},
+    'simulation': {'plant_dt': 0.001, 'publish_rate': 100.0, 'latency': 0.0, 'clock': 'wall'},
     'watchdog': {'cmd_timeout': 0.35, 'parent_timeout': 0.35},
     'recording': {'enabled': True, 'exclude': ''},
 }
@@ -215,6 +216,7 @@ class Scenario:
     recording: dict
     graph: FormationGraph | None
     raw: dict = field(repr=False, default_factory=dict)
+    clock: str = 'wall'                         # simulation.clock (CLOCKS); `run --clock` overrides it
 
     @property
     def leader(self) -> Robot:
@@ -249,9 +251,12 @@ class Scenario:
         return ({'feasible': True, 'checked_until': min(self.duration, HORIZON)} if infeasible is None
                 else infeasible.as_dict())
 
-    def with_overrides(self, feedback: str | None = None, duration: float | None = None) -> 'Scenario':
+    def with_overrides(self, feedback: str | None = None, duration: float | None = None,
+                       clock: str | None = None) -> 'Scenario':
         import dataclasses
         changes = {}
+        if clock is not None:
+            changes['clock'] = check_clock(_choice(clock, CLOCKS, '--clock'), self.task, self.latency, '--clock')
         if feedback is not None:
             changes['feedback'] = _choice(feedback, FEEDBACKS, '--feedback')
         if duration is not None:
@@ -392,7 +397,19 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
         cmd_timeout=_number(w['cmd_timeout'], 'watchdog.cmd_timeout', positive=True),
         parent_timeout=_number(w['parent_timeout'], 'watchdog.parent_timeout', positive=True),
         recording={'enabled': _boolean(rec['enabled'], 'recording.enabled'), 'exclude': rec['exclude']},
-        graph=graph, raw=raw)
+        graph=graph, raw=raw,
+        clock=check_clock(_choice(sim['clock'], CLOCKS, 'simulation.clock'), task,
+                          _number(sim['latency'], 'simulation.latency', nonneg=True), 'simulation.clock'))
+
+
+def check_clock(clock: str, task: str, latency: float, where: str) -> str:
+    """The clock mode, refused where lockstep cannot equal the headless reference."""
+    if clock == 'lockstep' and task != 'formation':
+        raise ScenarioError(where, f'lockstep runs the formation task; {task} runs with clock: wall')
+    if clock == 'lockstep' and latency > 0:
+        raise ScenarioError(where, f'simulation.latency {latency:g} s is the headless model of a wall-clock '
+                            'delay; a lockstep run has none: set latency: 0.0 or clock: wall')
+    return clock
 
 
 def _robots(raw, task, controller):

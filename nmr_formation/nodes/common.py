@@ -528,6 +528,8 @@ class StartGate:
 
 COMMON_PARAMS = [
     Param('wait_for_start', False, 'hold still until /formation/start, and count time from its stamp'),
+    Param('lockstep', False, 'step in simulation time on /clock, one sample per step (use with use_sim_time; '
+          'docs/interfaces.md, lockstep)'),
 ]
 
 
@@ -551,7 +553,9 @@ class ShellNode(Node):
         self.gate = StartGate(self, self.p.wait_for_start, on_start=self.on_start)
         rate = getattr(self.p, 'pose_rate', 0.0)
         self.pose_period_ns = sample_period_ns(rate) if rate > 0.0 else None
-        self._match_timer = self.create_timer(MATCH_CHECK_PERIOD, self._check_matched)
+        # steady: under use_sim_time a ROS-time timer would wait for the first /clock, which comes after
+        # the start, which waits for this check
+        self._match_timer = self.create_timer(MATCH_CHECK_PERIOD, self._check_matched, clock=steady_clock())
 
     def create_subscription(self, msg_type, topic, callback, qos_profile, **kwargs):
         """rclpy's create_subscription for message-only callbacks; a callback that takes (msg, info) is
@@ -620,6 +624,12 @@ class ShellNode(Node):
             self.health.reject('rejected_stale', f'rejected stale {what} (stamp {age:.2f} s old)')
             return False
         return True
+
+
+def steady_clock():
+    """A steady clock for timers that must run in wall time whatever use_sim_time says."""
+    from rclpy.clock import Clock, ClockType
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 WITH_INFO_MARK = '_nmr_with_info'       # set on `subscribe_with_info`'s wrapper (`ShellNode.create_subscription`)

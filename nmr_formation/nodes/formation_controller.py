@@ -48,6 +48,7 @@ from nmr_formation.nodes.common import (ERROR, OK, RESET_AFTER_STOP, PUBLISHER_Q
                                         all_finite, is_finite_odom, limit_params, limits_from, pose_from_odom,
                                         pose_rate_param, rate_param, seconds, subscribe_with_info,
                                         twist_predictor)
+from nmr_formation.nodes.lockstep_nodes import ControllerLockstep
 from nmr_formation.nodes.process import run_node
 
 FEEDBACKS = ('state', 'output')
@@ -88,7 +89,7 @@ PARAMS = [
 ]
 
 
-class FormationControllerNode(ShellNode):
+class FormationControllerNode(ControllerLockstep, ShellNode):
     DEFAULT_NAME = 'controller'
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
@@ -110,7 +111,9 @@ class FormationControllerNode(ShellNode):
         self.timeout = p.parent_timeout
         parent = f'parent {p.parent}' if p.parent else 'parent'
 
-        if self.output:
+        if p.lockstep:
+            self._lockstep_inputs()
+        elif self.output:
             self.own = self._input('own pose', Pose2D, 'pose', self._on_pose, with_info=True)
             self.parent = self._input(f'{parent} pose', Pose2D, 'parent/pose', self._on_pose, with_info=True)
             if self.extended:
@@ -135,6 +138,8 @@ class FormationControllerNode(ShellNode):
         self.last_own = None                 # measurement stamp of the previous own input
         self.own_period = self.dt            # running estimate of the own measurement period [s]
         self.timer = self.create_timer(WATCHDOG_PERIOD, self._tick)
+        if p.lockstep:
+            self._lockstep_drop_watchdog()
         self.get_logger().info(
             f"{p.law} law, {p.feedback} feedback"
             f"{' (' + p.observer_type + ' observer)' if self.output else ''}, L = {p.separation:g} m, "

@@ -37,6 +37,7 @@ from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, PUBLISHER_QOS, S
                                         Input, Param, ShellNode, is_finite_twist, measurement_time,
                                         pose_rate_param, rate_param, seconds, subscribe_with_info,
                                         twist_predictor)
+from nmr_formation.nodes.lockstep_nodes import ObserverLockstep
 from nmr_formation.nodes.process import run_node
 from nmr_formation.nodes.formation_controller import OBSERVER_TYPES, geometry_params
 from nmr_formation.sim import observer_bounds
@@ -62,7 +63,7 @@ PARAMS = [
 ]
 
 
-class HgoObserverNode(ShellNode):
+class HgoObserverNode(ObserverLockstep, ShellNode):
     DEFAULT_NAME = 'observer'
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
@@ -90,6 +91,8 @@ class HgoObserverNode(ShellNode):
         self.samples = 0                       # steps since the observer was (re)started
         self.estimate = (0.0, 0.0)
         self.timer = self.create_timer(WATCHDOG_PERIOD, self._tick)
+        if p.lockstep:
+            self._lockstep_init()
         self.get_logger().info(f'{p.observer_type} observer, eps = {p.epsilon:g} s, {p.rate:g} Hz')
 
     def _make_observer(self):
@@ -104,6 +107,8 @@ class HgoObserverNode(ShellNode):
         return inp
 
     def _on_pose(self, inp: Input, msg: Pose2D, info=None) -> None:
+        if self.p.lockstep:
+            return self._lockstep_on_pose(inp, msg, info)
         if self.accept_pose(inp, msg, info, self.timeout, self._predictor(inp)) and inp is self.parent:
             self._step(inp.received)
 
@@ -115,6 +120,8 @@ class HgoObserverNode(ShellNode):
         return twist_predictor(inp, *self.estimate)
 
     def _on_cmd(self, msg: Twist, info) -> None:
+        if self.p.lockstep:
+            return self._lockstep_on_cmd(msg, info)
         if not is_finite_twist(msg):
             self.health.reject('rejected_nonfinite', 'ignored a non-finite own cmd_vel')
             return

@@ -13,6 +13,7 @@ from geometry_msgs.msg import Twist, TwistStamped
 from nmr_formation.core.trajectories import TRAJECTORIES, make_trajectory
 from nmr_formation.nodes.common import (OK, PUBLISHER_QOS, ConfigError, Param, ShellNode,
                                         limit_params, limits_from, rate_param)
+from nmr_formation.nodes.lockstep_nodes import ReferenceLockstep
 from nmr_formation.nodes.process import run_node
 
 PARAMS = [
@@ -40,7 +41,7 @@ def build_trajectory(kind: str, params_json: str):
     return traj
 
 
-class LeaderReference(ShellNode):
+class LeaderReference(ReferenceLockstep, ShellNode):
     DEFAULT_NAME = 'reference'
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
@@ -51,6 +52,8 @@ class LeaderReference(ShellNode):
         self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
         self.ref_pub = self.create_publisher(TwistStamped, 'reference', PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
+        if p.lockstep:
+            self._lockstep_init()
         self.get_logger().info(f'trajectory {p.trajectory} {p.trajectory_params} at {p.rate:g} Hz')
 
     def _tick(self) -> None:

@@ -39,7 +39,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from nmr_formation.bag import BagError, BagWriter, load_message_class, qos_profiles_yaml
-from nmr_formation.nodes.common import subscribe_with_info
+from nmr_formation.nodes.common import steady_clock, subscribe_with_info
 
 DEFAULT_EXCLUDE = r'^/(rosout|parameter_events)$'
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
@@ -91,8 +91,12 @@ class Recorder(Node):
         self._skipped = set()  # topics that cannot be recorded
         self._bag = self._open_bag(self.output)
         self._closed = False
-        self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover)
-        self._flush_timer = self.create_timer(FLUSH_PERIOD, self._bag.flush)
+        # With use_sim_time (a lockstep run) a message's log time is the node clock at its reception, i.e.
+        # simulation time, as rosbag2 records; the timers stay on the steady clock (/clock starts only
+        # after the start, which waits for this node's subscriptions).
+        self._sim_time = bool(self.get_parameter('use_sim_time').value)
+        self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover, clock=steady_clock())
+        self._flush_timer = self.create_timer(FLUSH_PERIOD, self._bag.flush, clock=steady_clock())
         self.get_logger().info(f'Recording to {self.output}')
 
     # -- setup
@@ -166,7 +170,10 @@ class Recorder(Node):
     # -- recording
 
     def _on_message(self, topic: str, data: bytes, info) -> None:
-        log_ns = info.get('received_timestamp') or time.time_ns()
+        if self._sim_time:
+            log_ns = self.get_clock().now().nanoseconds
+        else:
+            log_ns = info.get('received_timestamp') or time.time_ns()
         publish_ns = info.get('source_timestamp') or log_ns
         self._bag.write(topic, data, log_ns, publish_ns)
         self.counts[topic] += 1

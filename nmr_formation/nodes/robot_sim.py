@@ -44,6 +44,7 @@ from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integ
 from nmr_formation.nodes.common import (COMMAND_QOS, OK, PUBLISHER_QOS, WARN, ConfigError, Param, ShellNode,
                                         is_finite_twist, limit_params, limits_from, quaternion_from_yaw,
                                         sample_period_ns)
+from nmr_formation.nodes.lockstep_nodes import SimLockstep
 from nmr_formation.nodes.process import run_node
 
 MAX_STEPS_PER_CALL = 20000  # plant steps integrated per integrate_held call (bounds memory after a pause)
@@ -64,7 +65,7 @@ PARAMS = [
 ]
 
 
-class RobotSim(ShellNode):
+class RobotSim(SimLockstep, ShellNode):
     DEFAULT_NAME = 'sim'
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
@@ -95,6 +96,8 @@ class RobotSim(ShellNode):
         self.applied_pub = self.create_publisher(TwistStamped, 'cmd_vel_out', PUBLISHER_QOS)
         self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
         self.timer = self.create_timer(1.0 / p.publish_rate, self._tick)
+        if p.lockstep:
+            self._lockstep_init()
         self.get_logger().info(
             f'robot {self.robot!r} at ({p.initial_pose[0]:.3f}, {p.initial_pose[1]:.3f}, '
             f'{p.initial_pose[2]:.3f}), plant_dt {self.plant_dt:g} s, disturbance {p.disturbance}')
@@ -137,6 +140,8 @@ class RobotSim(ShellNode):
                         f'{what} for {self.cmd_timeout:g} s: holding v = w = 0')
 
     def _on_cmd(self, msg: Twist) -> None:
+        if self.p.lockstep:
+            return self._lockstep_cmd(msg)
         if not is_finite_twist(msg):
             self.health.reject('rejected_nonfinite', 'ignored a cmd_vel with a non-finite field')
             return
@@ -152,6 +157,8 @@ class RobotSim(ShellNode):
             self.health.set(OK, 'running', 'cmd_vel resumed')
 
     def on_start(self) -> None:
+        if self.p.lockstep:
+            return self._lockstep_clock(0)
         self._align_timer()
 
     def _align_timer(self) -> None:

@@ -1,0 +1,130 @@
+"""lockstep_clock: the simulation clock of a lockstep run (node `/clock_source`; docs/interfaces.md).
+
+Publishes /clock (rosgraph_msgs/Clock).  Sample 0 is the start (/formation/start); afterwards it publishes
+t_{k+1} = (k + 1) T as soon as every robot's sim has acknowledged sample k, i.e. published its
+`cmd_vel_out` stamped t_k (the command of sample k applied), and stops after the last sample, `steps` - 1.
+The acknowledgements are read raw: only their header stamp is decoded (`lockstep.header_stamp_ns`).
+
+Reports on /formation/lockstep (std_msgs/String, JSON; not recorded): `running` every 100 samples,
+`done` (with the wall time from the start and the real-time factor), and `stalled` when no sample has
+completed for `stall_timeout` s of wall time, naming the step and the robots whose acknowledgement is
+missing.  The wall clock only watches (a steady timer): while a step is pending for `resend` s it
+publishes the current /clock again (rclpy's TimeSource subscribes best effort: a lost /clock would
+otherwise stall the run), which no node takes as a new sample (no time jump).
+"""
+from __future__ import annotations
+
+import json
+import time
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import String
+
+from nmr_formation.lockstep import STATUS_TOPIC, StepBarrier, header_stamp_ns, period_ns, stamp_ns, step_of
+from nmr_formation.nodes.common import ERROR, OK, SENSOR_QOS, Param, ShellNode, steady_clock
+from nmr_formation.nodes.process import run_node
+
+PROGRESS_EVERY = 100           # samples between `running` reports
+STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
+CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.VOLATILE)
+
+PARAMS = [
+    Param('robots', [''], 'namespaces of the sims whose cmd_vel_out acknowledges a sample', type=None),
+    Param('rate', 100.0, 'sample rate [Hz]: t_k = k / rate', min=1e-3),
+    Param('steps', 1, 'samples to run (k = 0 .. steps - 1)', min=1),
+    Param('stall_timeout', 1.0, 'report a stall after this long [s, wall] without a completed sample', min=0.01),
+    Param('resend', 0.1, 'publish the current /clock again after this long [s, wall] without progress',
+          min=0.001),
+]
+
+
+class LockstepClock(ShellNode):
+    DEFAULT_NAME = 'clock_source'
+
+    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+        super().__init__(node_name, PARAMS, **kwargs)
+        p = self.p
+        robots = [r for r in p.robots if r]
+        self.period = period_ns(p.rate)
+        self.barrier = StepBarrier(robots, int(p.steps))
+        self.clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
+        self.status_pub = self.create_publisher(String, STATUS_TOPIC, STATUS_QOS)
+        from geometry_msgs.msg import TwistStamped
+        for robot in robots:
+            self.create_subscription(TwistStamped, f'/{robot}/cmd_vel_out',
+                                     lambda data, r=robot: self._on_ack(r, data), SENSOR_QOS, raw=True)
+        self.t0 = None                 # wall time of the start
+        self.last_progress = None      # wall time of the last completed sample
+        self.last_resend = None
+        self.stalled = False
+        self.watch = self.create_timer(0.05, self._watch, clock=steady_clock())
+        self.get_logger().info(f'lockstep clock: {len(robots)} robots, {p.steps} samples at {p.rate:g} Hz')
+
+    def on_start(self) -> None:
+        if self.t0 is None:
+            self.t0 = self.last_progress = time.monotonic()
+        self.health.set(OK, 'running')
+        self._publish_clock(0)
+
+    def _publish_clock(self, k: int) -> None:
+        msg = Clock()
+        msg.clock.sec, msg.clock.nanosec = divmod(stamp_ns(k, self.period), 1_000_000_000)
+        self.clock_pub.publish(msg)
+
+    def _status(self, state: str, **extra) -> None:
+        k = self.barrier.k
+        self.status_pub.publish(String(data=json.dumps({'state': state, 'step': k, 't': k * self.period * 1e-9,
+                                                        **extra})))
+
+    def _on_ack(self, robot: str, data: bytes) -> None:
+        k = step_of(header_stamp_ns(data), self.period)
+        if k is None:
+            return
+        if self.t0 is None:                # a sim saw the start before this node did
+            self.t0 = self.last_progress = time.monotonic()
+        action = self.barrier.ack(robot, k)
+        if action is None:
+            return
+        now = time.monotonic()
+        self.last_progress = now
+        if action == 'done':
+            wall = now - self.t0
+            sim = (self.barrier.n_steps - 1) * self.period * 1e-9
+            self.health.set(OK, 'done')
+            self._status('done', wall_s=wall, sim_s=sim, steps=self.barrier.n_steps,
+                         real_time_factor=sim / wall if wall > 0 else None)
+            self.get_logger().info(f'done: {self.barrier.n_steps} samples, {sim:g} s of simulation time in '
+                                   f'{wall:.2f} s (real-time factor {sim / wall:.2f})')
+            return
+        self._publish_clock(self.barrier.k)
+        if self.stalled:
+            self.stalled = False
+            self.health.set(OK, 'running', 'resumed')
+        if self.barrier.k % PROGRESS_EVERY == 0:
+            self._status('running', wall_s=now - self.t0)
+
+    def _watch(self) -> None:
+        if self.t0 is None or self.barrier.finished:
+            return
+        now = time.monotonic()
+        idle = now - self.last_progress
+        if idle >= self.p.resend and (self.last_resend is None or now - self.last_resend >= self.p.resend):
+            self.last_resend = now
+            self._publish_clock(self.barrier.k)
+        if idle >= self.p.stall_timeout and not self.stalled:
+            self.stalled = True
+            missing = self.barrier.missing()
+            self.health.set(ERROR, 'stalled', f'sample {self.barrier.k} not acknowledged by '
+                            f'{", ".join(missing)} for {idle:.2f} s')
+            self._status('stalled', missing=missing, idle_s=idle)
+
+
+def main(args=None):
+    run_node(LockstepClock, args)
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,90 @@
+"""Lockstep runs (`nmr-formation run --clock lockstep`) equal the headless reference, sample by sample.
+
+Each case runs the distributed stack in a subprocess for a few seconds of simulation time and compares the
+recorded poses (odom), applied commands (cmd_vel_out) and formation errors with `sim.simulate` at every
+sample (<= 1e-9; in practice 0, and <= 4.5e-16 rad on headings, the odom quaternion's round trip).
+"""
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from nmr_formation.equality import compare_with_reference, message_digests
+from nmr_formation.scenario import load_scenario
+from nmr_formation.sim import simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+TOL = 1e-9
+DURATION = 3.0
+
+
+def _cli(*args, timeout=300):
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)
+    return subprocess.run([sys.executable, '-m', 'nmr_formation.cli', *args], cwd=ROOT, env=env,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout)
+
+
+def _run(path, out, feedback, duration=DURATION):
+    proc = _cli('run', str(path), '--clock', 'lockstep', '--feedback', feedback, '--duration', str(duration),
+                '--out', str(out), '--no-progress')
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return proc, out / f'{Path(path).stem}.mcap'
+
+
+def _assert_equal(bag, scn):
+    got = compare_with_reference(bag, scn, simulate(scn))
+    assert not got['missing'], got['missing']
+    for quantity in ('pose', 'command', 'error'):
+        assert got[quantity] <= TOL, (quantity, got)
+    return got
+
+
+CASES = [('config/v_formation_paper.yaml', 'state'), ('config/v_formation_paper.yaml', 'output'),
+         ('config/v_formation.yaml', 'state'), ('config/v_formation.yaml', 'output')]
+
+
+@pytest.mark.parametrize('path,feedback', CASES)
+def test_lockstep_run_equals_reference(tmp_path, path, feedback):
+    proc, bag = _run(ROOT / path, tmp_path, feedback)
+    scn = load_scenario(ROOT / path).with_overrides(feedback=feedback, duration=DURATION, clock='lockstep')
+    _assert_equal(bag, scn)
+    assert 'real-time factor' in proc.stdout
+    info = json.loads((tmp_path / 'run.json').read_text())
+    assert info['clock'] == 'lockstep' and info['real_time_factor'] > 0
+
+
+def _variant(tmp_path, name, text):
+    path = tmp_path / f'{name}.yaml'
+    path.write_text(text)
+    return path
+
+
+def test_noise_deep_tree_figure_eight_equal_reference(tmp_path):
+    """Seeded noise, the disturbance, a tree three deep (leader -> f1 -> f2 -> f3, plus f4 on the leader) and a
+    figure-eight leader, output feedback with the extended HGO at eps = 0.01 s."""
+    import yaml
+    raw = yaml.safe_load((ROOT / 'config/v_formation_paper.yaml').read_text())
+    raw['leader']['trajectory'] = {'type': 'figure_eight', 'a': 3.0, 'period': 20.0}
+    raw['followers'][2]['parent'] = 'f1'
+    raw['followers'][1]['parent'] = 'f1'
+    raw['followers'][3]['parent'] = 'f3'
+    raw['noise'] = {'position_std': 0.002, 'heading_std': 0.1, 'seed': 7}
+    path = _variant(tmp_path, 'deep_eight', yaml.safe_dump(raw))
+    scn = load_scenario(path).with_overrides(feedback='output', duration=DURATION, clock='lockstep')
+    assert max(scn.graph.depth(n) for n in scn.graph.order) >= 3
+    _, bag = _run(path, tmp_path / 'out', 'output')
+    _assert_equal(bag, scn)
+
+
+def test_two_lockstep_runs_record_identical_message_data(tmp_path):
+    path = ROOT / 'config/v_formation.yaml'
+    _, a = _run(path, tmp_path / 'a', 'output', duration=2.0)
+    _, b = _run(path, tmp_path / 'b', 'output', duration=2.0)
+    da, db = message_digests(a), message_digests(b)
+    assert '/clock' in da and '/f4/cmd_vel' in da and '/leader/odom' in da
+    assert da == db
