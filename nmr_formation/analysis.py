@@ -946,13 +946,21 @@ def _diagnostics_table(run: RunData):
     return headers, rows
 
 
+def clock_mode(run: RunData) -> str:
+    """How the run kept time: 'lockstep (simulation time on /clock)' or 'wall (wall-clock time)', from
+    /formation/scenario (`clock`, the orchestrator's), else the scenario's simulation.clock."""
+    mode = run.info.get('clock') or (run.scenario.clock if run.scenario is not None else 'wall')
+    return 'lockstep (simulation time on /clock)' if mode == 'lockstep' else 'wall (wall-clock time)'
+
+
 def _run_blocks(run: RunData, summary: dict, title: str) -> list:
     blocks = [('h2', title),
               ('p', f'{run.path}: {run.task}, {run.feedback} feedback'
                     + (f' ({run.observer_type} observer)' if run.observer_type else '')
                     + f', controller {run.controller}, {len(run.robots)} robots, '
                     f'{run.t.size} samples over {run.t[-1] - run.t[0]:.2f} s; t = 0 at {run.start_source}'
-                    + (f"; run id {run.info['run_id']}" if run.info.get('run_id') else '') + '.'),
+                    + (f"; run id {run.info['run_id']}" if run.info.get('run_id') else '')
+                    + f"; clock {clock_mode(run)}" + '.'),
               ('table',) + _follower_table(run, summary)]
     if run.task == 'formation' and run.scenario is not None:
         infeasible = run.scenario.infeasible()

@@ -54,7 +54,8 @@ def cmd_run(args) -> int:
                             f'collide with ephemeral ports), got {args.domain_id}')
 
     out = args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
-    return run(scn, out, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress)
+    return run(scn, out, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress,
+               compose=args.compose)
 
 
 def cmd_analyze(args) -> int:
@@ -107,6 +108,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--out', help='output directory (default out/<scenario-stem>_<feedback>)')
     r.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the run (default: a free one in 1..101 or 215..232)')
     r.add_argument('--respawn', action='store_true', help='restart a node that dies (up to 3 times)')
+    r.add_argument('--compose', choices=['node', 'robot', 'fleet'], default='node',
+                   help='processes: one per node (default), one per robot, or one for all robot nodes '
+                   '(the recorder and the lockstep clock keep their own)')
     r.add_argument('--clock', choices=['wall', 'lockstep'],
                    help='wall-clock time, or lockstep simulation time on /clock (default: simulation.clock)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')

@@ -71,6 +71,7 @@ class NodeSpec:
     pairs: list = field(default_factory=list)              # [Pair] with this node as the subscriber
     params_file: str = ''
     cmd: list = field(default_factory=list)
+    members: list = field(default_factory=list)            # [NodeSpec] of a composed process (`processes`)
 
     @property
     def module(self) -> str:
@@ -230,9 +231,36 @@ def lockstep(scn: Scenario, specs) -> NodeSpec:
                      subscribes=[f'{s.namespace}/cmd_vel_out' for s in sims])
     clock.pairs = [Pair(f'{s.namespace}/cmd_vel_out', s.fqn, clock.fqn) for s in sims]
     clock.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, clock.fqn))
-    for s in specs:                   # every node's TimeSource subscribes /clock
-        s.pairs.append(Pair(CLOCK_TOPIC, clock.fqn, s.fqn))
+    # (no /clock pairs: a node's TimeSource subscription to /clock is among those its `unmatched_inputs`
+    # counts, and in a composed process one TimeSource serves every node: nodes/compose.py)
     return clock
+
+
+COMPOSE_MODES = ('node', 'robot', 'fleet')
+
+
+def processes(specs, compose: str = 'node', python: str | None = None) -> list[NodeSpec]:
+    """The processes that run the nodes `specs`: one per node ('node', the default), one per robot holding its
+    sim, reference, controller and observer ('robot'), or one for all the robots' nodes ('fleet'); the
+    recorder and the lockstep clock keep a process each.  A composed process is a NodeSpec with executable
+    'compose' and its nodes as `members` (nodes/compose.py); `python` defaults to the members'."""
+    if compose == 'node':
+        return list(specs)
+    if compose not in COMPOSE_MODES:
+        raise ValueError(f"compose must be one of {', '.join(COMPOSE_MODES)}, got {compose!r}")
+    out, groups = [], {}
+    for s in specs:
+        if s.robot is None:
+            out.append(s)
+        else:
+            groups.setdefault(s.robot if compose == 'robot' else 'fleet', []).append(s)
+    for key, members in groups.items():
+        py = python or members[0].cmd[0]
+        spec = NodeSpec('compose', f'{key}_nodes', '/', key if compose == 'robot' else None, {}, members=members)
+        spec.cmd = [py, '-m', 'nmr_formation.nodes.compose',
+                    json.dumps([{'module': m.module, 'args': m.cmd[3:]} for m in members])]
+        out.append(spec)
+    return out
 
 
 def bag_path(scenario: Scenario, out_dir) -> Path:

@@ -47,7 +47,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from .launch_plan import (ORCHESTRATOR, SCENARIO_TOPIC, START_TOPIC, NodeSpec, bag_path, error_topics,
-                          expected_pairs, plan)
+                          expected_pairs, plan, processes)
 from .scenario import Scenario
 
 SHUTDOWN_TIMEOUT = 5.0        # s per stage (SIGINT, SIGTERM) of the shutdown
@@ -259,7 +259,8 @@ class Stack:
     """
 
     def __init__(self, scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
-                 max_respawns: int = MAX_RESPAWNS, log=None, shutdown_timeout: float = SHUTDOWN_TIMEOUT):
+                 max_respawns: int = MAX_RESPAWNS, log=None, shutdown_timeout: float = SHUTDOWN_TIMEOUT,
+                 compose: str = 'node'):
         self.scenario = scenario
         self.out_dir = Path(out_dir).resolve()         # children get absolute paths only
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -272,7 +273,8 @@ class Stack:
         self.restart_log: list[str] = []
         self.shutdown_timeout = shutdown_timeout
         self.log = log or (lambda line: print(line, flush=True))
-        self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log') for s in self.specs]
+        self.compose = compose
+        self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log') for s in processes(self.specs, compose)]
         self.bag = bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) else None
         self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
                        f'-{os.getpid()}-{secrets.token_hex(2)}')
@@ -419,7 +421,7 @@ class Stack:
         except OSError:
             import yaml
             text = yaml.safe_dump(self.scenario.raw, sort_keys=False)
-        return json.dumps({'scenario_yaml': text, 'feedback': self.scenario.feedback,
+        return json.dumps({'scenario_yaml': text, 'feedback': self.scenario.feedback, 'clock': self.scenario.clock,
                            'duration': self.scenario.duration, 'run_id': self.run_id, 'start_ns': start_ns})
 
     def start(self, lead: float = START_LEAD) -> int:
@@ -522,7 +524,7 @@ class LockstepWatch:
         """(nodes of these robots that are dead or stopped (frozen), the other nodes of these robots)."""
         bad, others = [], []
         for c in self.stack.children:
-            if c.spec.robot not in robots or c.spec.executable == 'recorder':
+            if c.spec.executable == 'recorder' or not ({m.robot for m in c.spec.members} | {c.spec.robot}) & set(robots):
                 continue
             state = None if c.popen is None else process_state(c.popen.pid)
             if c.popen is None or c.poll() is not None or state in (None, 'Z', 'X'):
@@ -680,7 +682,8 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
 
 
 def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
-        progress: bool = True, ready_timeout: float = READY_TIMEOUT, max_respawns: int = MAX_RESPAWNS) -> int:
+        progress: bool = True, ready_timeout: float = READY_TIMEOUT, max_respawns: int = MAX_RESPAWNS,
+        compose: str = 'node') -> int:
     """Run the scenario as ROS processes; exit code per the module docstring."""
     age0 = process_age()
     t0 = time.monotonic()
@@ -689,10 +692,10 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     def log(line):
         print(line, flush=True)
 
-    stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log)
+    stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log, compose=compose)
     log(f'ROS_DOMAIN_ID={stack.domain_id}')
     log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s, clock {scenario.clock}: '
-        f'{len(stack.specs)} processes, logs in {out_dir / "logs"}')
+        f'{len(stack.specs)} nodes in {len(stack.children)} processes, logs in {out_dir / "logs"}')
     lockstep = scenario.clock == 'lockstep'
     completed = False
     ready_s = since_cmd = ran_s = None
@@ -769,7 +772,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     lost = recorder_lost(stack)
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
-    extra = {'clock': scenario.clock}
+    extra = {'clock': scenario.clock, 'compose': compose}
     if lockstep:
         extra.update(stack.lockstep.rtf() if stack.lockstep is not None else {})
         if extra.get('real_time_factor'):

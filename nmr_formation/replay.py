@@ -159,8 +159,9 @@ def _poses(path: str, info: dict, robots: List[str]) -> Dict[str, np.ndarray]:
 
 
 def load_plan(bag_path, topics: Optional[Sequence[str]] = None, start_offset: float = 0.0,
-              markers: bool = False) -> _Plan:
-    """Everything replay needs from the bag, read before any ROS activity (raises AnalysisError)."""
+              markers: bool = False, drop: Sequence[str] = ()) -> _Plan:
+    """Everything replay needs from the bag, read before any ROS activity (raises AnalysisError).  `drop`:
+    topics not to replay unless named in `topics` (the recorded /clock of a lockstep run under --clock)."""
     path = str(bag_path)
     try:
         info = bag_info(path)
@@ -174,7 +175,7 @@ def load_plan(bag_path, topics: Optional[Sequence[str]] = None, start_offset: fl
                                     f'{", ".join(sorted(info)[:8])}{" ..." if len(info) > 8 else ""})')
             selected = list(dict.fromkeys(topics))
         else:
-            selected = [t for t, meta in info.items() if meta['count'] > 0]
+            selected = [t for t, meta in info.items() if meta['count'] > 0 and t not in drop]
         for t in selected:
             load_message_class(info[t]['type'])
         messages = [(m.log_time_ns, m.topic, m.msg) for m in read_bag(path, topics=selected, raw=True)]
@@ -304,7 +305,9 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         raise AnalysisError(f'--delay must be >= 0 s, got {delay!r}')
     if domain_id is not None and not (0 <= int(domain_id) <= 232):
         raise AnalysisError(f'--domain-id must be in 0..232, got {domain_id}')
-    plan = load_plan(bag_path, topics, start_offset, markers)
+    # A lockstep recording holds its own /clock (simulation time, log times alike): replayed as it is by
+    # default; with --clock the generated /clock replaces it (two publishers of one clock would jump).
+    plan = load_plan(bag_path, topics, start_offset, markers, drop=(CLOCK_TOPIC,) if clock_hz else ())
     gc.collect()
     gc.freeze()          # the loaded messages are permanent: keep the collector from walking them mid-playback
 

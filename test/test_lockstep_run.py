@@ -88,3 +88,15 @@ def test_two_lockstep_runs_record_identical_message_data(tmp_path):
     da, db = message_digests(a), message_digests(b)
     assert '/clock' in da and '/f4/cmd_vel' in da and '/leader/odom' in da
     assert da == db
+
+
+@pytest.mark.parametrize('compose', ['robot', 'fleet'])
+def test_composed_lockstep_run_equals_reference(tmp_path, compose):
+    """--compose robot|fleet (several nodes per process, one TimeSource) changes no number."""
+    path = ROOT / 'config/v_formation_paper.yaml'
+    proc = _cli('run', str(path), '--clock', 'lockstep', '--feedback', 'output', '--duration', '2',
+                '--compose', compose, '--out', str(tmp_path), '--no-progress')
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    scn = load_scenario(path).with_overrides(feedback='output', duration=2.0, clock='lockstep')
+    _assert_equal(tmp_path / 'v_formation_paper.mcap', scn)
+    assert json.loads((tmp_path / 'run.json').read_text())['compose'] == compose
