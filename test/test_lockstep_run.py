@@ -100,3 +100,71 @@ def test_composed_lockstep_run_equals_reference(tmp_path, compose):
     scn = load_scenario(path).with_overrides(feedback='output', duration=2.0, clock='lockstep')
     _assert_equal(tmp_path / 'v_formation_paper.mcap', scn)
     assert json.loads((tmp_path / 'run.json').read_text())['compose'] == compose
+
+
+def _node_pid(out: Path, namespace: str, module: str) -> int | None:
+    for pid in os.listdir('/proc'):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = (Path('/proc') / pid / 'cmdline').read_bytes().split(b'\0')
+        except OSError:
+            continue
+        text = [c.decode(errors='replace') for c in cmd]
+        if f'nmr_formation.nodes.{module}' in text and f'__ns:={namespace}' in text and \
+                any(str(out) in c for c in text):
+            return int(pid)
+    return None
+
+
+@pytest.mark.parametrize('how', ['SIGSTOP', 'SIGKILL'])
+def test_frozen_or_dead_node_stalls_the_step_and_is_named(tmp_path, how):
+    """SIGSTOP (frozen) or SIGKILL (dead) of a controller mid-run: the orchestrator names it and the step
+    within 2 s, stops, finalizes the bag, writes the summary and exits 1."""
+    import signal
+    import time
+    path = ROOT / 'config/v_formation_paper.yaml'
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)
+    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
+                             '--duration', '60', '--out', str(tmp_path), '--no-progress'], cwd=ROOT, env=env,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    pid = None
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith('ready:'):
+                break
+        time.sleep(2.0)
+        pid = _node_pid(tmp_path, '/f4', 'formation_controller')
+        assert pid is not None
+        os.kill(pid, getattr(signal, how))
+        frozen_at = time.monotonic()
+        for line in proc.stdout:
+            lines.append(line)
+            if 'lockstep stalled' in line:
+                noticed = time.monotonic() - frozen_at
+                print(f'{how}: stall reported {noticed:.2f} s after the signal: {line.strip()}')
+                break
+        else:
+            raise AssertionError(''.join(lines))
+        rest = proc.stdout.read()
+        proc.wait(timeout=60)
+    finally:
+        if pid is not None:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        if proc.poll() is None:
+            proc.kill()
+    text = ''.join(lines) + rest
+    assert noticed <= 2.0, (noticed, text)
+    stall = next(ln for ln in lines if 'lockstep stalled' in ln)
+    what = '(frozen: stopped)' if how == 'SIGSTOP' else '(dead)'
+    assert 'at step ' in stall and f'/f4/controller {what}' in stall, stall
+    assert proc.returncode == 1, text
+    assert (tmp_path / 'summary.json').exists() and (tmp_path / 'run.json').exists()
+    from nmr_formation.bag import bag_info
+    assert bag_info(tmp_path / 'v_formation_paper.mcap')['/f1/odom']['count'] > 50
