@@ -1,5 +1,6 @@
 # nmr_formation: every target creates or refreshes the local virtual environment first.
-#   make demo   - the V formation scenario, state and output feedback: recordings, summaries, report
+#   make demo   - the paper's V in lockstep simulation time and the fleet's V in wall time, state and
+#                 output feedback: recordings, summaries, reports
 #   make test   - the whole test suite (what CI runs)
 #   make bench  - benchmarks that print the figures quoted in README.md
 VENV   ?= .venv
@@ -29,6 +30,12 @@ DEMO := config/v_formation.yaml
 demo: install
 	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback state --out $(OUT)/sim_paper_state
 	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback output --out $(OUT)/sim_paper_output
+	$(PY) -m nmr_formation.cli run config/v_formation_paper.yaml --clock lockstep --feedback state \
+		--out $(OUT)/paper_lockstep_state
+	$(PY) -m nmr_formation.cli run config/v_formation_paper.yaml --clock lockstep --feedback output \
+		--out $(OUT)/paper_lockstep_output
+	$(PY) -m nmr_formation.cli analyze $(OUT)/paper_lockstep_output/v_formation_paper.mcap \
+		--compare $(OUT)/paper_lockstep_state/v_formation_paper.mcap --out $(OUT)/paper_lockstep_compare
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback state --out $(OUT)/v_formation_state
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback output --out $(OUT)/v_formation_output
 	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation.mcap \
@@ -46,6 +53,7 @@ bench: install
 	$(PY) bench/profile_controller.py --feedback output --top 15
 	$(PY) bench/bench_agreement.py --scenario config/v_formation.yaml
 	$(PY) bench/bench_agreement.py --scenario config/v_formation_paper.yaml
+	$(PY) bench/bench_lockstep.py
 
 clean:
 	rm -rf $(OUT) build *.egg-info .pytest_cache
