@@ -149,7 +149,8 @@ def run_once(scenario: Path, out: Path, feedback: str, duration: float, compose:
                 loads.append(float(loadavg()))
             if 'real-time factor' in text or 'FAILED' in text:
                 break
-            seen.update(kids)
+            for pid, (name, c) in kids.items():     # a process keeps its first name (a zombie has no cmdline)
+                seen[pid] = (seen[pid][0] if pid in seen else name, c)
             time.sleep(0.1)
         at_end = seen
         proc.wait(timeout=120)
