@@ -208,7 +208,7 @@ def steps(scn: Scenario) -> int:
 def lockstep(scn: Scenario, specs) -> NodeSpec:
     """Turn the node specs of a formation scenario into its lockstep run (docs/interfaces.md): every node on
     simulation time (`use_sim_time`, `lockstep`), the sims sampling at the control rate, the state-feedback
-    controllers on the measured poses (as the reference) plus the parent's odom (its applied v, w); returns
+    controllers on the measured poses (as the reference) plus the parent's cmd_vel_out (its applied v, w); returns
     the clock node's spec, which waits for every sim's `cmd_vel_out`."""
     from .lockstep import STATUS_TOPIC
     for s in specs:
@@ -218,9 +218,9 @@ def lockstep(scn: Scenario, specs) -> NodeSpec:
             s.parameters['publish_rate'] = float(scn.control_rate)
         if s.executable == 'formation_controller' and scn.feedback == 'state':
             ns, parent = s.namespace, f"/{s.parameters['parent']}"
-            s.remaps = [('parent/pose', f'{parent}/pose'), ('parent/odom', f'{parent}/odom')]
+            s.remaps = [('parent/pose', f'{parent}/pose'), ('parent/cmd_vel_out', f'{parent}/cmd_vel_out')]
             subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim'),
-                    (f'{parent}/odom', f'{parent}/sim')]
+                    (f'{parent}/cmd_vel_out', f'{parent}/sim')]
             s.subscribes = [t for t, _ in subs]
             s.pairs = [Pair(t, pub, s.fqn) for t, pub in subs]
     sims = [s for s in specs if s.executable == 'robot_sim']

@@ -12,16 +12,17 @@ the path.  Sample k is announced by the node clock reaching t_k = k T (a /clock 
 * leader_reference: at t_k, the clipped trajectory at t_k on `cmd_vel` and `reference` (stamp t_k).
 * hgo_observer: on own pose k, parent pose k (and, HGO-B, its own cmd_vel of sample k - 1, the input
   applied over the last interval) publishes the estimate stamped t_k.
-* formation_controller: on own pose k, parent pose k and the parent's odom k (state feedback: its applied
-  v, w) or the estimate k (output feedback) publishes cmd_vel, formation/error and formation/sliding (t_k).
+* formation_controller: on own pose k, parent pose k and the parent's applied v, w over the last interval
+  (state feedback: its `cmd_vel_out` of sample k - 1, a TwistStamped, lighter to take than odom k, which
+  holds the same floats) or the estimate k (output feedback) publishes cmd_vel, formation/error and
+  formation/sliding (t_k).  Published messages are reused from sample to sample (constructing an
+  Odometry costs ~80 us in Python).
 
 A non-finite input is counted (`rejected_nonfinite`) and replaced by that input's last valid value; a
 stamped input off the sample grid, or of a sample already computed, is counted (`rejected_misdated`) and
 dropped: neither stalls the step.
 """
 from __future__ import annotations
-
-import math
 
 from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
@@ -32,7 +33,7 @@ from rclpy.time import Time
 from nmr_formation.core.kinematics import wrap
 from nmr_formation.core.step import controller_step, observer_step, plant_step
 from nmr_formation.lockstep import SampleBuffer, SeqCounter, period_ns, stamp_ns, step_of
-from nmr_formation.nodes.common import (ERROR, OK, SENSOR_QOS, all_finite, is_finite_odom, is_finite_pose,
+from nmr_formation.nodes.common import (ERROR, OK, SENSOR_QOS, all_finite, is_finite_pose,
                                         is_finite_twist, quaternion_from_yaw, subscribe_with_info)
 
 LOCKSTEP_QOS = SENSOR_QOS
@@ -115,11 +116,15 @@ class SimLockstep:
         k = self.ls_k
         x, y, th = self.ls_state
         mx, my, mth = self.noise.apply(self.ls_state)
-        self.pose_pub.publish(Pose2D(x=float(mx), y=float(my), theta=float(mth)))
-        odom = Odometry()
-        odom.header.stamp = sim_time(stamp_ns(k, self.ls_period)).to_msg()
-        odom.header.frame_id = 'world'
-        odom.child_frame_id = self.base_frame
+        pose = self.__dict__.setdefault('ls_pose_msg', Pose2D())
+        pose.x, pose.y, pose.theta = float(mx), float(my), float(mth)
+        self.pose_pub.publish(pose)
+        odom = self.__dict__.get('ls_odom_msg')
+        if odom is None:
+            odom = self.ls_odom_msg = Odometry()
+            odom.header.frame_id = 'world'
+            odom.child_frame_id = self.base_frame
+        odom.header.stamp.sec, odom.header.stamp.nanosec = divmod(stamp_ns(k, self.ls_period), 1_000_000_000)
         odom.pose.pose.position.x = float(x)
         odom.pose.pose.position.y = float(y)
         quaternion_from_yaw(odom.pose.pose.orientation, float(wrap(th)))
@@ -250,7 +255,7 @@ class ControllerLockstep(_Stepper):
     """formation_controller's lockstep mode."""
 
     def _lockstep_inputs(self) -> None:
-        third = 'estimate' if self.output else 'parent_odom'
+        third = 'estimate' if self.output else 'parent_applied'
         self._lockstep_setup(('own', 'parent', third))
         self.own = self.parent = self.estimate = None
         self.inputs = []
@@ -258,7 +263,9 @@ class ControllerLockstep(_Stepper):
         subscribe_with_info(self, Pose2D, 'parent/pose', lambda m, i: self._lockstep_pose('parent', m, i),
                             LOCKSTEP_QOS)
         if not self.output:
-            self.create_subscription(Odometry, 'parent/odom', self._lockstep_odom, LOCKSTEP_QOS)
+            self.ls_buffer.put('parent_applied', 0, (0.0, 0.0))     # nothing was applied before the start
+            self.create_subscription(TwistStamped, 'parent/cmd_vel_out', self._lockstep_parent_applied,
+                                     LOCKSTEP_QOS)
         elif self.extended:
             self.create_subscription(Vector3Stamped, 'observer/disturbance', lambda m: self._lockstep_stamped(
                 'estimate', m.header.stamp, (m.vector.x, m.vector.y)), LOCKSTEP_QOS)
@@ -266,13 +273,19 @@ class ControllerLockstep(_Stepper):
             self.create_subscription(TwistStamped, 'observer/parent_velocity', lambda m: self._lockstep_stamped(
                 'estimate', m.header.stamp, (m.twist.linear.x, m.twist.angular.z)), LOCKSTEP_QOS)
 
-    def _lockstep_odom(self, msg: Odometry) -> None:
-        value = (msg.twist.twist.linear.x, msg.twist.twist.angular.z) if is_finite_odom(msg) else (math.nan,)
-        self._lockstep_stamped('parent_odom', msg.header.stamp, value)
+    def _lockstep_parent_applied(self, msg: TwistStamped) -> None:
+        # applied over [t_j, t_j+1]: the parent's velocity as its odom of sample j + 1 reports it
+        st = msg.header.stamp
+        k = step_of(st.sec * 1_000_000_000 + st.nanosec, self.ls_period)
+        if k is None:
+            self.health.reject('rejected_misdated', 'ignored a parent cmd_vel_out stamped off the sample grid')
+            return
+        stamp = sim_time(stamp_ns(k + 1, self.ls_period)).to_msg()
+        self._lockstep_stamped('parent_applied', stamp, (msg.twist.linear.x, msg.twist.angular.z))
 
     def _lockstep_compute(self, k: int, got) -> None:
         out = controller_step(self.controller, self.output, self.extended, got['own'], got['parent'],
-                              got.get('parent_odom'), got.get('estimate'), self.dt)
+                              got.get('parent_applied'), got.get('estimate'), self.dt)
         if not all_finite(out.v, out.w):
             self.controller.reset()
             self.health.set(ERROR, 'nonfinite_output', 'the law returned a non-finite command -> v = w = 0; '
@@ -282,17 +295,17 @@ class ControllerLockstep(_Stepper):
             if self.health.state != 'running':
                 self.health.set(OK, 'running')
             v, w = out.v, out.w
-        cmd = Twist()
+        if getattr(self, 'ls_msgs', None) is None:          # reused from sample to sample
+            self.ls_msgs = (Twist(), Vector3Stamped(), Vector3Stamped())
+            for m in self.ls_msgs[1:]:
+                m.header.frame_id = self.base_frame
+        cmd, err, sl = self.ls_msgs
         cmd.linear.x, cmd.angular.z = float(v), float(w)
         self.cmd_pub.publish(cmd)
-        stamp = sim_time(stamp_ns(k, self.ls_period)).to_msg()
-        err = Vector3Stamped()
-        err.header.stamp = stamp
-        err.header.frame_id = self.base_frame
+        sec, nsec = divmod(stamp_ns(k, self.ls_period), 1_000_000_000)
+        err.header.stamp.sec, err.header.stamp.nanosec = sec, nsec
         err.vector.x, err.vector.y, err.vector.z = (float(q) for q in out.error)
         self.error_pub.publish(err)
-        sl = Vector3Stamped()
-        sl.header.stamp = stamp
-        sl.header.frame_id = self.base_frame
+        sl.header.stamp.sec, sl.header.stamp.nanosec = sec, nsec
         sl.vector.x, sl.vector.y = (float(q) for q in out.sliding)
         self.sliding_pub.publish(sl)
