@@ -50,7 +50,9 @@ EXECUTABLES = {
     'stabilizer': 'stabilizer',
     'tracker': 'tracker',
     'recorder': 'recorder',
+    'lockstep_clock': 'clock_source',
 }
+CLOCK_TOPIC = '/clock'
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,7 @@ class NodeSpec:
     pairs: list = field(default_factory=list)              # [Pair] with this node as the subscriber
     params_file: str = ''
     cmd: list = field(default_factory=list)
+    members: list = field(default_factory=list)            # [NodeSpec] of a composed process (`processes`)
 
     @property
     def module(self) -> str:
@@ -202,6 +205,69 @@ def _single(scn: Scenario, robot) -> NodeSpec:
                                f'{ns}/tracking/sliding'], subscribes=[f'{ns}/pose'])
 
 
+def steps(scn: Scenario) -> int:
+    """Samples of a run, k = 0 .. steps - 1 (as `sim._time_grid`)."""
+    return int(math.floor(scn.duration * scn.control_rate + 1e-9)) + 1
+
+
+def lockstep(scn: Scenario, specs) -> NodeSpec:
+    """Turn the node specs of a formation scenario into its lockstep run (docs/interfaces.md): every node on
+    simulation time (`use_sim_time`, `lockstep`), the sims sampling at the control rate, the state-feedback
+    controllers on the measured poses (as the reference) plus the parent's cmd_vel_out (its applied v, w); returns
+    the clock node's spec, which waits for every sim's `cmd_vel_out`."""
+    from .lockstep import STATUS_TOPIC
+    for s in specs:
+        s.parameters['use_sim_time'] = True
+        s.parameters['lockstep'] = True
+        if s.executable == 'robot_sim':
+            s.parameters['publish_rate'] = float(scn.control_rate)
+        if s.executable == 'formation_controller' and scn.feedback == 'state':
+            ns, parent = s.namespace, f"/{s.parameters['parent']}"
+            s.remaps = [('parent/pose', f'{parent}/pose'), ('parent/cmd_vel_out', f'{parent}/cmd_vel_out')]
+            subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim'),
+                    (f'{parent}/cmd_vel_out', f'{parent}/sim')]
+            s.subscribes = [t for t, _ in subs]
+            s.pairs = [Pair(t, pub, s.fqn) for t, pub in subs]
+    sims = [s for s in specs if s.executable == 'robot_sim']
+    clock = NodeSpec('lockstep_clock', 'clock_source', '/', None,
+                     {'wait_for_start': True, 'robots': [s.robot for s in sims], 'rate': float(scn.control_rate),
+                      'steps': steps(scn)},
+                     publishes=[CLOCK_TOPIC, STATUS_TOPIC, DIAGNOSTICS],
+                     subscribes=[f'{s.namespace}/cmd_vel_out' for s in sims])
+    clock.pairs = [Pair(f'{s.namespace}/cmd_vel_out', s.fqn, clock.fqn) for s in sims]
+    clock.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, clock.fqn))
+    # (no /clock pairs: a node's TimeSource subscription to /clock is among those its `unmatched_inputs`
+    # counts, and in a composed process one TimeSource serves every node: nodes/compose.py)
+    return clock
+
+
+COMPOSE_MODES = ('node', 'robot', 'fleet')
+
+
+def processes(specs, compose: str = 'node', python: str | None = None) -> list[NodeSpec]:
+    """The processes that run the nodes `specs`: one per node ('node', the default), one per robot holding its
+    sim, reference, controller and observer ('robot'), or one for all the robots' nodes ('fleet'); the
+    recorder and the lockstep clock keep a process each.  A composed process is a NodeSpec with executable
+    'compose' and its nodes as `members` (nodes/compose.py); `python` defaults to the members'."""
+    if compose == 'node':
+        return list(specs)
+    if compose not in COMPOSE_MODES:
+        raise ValueError(f"compose must be one of {', '.join(COMPOSE_MODES)}, got {compose!r}")
+    out, groups = [], {}
+    for s in specs:
+        if s.robot is None:
+            out.append(s)
+        else:
+            groups.setdefault(s.robot if compose == 'robot' else 'fleet', []).append(s)
+    for key, members in groups.items():
+        py = python or members[0].cmd[0]
+        spec = NodeSpec('compose', f'{key}_nodes', '/', key if compose == 'robot' else None, {}, members=members)
+        spec.cmd = [py, '-m', 'nmr_formation.nodes.compose',
+                    json.dumps([{'module': m.module, 'args': m.cmd[3:]} for m in members])]
+        out.append(spec)
+    return out
+
+
 def bag_path(scenario: Scenario, out_dir) -> Path:
     """The run's bag directory: `out_dir/<scenario-stem>` (metadata.yaml and `<stem>_0.mcap` inside)."""
     return Path(out_dir) / Path(scenario.path).stem
@@ -210,7 +276,10 @@ def bag_path(scenario: Scenario, out_dir) -> Path:
 def recorder_exclude(scenario: Scenario) -> str:
     """The recorder's exclude regex: /rosout always, plus the scenario's `recording.exclude`."""
     extra = scenario.recording.get('exclude') or ''
-    return f'{DEFAULT_EXCLUDE}|{extra}' if extra else DEFAULT_EXCLUDE
+    base = DEFAULT_EXCLUDE
+    if scenario.clock == 'lockstep':          # the clock's progress reports carry wall times
+        base = f'{base}|^/formation/lockstep$'
+    return f'{base}|{extra}' if extra else base
 
 
 def error_topics(scenario: Scenario) -> dict:
@@ -274,10 +343,15 @@ def node_specs(scenario: Scenario, out_dir) -> list[NodeSpec]:
         s.publishes.append(DIAGNOSTICS)
         s.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, s.fqn))
 
+    if scn.clock == 'lockstep':
+        specs.append(lockstep(scn, specs))
+
     if scn.recording.get('enabled', True):
         exclude = recorder_exclude(scn)
         rec = NodeSpec('recorder', 'recorder', '/', None,
                        {'output': str(bag_path(scn, out_dir)), 'exclude': exclude})
+        if scn.clock == 'lockstep':
+            rec.parameters['use_sim_time'] = True
         pattern = re.compile(exclude)
         published = [(t, s.fqn) for s in specs for t in s.publishes]
         published += [(START_TOPIC, ORCHESTRATOR), (SCENARIO_TOPIC, ORCHESTRATOR)]
