@@ -150,13 +150,15 @@ def arm_exit_watchdog(code: int, seconds: float) -> None:
 def shutdown(node: Optional[Node], status: int, stop: Optional[StopRequest] = None) -> None:
     """close() what the node must save within CLOSE_DEADLINE (the stop deadline no longer applies once it
     has begun), then destroy_node and shut the context down within CLEANUP_DEADLINE."""
+    closes = node is not None and hasattr(node, 'close')
     try:
-        if node is not None and hasattr(node, 'close'):
+        if closes:
             (stop or StopRequest()).close_begins()
             arm_exit_watchdog(status, CLOSE_DEADLINE)
             node.close()
     finally:
-        exit_timer.disarm()
+        if closes:                        # close()'s deadline is over; a node without close() keeps the
+            exit_timer.disarm()           # stop deadline, so that it is gone within STOP_DEADLINE of SIGINT
         arm_exit_watchdog(status, CLEANUP_DEADLINE)
         if node is not None:
             node.destroy_node()
