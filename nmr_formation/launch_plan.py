@@ -48,6 +48,7 @@ EXECUTABLES = {
     'lockstep_clock': 'clock_source',
 }
 CLOCK_TOPIC = '/clock'
+RECORDER_LAG = 50                        # samples a lockstep run may run ahead of its recorder
 
 
 @dataclass(frozen=True)
@@ -226,7 +227,8 @@ def lockstep(scn: Scenario, specs) -> NodeSpec:
     sims = [s for s in specs if s.executable == 'robot_sim']
     clock = NodeSpec('lockstep_clock', 'clock_source', '/', None,
                      {'wait_for_start': True, 'robots': [s.robot for s in sims], 'rate': float(scn.control_rate),
-                      'steps': steps(scn)},
+                      'steps': steps(scn),
+                      'recorder_lag': RECORDER_LAG if scn.recording.get('enabled', True) else 0},
                      publishes=[CLOCK_TOPIC, STATUS_TOPIC, DIAGNOSTICS],
                      subscribes=[f'{s.namespace}/cmd_vel_out' for s in sims])
     clock.pairs = [Pair(f'{s.namespace}/cmd_vel_out', s.fqn, clock.fqn) for s in sims]
@@ -271,8 +273,8 @@ def recorder_exclude(scenario: Scenario) -> str:
     """The recorder's exclude regex: rosout/parameter_events always, plus the scenario's `recording.exclude`."""
     extra = scenario.recording.get('exclude') or ''
     base = RECORDER_DEFAULT_EXCLUDE
-    if scenario.clock == 'lockstep':          # the clock's progress reports carry wall times
-        base = f'{base}|^/formation/lockstep$'
+    if scenario.clock == 'lockstep':          # the clock's and the recorder's progress reports
+        base = f'{base}|^/formation/(lockstep|recorded)$'
     return f'{base}|{extra}' if extra else base
 
 

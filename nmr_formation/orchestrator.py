@@ -524,7 +524,10 @@ class LockstepWatch:
         """(nodes of these robots that are dead or stopped (frozen), the other nodes of these robots)."""
         bad, others = [], []
         for c in self.stack.children:
-            if c.spec.executable == 'recorder' or not ({m.robot for m in c.spec.members} | {c.spec.robot}) & set(robots):
+            if c.spec.executable == 'recorder':
+                if 'recorder' not in robots:
+                    continue
+            elif not ({m.robot for m in c.spec.members} | {c.spec.robot}) & set(robots):
                 continue
             state = None if c.popen is None else process_state(c.popen.pid)
             if c.popen is None or c.poll() is not None or state in (None, 'Z', 'X'):

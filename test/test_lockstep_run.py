@@ -168,3 +168,31 @@ def test_frozen_or_dead_node_stalls_the_step_and_is_named(tmp_path, how):
     assert (tmp_path / 'summary.json').exists() and (tmp_path / 'run.json').exists()
     from nmr_formation.bag import bag_info
     assert bag_info(tmp_path / 'v_formation_paper.mcap')['/f1/odom']['count'] > 50
+
+
+def test_ctrl_c_stops_a_lockstep_run_with_the_bag_intact(tmp_path):
+    import signal
+    import time
+    path = ROOT / 'config/v_formation_paper.yaml'
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)
+    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
+                             '--duration', '60', '--out', str(tmp_path), '--no-progress'], cwd=ROOT, env=env,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith('ready:'):
+                break
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGINT)
+        text = proc.stdout.read()
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, text
+    assert 'stopped by SIGINT' in text
+    from nmr_formation.bag import bag_info
+    info = bag_info(tmp_path / 'v_formation_paper.mcap')
+    assert info['/clock']['count'] > 10 and info['/f4/formation/error']['count'] > 10
+    assert (tmp_path / 'summary.json').exists()

@@ -5,6 +5,12 @@ t_{k+1} = (k + 1) T as soon as every robot's sim has acknowledged sample k, i.e.
 `cmd_vel_out` stamped t_k (the command of sample k applied), and stops after the last sample, `steps` - 1.
 The acknowledgements are read raw: only their header stamp is decoded (`lockstep.header_stamp_ns`).
 
+With `recorder_lag` > 0 the clock also holds t_{k+1} while the recorder's last report on
+/formation/recorded (nodes/recorder.py, every 20 samples) is more than `recorder_lag` samples behind, and
+reports `done` only once it is within 20 samples of the end: the recorder is off the critical path, but a
+fleet faster than its recorder would otherwise overflow the recorder's queues (seen: 136 samples of every
+topic missing from a 20-robot recording at load average 35).
+
 Reports on /formation/lockstep (std_msgs/String, JSON; not recorded): `running` every 100 samples,
 `done` (with the wall time from the start and the real-time factor), and `stalled` when no sample has
 completed for `stall_timeout` s of wall time, naming the step and the robots whose acknowledgement is
@@ -26,6 +32,8 @@ from nmr_formation.nodes.common import ERROR, OK, SENSOR_QOS, Param, ShellNode, 
 from nmr_formation.nodes.process import run_node
 
 PROGRESS_EVERY = 100           # samples between `running` reports
+RECORDER_SLACK = 20            # `done` once the recorder reported within this many samples of the end
+                               # (it reports every nodes.recorder.PROGRESS_EVERY /clock messages)
 STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
@@ -38,6 +46,8 @@ PARAMS = [
     Param('stall_timeout', 1.0, 'report a stall after this long [s, wall] without a completed sample', min=0.01),
     Param('resend', 0.1, 'publish the current /clock again after this long [s, wall] without progress',
           min=0.001),
+    Param('recorder_lag', 0, 'hold the clock while the recorder (its /formation/recorded reports) is more than '
+          'this many samples behind; 0 = do not wait for a recorder', min=0),
 ]
 
 
@@ -56,6 +66,12 @@ class LockstepClock(ShellNode):
         for robot in robots:
             self.create_subscription(TwistStamped, f'/{robot}/cmd_vel_out',
                                      lambda data, r=robot: self._on_ack(r, data), SENSOR_QOS, raw=True)
+        self.lag = int(p.recorder_lag)
+        self.recorded_k = 0            # the last sample the recorder reported written
+        self.held = False              # t_{k} not published yet: waiting for the recorder
+        if self.lag:
+            from std_msgs.msg import Header
+            self.create_subscription(Header, '/formation/recorded', self._on_recorded, 10)
         self.t0 = None                 # wall time of the start
         self.last_progress = None      # wall time of the last completed sample
         self.last_resend = None
@@ -91,15 +107,44 @@ class LockstepClock(ShellNode):
         now = time.monotonic()
         self.last_progress = now
         if action == 'done':
-            wall = now - self.t0
-            sim = (self.barrier.n_steps - 1) * self.period * 1e-9
-            self.health.set(OK, 'done')
-            self._status('done', wall_s=wall, sim_s=sim, steps=self.barrier.n_steps,
-                         real_time_factor=sim / wall if wall > 0 else None)
-            self.get_logger().info(f'done: {self.barrier.n_steps} samples, {sim:g} s of simulation time in '
-                                   f'{wall:.2f} s (real-time factor {sim / wall:.2f})')
+            if self.lag and (self.barrier.n_steps - 1) - self.recorded_k > RECORDER_SLACK:
+                self.held = True       # done once the recorder has (nearly) caught up: _on_recorded
+                return
+            self._done(now)
+            return
+        if self.lag and self.barrier.k - self.recorded_k > self.lag:
+            self.held = True           # the recorder is behind: wait for it (_on_recorded)
             return
         self._publish_clock(self.barrier.k)
+        self._progressed(now)
+
+    def _done(self, now: float) -> None:
+        wall = now - self.t0
+        sim = (self.barrier.n_steps - 1) * self.period * 1e-9
+        self.health.set(OK, 'done')
+        self._status('done', wall_s=wall, sim_s=sim, steps=self.barrier.n_steps,
+                     real_time_factor=sim / wall if wall > 0 else None)
+        self.get_logger().info(f'done: {self.barrier.n_steps} samples, {sim:g} s of simulation time in '
+                               f'{wall:.2f} s (real-time factor {sim / wall:.2f})')
+
+    def _on_recorded(self, msg) -> None:
+        k = step_of(msg.stamp.sec * 1_000_000_000 + msg.stamp.nanosec, self.period)
+        if k is None or k <= self.recorded_k:
+            return
+        self.recorded_k = k
+        if self.held and self.barrier.finished:
+            if (self.barrier.n_steps - 1) - self.recorded_k <= RECORDER_SLACK:
+                self.held = False
+                self._done(time.monotonic())
+            return
+        if self.held and self.barrier.k - self.recorded_k <= self.lag:
+            self.held = False
+            now = time.monotonic()
+            self.last_progress = now
+            self._publish_clock(self.barrier.k)
+            self._progressed(now)
+
+    def _progressed(self, now: float) -> None:
         if self.stalled:
             self.stalled = False
             self.health.set(OK, 'running', 'resumed')
@@ -107,16 +152,17 @@ class LockstepClock(ShellNode):
             self._status('running', wall_s=now - self.t0)
 
     def _watch(self) -> None:
-        if self.t0 is None or self.barrier.finished:
+        if self.t0 is None or (self.barrier.finished and not self.held):
             return
         now = time.monotonic()
         idle = now - self.last_progress
-        if idle >= self.p.resend and (self.last_resend is None or now - self.last_resend >= self.p.resend):
+        if (not self.held and idle >= self.p.resend
+                and (self.last_resend is None or now - self.last_resend >= self.p.resend)):
             self.last_resend = now
             self._publish_clock(self.barrier.k)
         if idle >= self.p.stall_timeout and not self.stalled:
             self.stalled = True
-            missing = self.barrier.missing()
+            missing = ['recorder'] if self.held else self.barrier.missing()
             self.health.set(ERROR, 'stalled', f'sample {self.barrier.k} not acknowledged by '
                             f'{", ".join(missing)} for {idle:.2f} s')
             self._status('stalled', missing=missing, idle_s=idle)

@@ -65,6 +65,14 @@ def _drop_timer(node, timer) -> None:
         node.destroy_timer(timer)
 
 
+def _lockstep_started(node, k: int) -> bool:
+    """Whether sample k may be computed: after /formation/start, or (`wait_for_start: false`, e.g. `ros2 run`
+    under an external /clock) from the first sample the clock announces."""
+    if node.gate.start_time is None and not node.gate.wait:
+        node.gate.start_time = node.get_clock().now()
+    return node.gate.start_time is not None
+
+
 class SimLockstep:
     """robot_sim's lockstep mode."""
 
@@ -82,7 +90,11 @@ class SimLockstep:
         on_clock_steps(self, self.ls_period, self._lockstep_clock)
 
     def _lockstep_clock(self, k: int) -> None:
-        if self.gate.start_time is None or k != self.ls_k or self.ls_published >= k:
+        if not _lockstep_started(self, k):
+            return
+        if self.ls_published < 0 and self.ls_k == 0 and k > 0 and not self.gate.wait:
+            self.ls_k = k                      # external /clock, no start: the initial pose is sample k
+        if k != self.ls_k or self.ls_published >= k:
             return
         if self.health.state != 'running':
             self.health.set(OK, 'running')
@@ -150,7 +162,7 @@ class ReferenceLockstep:
             self._lockstep_clock(0)
 
     def _lockstep_clock(self, k: int) -> None:
-        if self.gate.start_time is None or k <= self.ls_last:
+        if not _lockstep_started(self, k) or k <= self.ls_last:
             return
         self.ls_last = k
         if self.health.state != 'running':

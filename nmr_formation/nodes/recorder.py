@@ -46,6 +46,8 @@ DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
 QUEUE_DEPTH = 100  # subscription history depth
 LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
+RECORDED_TOPIC = '/formation/recorded'  # with use_sim_time: the last /clock written (std_msgs/Header)
+PROGRESS_EVERY = 20  # /clock messages between two reports on RECORDED_TOPIC
 
 
 def default_output() -> str:
@@ -95,6 +97,13 @@ class Recorder(Node):
         # simulation time, as rosbag2 records; the timers stay on the steady clock (/clock starts only
         # after the start, which waits for this node's subscriptions).
         self._sim_time = bool(self.get_parameter('use_sim_time').value)
+        # ... and it reports how far it has recorded (the last /clock it wrote, every PROGRESS_EVERY), so
+        # that a lockstep clock does not run away from a recorder that cannot keep up (nodes/lockstep_clock)
+        self._clocks = 0
+        self._progress_pub = None
+        if self._sim_time:
+            from std_msgs.msg import Header
+            self._progress_pub = self.create_publisher(Header, RECORDED_TOPIC, 10)
         self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover, clock=steady_clock())
         self._flush_timer = self.create_timer(FLUSH_PERIOD, self._bag.flush, clock=steady_clock())
         self.get_logger().info(f'Recording to {self.output}')
@@ -177,6 +186,17 @@ class Recorder(Node):
         publish_ns = info.get('source_timestamp') or log_ns
         self._bag.write(topic, data, log_ns, publish_ns)
         self.counts[topic] += 1
+        if self._progress_pub is not None and topic == '/clock':
+            self._clocks += 1
+            if self._clocks % PROGRESS_EVERY == 0:
+                self._report_progress(data)
+
+    def _report_progress(self, clock_cdr: bytes) -> None:
+        from std_msgs.msg import Header
+        from nmr_formation.lockstep import header_stamp_ns
+        msg = Header(frame_id='recorded')
+        msg.stamp.sec, msg.stamp.nanosec = divmod(header_stamp_ns(clock_cdr), 1_000_000_000)
+        self._progress_pub.publish(msg)
 
     def _on_lost(self, topic: str, status) -> None:
         self.lost[topic] = status.total_count
