@@ -216,7 +216,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--duration', type=float, default=30.0)
     ap.add_argument('--compose', nargs='+', default=['node', 'robot', 'fleet'])
-    ap.add_argument('--feedback', nargs='+', default=['state', 'output'])
+    ap.add_argument('--feedback', nargs='*', default=['state', 'output'], help='part 1 modes (none: skip it)')
     ap.add_argument('--fleets', type=int, nargs='*', default=[5, 10, 20])
     ap.add_argument('--fleet-duration', type=float, default=10.0)
     ap.add_argument('--fleet-compose', nargs='+', default=['robot'])
@@ -229,7 +229,9 @@ def main() -> None:
     if args.ping:
         return ping_main(args.ping)
     out = Path(args.out)
-    print(f'Part 1: {PAPER.name}, {args.duration:g} s of simulation time, recorded (load average now {loadavg()})')
+    if args.feedback:
+        print(f'Part 1: {PAPER.name}, {args.duration:g} s of simulation time, recorded (load average now '
+              f'{loadavg()})')
     print(f"{'feedback':<8} {'compose':<7} {'ready s':>7} {'wall s':>7} {'RTF':>5} {'target':>7} {'max|diff|':>9} "
           f"{'bare RTT ms':>12} {'load':>5}  CPU ms/sample (top 4)")
     for feedback in args.feedback:
