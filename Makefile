@@ -34,8 +34,8 @@ demo: install
 		--out $(OUT)/paper_lockstep_state
 	$(PY) -m nmr_formation.cli run config/v_formation_paper.yaml --clock lockstep --feedback output \
 		--out $(OUT)/paper_lockstep_output
-	$(PY) -m nmr_formation.cli analyze $(OUT)/paper_lockstep_output/v_formation_paper.mcap \
-		--compare $(OUT)/paper_lockstep_state/v_formation_paper.mcap --out $(OUT)/paper_lockstep_compare
+	$(PY) -m nmr_formation.cli analyze $(OUT)/paper_lockstep_output/v_formation_paper \
+		--compare $(OUT)/paper_lockstep_state/v_formation_paper --out $(OUT)/paper_lockstep_compare
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback state --out $(OUT)/v_formation_state
 	$(PY) -m nmr_formation.cli run $(DEMO) --feedback output --out $(OUT)/v_formation_output
 	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation \
