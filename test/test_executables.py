@@ -60,6 +60,9 @@ EXECUTABLES = [
       f'{NS}/tracking/sliding': VEC_ST, '/diagnostics': DIAG},
      {f'{NS}/pose': POSE}),
     ('recorder', [], 'recorder', {}, {}),
+    ('lockstep_clock', ['-p', 'robots:=[r1]'], 'clock_source',
+     {'/clock': 'rosgraph_msgs/msg/Clock', '/formation/lockstep': 'std_msgs/msg/String', '/diagnostics': DIAG},
+     {f'{NS}/cmd_vel_out': TWIST_ST}),
 ]
 IDS = [exe + ('-' + args[-1].split(':=')[1] if args else '') for exe, args, *_ in EXECUTABLES]
 

@@ -1,9 +1,10 @@
 """The use-case matrix: every scenario file shipped in config/, run as a user runs it.
 
-One cell per (file, feedback, observer type): a formation file gives a state-feedback cell and one
-output-feedback cell per observer type, a single-robot file (stabilization, tracking) one cell.  Adding a
-file to config/ adds its cells.  Each cell is `nmr-formation run FILE --feedback F [--observer O]
---duration D` in a process of its own, followed by `nmr-formation analyze` on its recording, and asserts:
+One cell per (file, feedback, observer type, clock): a formation file gives a state-feedback cell and one
+output-feedback cell per observer type, in each clock mode (wall, lockstep); a single-robot file
+(stabilization, tracking) one wall-clock cell.  Adding a file to config/ adds its cells.  Each cell is
+`nmr-formation run FILE --feedback F [--observer O] --clock C --duration D` in a process of its own,
+followed by `nmr-formation analyze` on its recording, and asserts:
 no node died (every exit code 0, no traceback in any node's log), the orchestrator exited 0, the
 recording is complete (MCAP footer, no message DDS reported lost to the recorder) and `analyze` reads it,
 and the cell's outcome, from the recording:
@@ -11,7 +12,9 @@ and the cell's outcome, from the recording:
 * a formation with actuator limits (feasible for the run: `Scenario.infeasible()`): every follower's
   formation error falls below a fifth of its initial value;
 * a formation without limits (the paper's case: its transient commands hundreds of m/s, so in wall-clock
-  time latency dominates it): every recorded command and odometry sample is finite.
+  time latency dominates it): every recorded command and odometry sample is finite;
+* lockstep: the recorded poses, applied commands and formation errors equal the headless reference's at
+  every sample (<= 1e-9), whatever the file.
 
 The cells run two at a time (CELL_WORKERS) in a module-scoped pool; each test waits for its own cell.
 """
@@ -29,13 +32,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nmr_formation.scenario import OBSERVERS, load_scenario
+from nmr_formation.scenario import CLOCKS, OBSERVERS, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / 'config').glob('*.yaml'))
 CELL_WORKERS = 2
 DURATION = {'formation': 8.0, 'stabilization': 4.0, 'tracking': 4.0}   # s of motion per cell
 UNLIMITED_DURATION = 3.0       # s: the paper's unlimited case (only finiteness is asserted)
+LOCKSTEP_DURATION = 3.0        # s of simulation time (equality with the reference is asserted)
+EQUAL_TO = 1e-9                # m, rad: lockstep against the headless reference
 SHRINK = 0.2                   # final error below this fraction of the initial one
 CELL_TIMEOUT = 300.0           # s of wall time for one `run` (ready ~4 s, the motion, shutdown, analysis)
 
@@ -45,10 +50,11 @@ class Cell:
     config: Path
     feedback: str
     observer: str | None
+    clock: str = 'wall'
 
     @property
     def id(self) -> str:
-        return '-'.join([self.config.stem, self.feedback] + ([self.observer] if self.observer else []))
+        return '-'.join([self.config.stem, self.clock, self.feedback] + ([self.observer] if self.observer else []))
 
 
 def cells() -> list[Cell]:
@@ -58,8 +64,9 @@ def cells() -> list[Cell]:
         if scn.task != 'formation':
             found.append(Cell(path, scn.feedback, None))
             continue
-        found.append(Cell(path, 'state', None))
-        found += [Cell(path, 'output', obs) for obs in OBSERVERS]
+        for clock in CLOCKS:
+            found.append(Cell(path, 'state', None, clock))
+            found += [Cell(path, 'output', obs, clock) for obs in OBSERVERS]
     return found
 
 
@@ -75,14 +82,16 @@ def _cli(args, timeout):
 
 def _duration(cell: Cell) -> float:
     scn = load_scenario(cell.config)
+    if cell.clock == 'lockstep':
+        return LOCKSTEP_DURATION
     if scn.task == 'formation' and not scn.limits.active:
         return UNLIMITED_DURATION
     return DURATION[scn.task]
 
 
 def _run_cell(cell: Cell, out: Path) -> dict:
-    args = ['run', str(cell.config), '--feedback', cell.feedback, '--duration', str(_duration(cell)),
-            '--out', str(out / 'run'), '--no-progress']
+    args = ['run', str(cell.config), '--feedback', cell.feedback, '--clock', cell.clock,
+            '--duration', str(_duration(cell)), '--out', str(out / 'run'), '--no-progress']
     if cell.observer:
         args += ['--observer', cell.observer]
     run = _cli(args, CELL_TIMEOUT)
@@ -105,7 +114,8 @@ def matrix(tmp_path_factory):
 def test_every_config_file_has_cells():
     assert {c.config for c in CELLS} == set(CONFIGS) and len(CONFIGS) >= 4
     formation = [c for c in CELLS if load_scenario(c.config).task == 'formation']
-    assert {(c.feedback, c.observer) for c in formation} >= {('state', None)} | {('output', o) for o in OBSERVERS}
+    assert {(c.feedback, c.observer, c.clock) for c in formation} >= \
+        {('state', None, k) for k in CLOCKS} | {('output', o, k) for o in OBSERVERS for k in CLOCKS}
 
 
 @pytest.mark.parametrize('cell', CELLS, ids=[c.id for c in CELLS])
@@ -134,6 +144,14 @@ def test_cell(cell, matrix):
     summary = summary_from_run(data)
     scn = load_scenario(cell.config)
     # the cell's outcome
+    if cell.clock == 'lockstep':
+        from nmr_formation.equality import compare_with_reference
+        scn = scn.with_overrides(feedback=cell.feedback, observer=cell.observer, duration=_duration(cell),
+                                 clock='lockstep')
+        got = compare_with_reference(info['bag'], scn)
+        assert not got['missing'], got['missing']
+        assert all(got[q] <= EQUAL_TO for q in ('pose', 'command', 'error')), got
+        return
     if scn.task == 'formation' and not scn.limits.active:
         for key, series in data.recorded.items():
             if key.endswith(('.cmd_vel', '.odom')):

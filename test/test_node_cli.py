@@ -44,7 +44,8 @@ from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 EXECUTABLES = {'robot_sim': 'RobotSim', 'leader_reference': 'LeaderReference',
                'formation_controller': 'FormationControllerNode', 'hgo_observer': 'HgoObserverNode',
-               'stabilizer': 'StabilizerNode', 'tracker': 'TrackerNode', 'recorder': 'Recorder'}
+               'stabilizer': 'StabilizerNode', 'tracker': 'TrackerNode', 'recorder': 'Recorder',
+               'lockstep_clock': 'LockstepClock'}
 
 
 def _node_env(**extra):

@@ -53,9 +53,10 @@ PARAMS = [
 
 class LockstepClock(ShellNode):
     DEFAULT_NAME = 'clock_source'
+    PARAMS = PARAMS
 
     def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
-        super().__init__(node_name, PARAMS, **kwargs)
+        super().__init__(node_name, **kwargs)
         p = self.p
         robots = [r for r in p.robots if r]
         self.period = period_ns(p.rate)
