@@ -116,18 +116,24 @@ def _node_pid(out: Path, namespace: str, module: str) -> int | None:
     return None
 
 
+def _start_long_lockstep_run(out):
+    """`nmr-formation run` of the paper's V in lockstep for 60 s of simulation time (to be interrupted), its
+    output on a pipe."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)
+    return subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(ROOT / 'config/v_formation_paper.yaml'),
+                             '--clock', 'lockstep', '--duration', '60', '--out', str(out), '--no-progress'], cwd=ROOT,
+                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
 @pytest.mark.parametrize('how', ['SIGSTOP', 'SIGKILL'])
 def test_frozen_or_dead_node_stalls_the_step_and_is_named(tmp_path, how):
     """SIGSTOP (frozen) or SIGKILL (dead) of a controller mid-run: the orchestrator names it and the step
     within 2 s, stops, finalizes the bag, writes the summary and exits 1."""
     import signal
     import time
-    path = ROOT / 'config/v_formation_paper.yaml'
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
-    env.pop('ROS_DOMAIN_ID', None)
-    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
-                             '--duration', '60', '--out', str(tmp_path), '--no-progress'], cwd=ROOT, env=env,
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = _start_long_lockstep_run(tmp_path)
     pid = None
     try:
         lines = []
@@ -172,12 +178,7 @@ def test_frozen_or_dead_node_stalls_the_step_and_is_named(tmp_path, how):
 def test_ctrl_c_stops_a_lockstep_run_with_the_bag_intact(tmp_path):
     import signal
     import time
-    path = ROOT / 'config/v_formation_paper.yaml'
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
-    env.pop('ROS_DOMAIN_ID', None)
-    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
-                             '--duration', '60', '--out', str(tmp_path), '--no-progress'], cwd=ROOT, env=env,
-                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = _start_long_lockstep_run(tmp_path)
     try:
         for line in proc.stdout:
             if line.startswith('ready:'):
