@@ -343,14 +343,17 @@ class Stack:
         self._start_pub = self.node.create_publisher(Header, START_TOPIC, latched)
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from nmr_formation.nodes.common import DIAGNOSTICS_TOPIC, UNMATCHED_KEY
+        from nmr_formation.nodes.common import DIAGNOSTICS_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY
         self.unmatched = {}               # node FQN -> its last `unmatched_inputs` (nodes.common.ShellNode)
+        self.unmatched_topics = {}        # node FQN -> its last `unmatched_topics`
 
         def on_diagnostics(msg):
             for status in msg.status:
                 for kv in status.values:
                     if kv.key == UNMATCHED_KEY:
                         self.unmatched[status.name] = int(kv.value)
+                    elif kv.key == UNMATCHED_TOPICS_KEY:
+                        self.unmatched_topics[status.name] = kv.value
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics,
                                       QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         if self.scenario.clock == 'lockstep':
@@ -409,8 +412,13 @@ class Stack:
                 return time.monotonic() - t0
             poll(0.05)
         what = []
-        if unconnected:
-            what.append(f'nodes without a matched publisher for every subscription: {", ".join(unconnected)}')
+        silent = [n for n in unconnected if n not in self.unmatched]
+        waiting = [f'{n} ({self.unmatched_topics.get(n) or self.unmatched[n]})'
+                   for n in unconnected if n in self.unmatched]
+        if waiting:
+            what.append(f'nodes without a matched publisher for every subscription: {", ".join(waiting)}')
+        if silent:
+            what.append(f'nodes that never reported on /diagnostics: {", ".join(silent)}')
         if missing_nodes:
             what.append(f'nodes not in the graph: {", ".join(missing_nodes)}')
         if missing:

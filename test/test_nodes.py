@@ -416,3 +416,28 @@ def test_shell_node_refuses_a_with_info_callback_of_create_subscription(ros):
     pub.publish(Pose2D(x=1.5))
     assert ros.spin_until(lambda: got)
     assert got[0][0] == 1.5 and got[0][1]['source_timestamp'] > 0
+
+
+def test_matched_report_reaches_a_late_listener_before_a_sim_time_start(ros):
+    """A node's `unmatched_inputs: 0` report reaches a /diagnostics reader that matched only after the node
+    had published it, under use_sim_time with no /clock yet (lockstep before its start): the report is
+    repeated on steady time until the start.  Without that, the orchestrator waited 90 s for it."""
+    from rclpy.parameter import Parameter
+
+    from nmr_formation.nodes.common import UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, ShellNode
+    ros.probe.create_publisher(Clock, '/clock', SENSOR_QOS)             # matched, but never publish
+    ros.probe.create_publisher(Header, '/formation/start', LATCHED_QOS)
+    pub = ros.probe.create_publisher(Pose2D, '/shell/pose', SENSOR_QOS)
+    node = ros.add_node(ShellNode('shell', [], context=ros.context, namespace='/shell',
+                                  parameter_overrides=[Parameter('use_sim_time', value=True),
+                                                       Parameter('wait_for_start', value=True)]))
+    node.create_subscription(Pose2D, 'pose', lambda msg: None, SENSOR_QOS)
+    assert ros.spin_until(lambda: node.health.values.get(UNMATCHED_KEY) == '0'), node.health.values
+    assert node.health.values.get(UNMATCHED_TOPICS_KEY) == ''
+    assert pub.get_subscription_count() == 1
+    reports = []
+
+    def on_diagnostics(msg):
+        reports.extend({kv.key: kv.value for kv in s.values} for s in msg.status if s.name == '/shell/shell')
+    ros.probe.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
+    assert ros.spin_until(lambda: any(r.get(UNMATCHED_KEY) == '0' for r in reports)), reports

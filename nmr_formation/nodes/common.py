@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import textwrap
+import time
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any, Callable, Optional, Sequence
@@ -672,7 +673,9 @@ COMMON_PARAMS = [
 
 
 MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher
+MATCH_REPORT_PERIOD = 1.0     # s of steady time: the matched report is repeated this often until the start
 UNMATCHED_KEY = 'unmatched_inputs'
+UNMATCHED_TOPICS_KEY = 'unmatched_topics'
 
 
 class ShellNode(Node):
@@ -702,6 +705,7 @@ class ShellNode(Node):
         self.pose_period_ns = sample_period_ns(rate) if rate > 0.0 else None
         # steady: under use_sim_time a ROS-time timer would wait for the first /clock, which comes after
         # the start, which waits for this check
+        self._match_reported = float('-inf')     # time.monotonic() of the last repeated matched report
         self._match_timer = self.create_timer(MATCH_CHECK_PERIOD, self._check_matched, clock=steady_clock())
         watch_parameters(self, self.specs, self.prepare_parameters)
 
@@ -728,14 +732,28 @@ class ShellNode(Node):
 
     def _check_matched(self) -> None:
         """`unmatched_inputs` in the diagnostics: how many of this node's subscriptions have no publisher
-        matched at the DDS level (`get_publisher_count`), until that is 0.  The orchestrator starts a run
-        only when every node reports 0: the ROS graph lists both ends of a topic before the two processes
-        have discovered each other, and then the first samples after the start never arrive (seen: an
-        observer without its parent's poses until 0.3 s after the start, in 4 of 10 runs)."""
-        unmatched = sum(1 for sub in self.subscriptions if sub.get_publisher_count() == 0)
-        self.health.set_value(UNMATCHED_KEY, unmatched)
-        if unmatched == 0:
+        matched at the DDS level (`get_publisher_count`), and `unmatched_topics` which.  The orchestrator
+        starts a run only when every node reports 0: the ROS graph lists both ends of a topic before the two
+        processes have discovered each other, and then the first samples after the start never arrive
+        (seen: an observer without its parent's poses until 0.3 s after the start, in 4 of 10 runs).
+
+        Once 0, the report is repeated every MATCH_REPORT_PERIOD s of steady time until the start instant
+        is known: a report published before this node's diagnostics writer had matched the orchestrator's
+        reader is lost (the topic is volatile), and under lockstep the Health's own 1 Hz timer runs on
+        simulation time, which stands still until the start (seen: a run that waited 90 s for a report
+        sent once, 1 in ~60 lockstep runs in CI)."""
+        if self.gate.start_time is not None:
             self._match_timer.cancel()
+            return
+        unmatched = [sub.topic_name for sub in self.subscriptions if sub.get_publisher_count() == 0]
+        self.health.set_value(UNMATCHED_TOPICS_KEY, ' '.join(unmatched))
+        self.health.set_value(UNMATCHED_KEY, len(unmatched))
+        if unmatched:
+            return
+        now = time.monotonic()
+        if now - self._match_reported >= MATCH_REPORT_PERIOD:
+            self._match_reported = now
+            self.health.publish()
 
     def on_start(self) -> None:
         """Hook: the start instant became known (`self.gate.start_time`, possibly still in the future)."""
