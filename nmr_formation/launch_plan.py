@@ -111,6 +111,15 @@ def _common(robot: str) -> dict:
     return {'wait_for_start': True, 'robot': robot}
 
 
+def jump_parameters(scn: Scenario) -> dict:
+    """The jump check's parameters (`nodes.common.jump_params`) of the nodes that take measured poses, from
+    the scenario (`core.plausibility.scenario_bounds`; 0.0 = unlimited, no check)."""
+    from .core.plausibility import scenario_bounds
+    b = scenario_bounds(scn)
+    return {'jump_speed': _f(b.speed), 'jump_turn_rate': _f(b.turn_rate), 'jump_slack': float(b.slack),
+            'jump_heading_slack': float(b.heading_slack)}
+
+
 def _sim(scn: Scenario, index: int, robot) -> NodeSpec:
     ns = f'/{robot.name}'
     disturbed = scn.disturbance != 'none' and robot.name in scn.disturbed
@@ -153,7 +162,8 @@ def _controller(scn: Scenario, robot) -> NodeSpec:
               'desai_k': [float(v) for v in g.desai_k], 'rate': float(scn.control_rate),
               'feedback': scn.feedback, 'observer_type': scn.observer_type,
               'v_max': _f(scn.limits.v_max), 'w_max': _f(scn.limits.w_max),
-              'parent_timeout': float(scn.parent_timeout), 'pose_rate': float(scn.publish_rate)}
+              'parent_timeout': float(scn.parent_timeout), 'pose_rate': float(scn.publish_rate),
+              **jump_parameters(scn)}
     if scn.feedback == 'state':
         remaps = [('parent/odom', f'{parent}/odom')]
         subs = [(f'{ns}/odom', f'{ns}/sim'), (f'{parent}/odom', f'{parent}/sim')]
@@ -176,7 +186,8 @@ def _observer(scn: Scenario, robot) -> NodeSpec:
               'epsilon': float(scn.observer_eps), 'rate': float(scn.control_rate),
               'separation': float(geo.separation), 'bearing': float(geo.bearing), 'offset': float(geo.offset),
               'v_bound': float(v_b), 'w_bound': float(w_b), 'sigma_bound': float(s_b),
-              'parent_timeout': float(scn.parent_timeout), 'pose_rate': float(scn.publish_rate)}
+              'parent_timeout': float(scn.parent_timeout), 'pose_rate': float(scn.publish_rate),
+              **jump_parameters(scn)}
     subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim')]
     if scn.observer_type == 'extended':
         subs.append((f'{ns}/cmd_vel', f'{ns}/controller'))
@@ -192,7 +203,7 @@ def _single(scn: Scenario, robot) -> NodeSpec:
     if scn.task == 'stabilization':
         g = scn.stabilizer_gains
         params = {**_common(robot.name), **{k: float(getattr(g, k)) for k in ('k0', 'eps0', 'lam', 'a', 'phi')},
-                  'rate': float(scn.control_rate), 'pose_rate': float(scn.publish_rate)}
+                  'rate': float(scn.control_rate), 'pose_rate': float(scn.publish_rate), **jump_parameters(scn)}
         return NodeSpec('stabilizer', 'stabilizer', ns, robot.name, params,
                         publishes=[f'{ns}/cmd_vel', f'{ns}/stabilizer/error'], subscribes=[f'{ns}/pose'])
     g = scn.tracker_gains
@@ -200,7 +211,7 @@ def _single(scn: Scenario, robot) -> NodeSpec:
     params = {**_common(robot.name), **{k: float(getattr(g, k)) for k in ('k1', 'k2', 'phi', 'd_min')},
               'rate': float(scn.control_rate), 'pose_rate': float(scn.publish_rate),
               'reference_pose': [float(v) for v in scn.reference_pose],
-              'trajectory': kind, 'trajectory_params': tparams}
+              'trajectory': kind, 'trajectory_params': tparams, **jump_parameters(scn)}
     return NodeSpec('tracker', 'tracker', ns, robot.name, params,
                     publishes=[f'{ns}/cmd_vel', f'{ns}/reference/pose', f'{ns}/tracking/error',
                                f'{ns}/tracking/sliding'], subscribes=[f'{ns}/pose'])

@@ -58,6 +58,9 @@ def no_disturbance(t):
 
 
 DISTURBANCES = {'paper': paper_disturbance, 'none': no_disturbance}
+# sup over t >= 0 of |eta(t)| [m/s]: the speed a disturbance adds to a robot's (paper: |eta_1| <= 0.005,
+# |eta_2| < 0.01); the jump check of core.plausibility allows for it
+DISTURBANCE_SPEED = {'paper': math.hypot(0.005, 0.01), 'none': 0.0}
 
 
 def unicycle_rhs(state, v, w, eta=(0.0, 0.0)):

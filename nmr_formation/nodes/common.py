@@ -16,6 +16,10 @@ same in every node lives in this module:
 * `StartGate`: the start protocol (`/formation/start`, `wait_for_start`).
 * `Input`: the latest value of one input with its receive time (freshness watchdogs) and its measurement
   time (header stamp, or for stampless Pose2D the DDS publish time: `measurement_time`).
+* Input guards (docs/interfaces.md, "Input guards"): `ShellNode.plausible` refuses a measured pose that
+  jumps farther than the robot can move (`core.plausibility.JumpGuard`, parameters `jump_params`;
+  `rejected_jump`), and `ShellNode._check_publishers` reports an input topic with more publishers than the
+  plan's one (`extra_publishers`, WARN naming them).
 * `CommandHistory` / `advance_pose`: move a robot's measured pose in time with the commands it was sent
   (`integrate_held`), so a law sees its robot and the parent at one instant, as in the headless reference.
 * `ShellNode`: a Node that declares the common parameters and owns a Health and a StartGate;
@@ -50,6 +54,8 @@ from rclpy.time import Duration, Time
 from std_msgs.msg import Header
 
 from nmr_formation.core.kinematics import Limits, integrate_held
+from nmr_formation.core.plausibility import (HEADING_FLOOR, JUMP_FLOOR, REINIT, REJECT, JumpBounds, JumpGuard,
+                                             jump_bounds)
 
 # -- QoS (docs/interfaces.md) --------------------------------------------------------------------------
 SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -79,6 +85,8 @@ LEVEL_NAMES = {OK: 'OK', WARN: 'WARN', ERROR: 'ERROR'}
 COUNTERS = ('rejected_nonfinite', 'rejected_stale', 'timeouts')
 
 WATCHDOG_PERIOD = 0.02   # s: nodes that run on message arrival look for stale inputs this often
+REPEAT_LOG = 5.0         # s: a repeated rejection (`Health.reject(..., repeat_log=True)`) is logged at most this often
+PUBLISH_ON_REJECT = 0.25  # s: a rejection publishes the diagnostics at once, at most this often
 RESET_AFTER_STOP = 1.0   # s: a controller stopped longer than this re-initialises its ISM (s = 0)
 
 
@@ -486,6 +494,27 @@ def pose_rate_param() -> 'Param':
                  'dated by snapping its publication time down to it; 0.0 = use the publication time', min=0.0)
 
 
+def jump_params() -> list['Param']:
+    """The jump check of measured poses (`ShellNode.plausible`, `core.plausibility`); the orchestrator sets
+    them from the scenario (`launch_plan.jump_parameters`: its limits, slip disturbance and noise)."""
+    return [
+        Param('jump_speed', 0.0, 'the fastest a measured robot can move [m/s]: a pose farther than jump_speed * '
+              'dt + jump_slack from the last accepted one is refused (rejected_jump); 0.0 = no check', min=0.0),
+        Param('jump_turn_rate', 0.0, 'the fastest a measured robot can turn [rad/s] (the same check on the '
+              'heading, with jump_heading_slack); 0.0 = no heading check', min=0.0),
+        Param('jump_slack', JUMP_FLOOR, 'slack of the jump check [m] (measurement noise, quantisation)', min=0.0),
+        Param('jump_heading_slack', HEADING_FLOOR, 'slack of the heading jump check [rad]', min=0.0),
+    ]
+
+
+def jump_bounds_of(p) -> JumpBounds:
+    """The JumpBounds of a node's parameters (inactive without `jump_params`)."""
+    if not hasattr(p, 'jump_speed'):
+        return JumpBounds()
+    return JumpBounds(p.jump_speed if p.jump_speed > 0.0 else math.inf,
+                      p.jump_turn_rate if p.jump_turn_rate > 0.0 else math.inf, p.jump_slack, p.jump_heading_slack)
+
+
 class Input:
     """The latest accepted value of one input, when it was received and when it was measured (node clock).
 
@@ -499,6 +528,7 @@ class Input:
         self.received: Optional[Time] = None
         self.measured: Optional[Time] = None
         self.misdated_in_row = 0
+        self.guard: Optional[JumpGuard] = None      # the jump check of a measured pose (`ShellNode.plausible`)
 
     def put(self, value, now: Time, measured: Optional[Time] = None) -> None:
         self.value, self.received = value, now
@@ -536,7 +566,10 @@ class Health:
         self._rejection: Optional[tuple[Time, str]] = None
         self._published_level: Optional[int] = None
         self._logged: set[str] = set()        # counters whose first rejection was logged
+        self._repeats: dict[str, tuple] = {}  # counter -> (when last logged, rejections since)
         self.values: dict[str, str] = {}      # further key-values (`set_value`)
+        self.alerts: dict[str, str] = {}      # standing conditions that hold the level at WARN (`alert`)
+        self._published_at: Optional[Time] = None
         self._pub = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
         self._timer = node.create_timer(1.0, self._periodic)
 
@@ -570,14 +603,44 @@ class Health:
             self.values[key] = str(value)
             self.publish()
 
-    def reject(self, counter: str, what: str) -> None:
+    def reject(self, counter: str, what: str, repeat_log: bool = False) -> None:
+        """Count a rejected input, WARN for `hold` s.  Logged the first time; with `repeat_log` again at most
+        every REPEAT_LOG s, with the number refused since.  The diagnostics go out at once (at most every
+        PUBLISH_ON_REJECT s), so that a burst is reported while it lasts."""
+        now = self._node.get_clock().now()
         self.counters[counter] = self.counters.get(counter, 0) + 1
-        self._rejection = (self._node.get_clock().now(), what)
+        self._rejection = (now, what)
         if counter not in self._logged:
             self._logged.add(counter)
-            self._node.get_logger().warning(f'{what} (further ones are only counted in /diagnostics, '
-                                            f'{counter})')
-        self._maybe_publish()
+            self._repeats[counter] = (now, 0)
+            further = (f'further ones are logged at most every {REPEAT_LOG:g} s' if repeat_log
+                       else 'further ones are only counted')
+            self._node.get_logger().warning(f'{what} ({further}; counted in /diagnostics, {counter})')
+        elif repeat_log:
+            when, since = self._repeats[counter]
+            if seconds(now - when) >= REPEAT_LOG:
+                self._repeats[counter] = (now, 0)
+                self._node.get_logger().warning(f'{what} ({since + 1} refused since the last such line; '
+                                                f'{self.counters[counter]} in all, {counter})')
+            else:
+                self._repeats[counter] = (when, since + 1)
+        if self._published_at is None or abs(seconds(now - self._published_at)) >= PUBLISH_ON_REJECT:
+            self.publish()
+        else:
+            self._maybe_publish()
+
+    def alert(self, key: str, message: Optional[str]) -> None:
+        """A standing condition (`message`; None clears it) that holds the level at WARN at least, its
+        message appended to the status message; logged when it appears or changes."""
+        if message is None:
+            if self.alerts.pop(key, None) is not None:
+                self._node.get_logger().info(f'cleared: {key}')
+                self.publish()
+            return
+        if self.alerts.get(key) != message:
+            self.alerts[key] = message
+            self._node.get_logger().warning(message)
+            self.publish()
 
     def _effective(self, now: Optional[Time] = None) -> tuple[int, str, str]:
         level, state, message = self._base
@@ -585,7 +648,10 @@ class Health:
             now = now or self._node.get_clock().now()
             when, what = self._rejection
             if seconds(now - when) <= self.hold:
-                return WARN, state, what
+                level, message = WARN, what
+        if self.alerts:
+            level = max(level, WARN)
+            message = '; '.join([m for m in (message, *self.alerts.values()) if m])
         return level, state, message
 
     def _maybe_publish(self) -> None:
@@ -607,7 +673,8 @@ class Health:
         status = self.status()
         self._published_level = status.level[0]
         msg = DiagnosticArray()
-        msg.header.stamp = self._node.get_clock().now().to_msg()
+        self._published_at = self._node.get_clock().now()
+        msg.header.stamp = self._published_at.to_msg()
         msg.status = [status]
         self._pub.publish(msg)
 
@@ -673,6 +740,12 @@ COMMON_PARAMS = [
 
 MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher
 UNMATCHED_KEY = 'unmatched_inputs'
+PUBLISHER_CHECK_PERIOD = 0.5  # s: how often a node looks for more publishers on its inputs than planned
+PLANNED_PUBLISHERS = 1        # every input topic of the plan has exactly one publisher (launch_plan)
+EXTRA_PUBLISHERS_KEY = 'extra_publishers'
+UNWATCHED_TOPICS = (START_TOPIC, '/clock', '/parameter_events')   # (publishers: the orchestrator, the clock)
+JUMP_COUNTER = 'rejected_jump'
+GUARD_COUNTERS = (JUMP_COUNTER, 'jump_reinit', 'over_limit_commands')   # what run.json collects
 
 
 class ShellNode(Node):
@@ -700,6 +773,12 @@ class ShellNode(Node):
         self.gate = StartGate(self, self.p.wait_for_start, on_start=self.on_start)
         rate = getattr(self.p, 'pose_rate', 0.0)
         self.pose_period_ns = sample_period_ns(rate) if rate > 0.0 else None
+        self.jump_bounds = jump_bounds_of(self.p)
+        if self.jump_bounds.active:
+            self.health.count(JUMP_COUNTER, 0)               # listed in the diagnostics from the start
+        self._foreign: dict[str, tuple] = {}                 # topic -> publishers seen beyond the plan's
+        self._publisher_timer = self.create_timer(PUBLISHER_CHECK_PERIOD, self._check_publishers,
+                                                  clock=steady_clock())
         # steady: under use_sim_time a ROS-time timer would wait for the first /clock, which comes after
         # the start, which waits for this check
         self._match_timer = self.create_timer(MATCH_CHECK_PERIOD, self._check_matched, clock=steady_clock())
@@ -737,6 +816,64 @@ class ShellNode(Node):
         if unmatched == 0:
             self._match_timer.cancel()
 
+    def _check_publishers(self) -> None:
+        """`extra_publishers` in the diagnostics, and WARN naming them: input topics with more publishers
+        than the plan's one (a second publisher on a parent's pose is a forger, or a mistake).  rclpy 7.1
+        does not say which publisher sent a sample (MessageInfo has no publisher_gid before rclpy 10), so
+        their samples cannot be told apart: those that jump are refused by `plausible`."""
+        found = {}
+        for sub in list(self.subscriptions):
+            topic = sub.topic_name
+            if topic in UNWATCHED_TOPICS:
+                continue
+            try:
+                if self.count_publishers(topic) <= PLANNED_PUBLISHERS:
+                    continue
+                found[topic] = tuple(sorted(info.node_namespace.rstrip('/') + '/' + info.node_name
+                                            for info in self.get_publishers_info_by_topic(topic)))
+            except Exception:  # noqa: BLE001 - the graph is gone at shutdown
+                return
+        if found == self._foreign:
+            return
+        self._foreign = found
+        self.health.set_value(EXTRA_PUBLISHERS_KEY, sum(len(v) - PLANNED_PUBLISHERS for v in found.values()))
+        self.health.alert('extra publishers', None if not found else 'more publishers than planned on ' + '; '.join(
+            f"{topic} ({', '.join(names)})" for topic, names in sorted(found.items())))
+
+    def plausible(self, inp: 'Input', pose, measured: Time, now: Optional[Time], timeout: float) -> bool:
+        """The jump check (`core.plausibility.JumpGuard`) of a measured pose for `inp`: False (counted as
+        rejected_jump, WARN, a log line at most every REPEAT_LOG s) when it lies farther from the last
+        accepted pose than the robot can move; a new place is taken once its samples agree and the old one
+        has gone silent for `timeout` (counted as jump_reinit).  `now`: the arrival (None: judge by
+        `measured` alone, as in lockstep)."""
+        if not self.jump_bounds.active:
+            return True
+        if inp.guard is None:
+            inp.guard = JumpGuard(self.jump_bounds, timeout, period=(self.pose_period_ns or 0) * 1e-9)
+        guard = inp.guard
+        guard.stale_after = guard.margin = timeout
+        verdict = guard.check(pose, measured.nanoseconds * 1e-9, None if now is None else now.nanoseconds * 1e-9)
+        if verdict == REJECT:
+            self._check_publishers()
+            names = self._foreign.get(inp.topic)
+            self.health.reject(JUMP_COUNTER, f'refused a {inp.label} ({inp.topic}) {guard.reason}: faster than '
+                               'the robot can move' + (f"; publishers: {', '.join(names)}" if names else ''),
+                               repeat_log=True)
+            return False
+        if verdict == REINIT:
+            self.health.count('jump_reinit')
+            self.get_logger().warning(f'{inp.label} ({inp.topic}): {guard.reason}, after {guard.reinit_samples} '
+                                      f'agreeing samples and {timeout:g} s without one from the old place')
+        return True
+
+    def destroy_node(self):
+        """A last /diagnostics with the final counters (the recorder, stopped last, records it)."""
+        try:
+            self.health.publish()
+        except Exception:  # noqa: BLE001 - the context may be gone already
+            pass
+        return super().destroy_node()
+
     def on_start(self) -> None:
         """Hook: the start instant became known (`self.gate.start_time`, possibly still in the future)."""
 
@@ -744,7 +881,8 @@ class ShellNode(Node):
         return self.get_clock().now()
 
     def accept_pose(self, inp: 'Input', msg, info, timeout: float, predict=None) -> bool:
-        """A Pose2D for `inp`: refused and counted when non-finite, else stored with its measurement time.
+        """A Pose2D for `inp`: refused and counted when non-finite or when it jumps (`plausible`), else
+        stored with its measurement time.
 
         With the sims' sample grid known (`pose_rate`) and `predict(t) -> (pose, speed[, slack])`, the
         robot's predicted pose at t from the previous sample, its speed and the prediction's own error
@@ -758,6 +896,8 @@ class ShellNode(Node):
         pose = (msg.x, msg.y, msg.theta)
         grid = None if self.pose_period_ns is None else (self.gate.start_time, self.pose_period_ns)
         measured = measurement_time(self, info, now, timeout, grid)
+        if not self.plausible(inp, pose, measured, now, timeout):
+            return False
         if (predict is not None and grid is not None and grid[0] is not None and inp.measured is not None
                 and inp.measured >= grid[0] and measured > inp.measured):
             predicted = predict(measured)
@@ -825,7 +965,7 @@ class SingleRobotNode(ShellNode):
 
     @classmethod
     def parameter_specs(cls, params: Optional[Sequence[Param]] = None) -> list[Param]:
-        return [*super().parameter_specs(params), POSE_TIMEOUT_PARAM, pose_rate_param()]
+        return [*super().parameter_specs(params), POSE_TIMEOUT_PARAM, pose_rate_param(), *jump_params()]
 
     def __init__(self, node_name: str, params: Optional[Sequence[Param]] = None, **kwargs):
         super().__init__(node_name, params, **kwargs)

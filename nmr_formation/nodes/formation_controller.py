@@ -29,7 +29,9 @@ is moved to the instant the parent's pose was published instead.  Without it
 the skew between the sims' publish phases, which jitters on a loaded machine, is formation error.
 
 Watchdog: an input not received within `parent_timeout` (or never) is stale; a non-finite message is
-ignored and counted, and so is a stamped message whose stamp is older than `parent_timeout`.  While any
+ignored and counted, and so is a stamped message whose stamp is older than `parent_timeout`, and a pose
+(own or parent, odom or Pose2D) farther from the last accepted one than the robot can move
+(`ShellNode.plausible`, `rejected_jump`: a forged sample).  While any
 input is stale the node publishes v = w = 0 (ERROR diagnostics naming the stale input, logged once) and
 resumes when all are fresh again, re-initialising the ISM (s = 0) if it was stopped more than 1 s.  Before
 the start it publishes nothing; right after it, it waits up to `parent_timeout` for the first inputs.
@@ -50,7 +52,7 @@ from rclpy.time import Time
 from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry, check_gains
 from nmr_formation.nodes.common import (ERROR, OK, RESET_AFTER_STOP, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD,
                                         CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
-                                        all_finite, is_finite_odom, limit_params, limits_from, pose_from_odom,
+                                        all_finite, is_finite_odom, jump_params, limit_params, limits_from, pose_from_odom,
                                         pose_rate_param, rate_param, seconds, subscribe_with_info,
                                         twist_predictor)
 from nmr_formation.nodes.lockstep_nodes import ControllerLockstep
@@ -93,6 +95,7 @@ PARAMS = [
     pose_rate_param(),
     Param('parent_timeout', 0.35, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3,
           dynamic=True),
+    *jump_params(),
 ]
 
 
@@ -187,7 +190,10 @@ class FormationControllerNode(ControllerLockstep, ShellNode):
         now = self.now()
         if self.accept_stamp(msg.header.stamp, now, self.timeout, inp.label):
             stamp = Time.from_msg(msg.header.stamp, clock_type=now.clock_type)
-            inp.put((pose_from_odom(msg), (msg.twist.twist.linear.x, msg.twist.twist.angular.z), stamp), now,
+            pose = pose_from_odom(msg)
+            if not self.plausible(inp, pose, stamp, now, self.timeout):
+                return
+            inp.put((pose, (msg.twist.twist.linear.x, msg.twist.twist.angular.z), stamp), now,
                     stamp)
             self._triggered(inp, now)
 

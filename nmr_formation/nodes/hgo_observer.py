@@ -20,7 +20,8 @@ would add up to one period of delay.)  A timer every WATCHDOG_PERIOD (20 ms) is 
 
 Inputs older than `parent_timeout` are stale: the node stops publishing estimates (so the controller
 times out too; ERROR diagnostics) and re-initialises the observer when they come back.  Non-finite
-messages are ignored and counted.  An own cmd_vel older than `parent_timeout` counts as v = w = 0, which
+messages are ignored and counted, and so are poses that jump farther than the robot can move
+(`ShellNode.plausible`, `rejected_jump`).  An own cmd_vel older than `parent_timeout` counts as v = w = 0, which
 is what the robot's sim holds after its cmd_timeout.
 
 Writable while running: `epsilon` (the estimate is kept, the discretisation redone), `v_bound`,
@@ -37,7 +38,7 @@ from nmr_formation.core.formation import Geometry, input_term, offset_point_erro
 from nmr_formation.core.kinematics import Limits
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
 from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD, CommandHistory,
-                                        Input, Param, ShellNode, is_finite_twist, measurement_time,
+                                        Input, Param, ShellNode, is_finite_twist, jump_params, measurement_time,
                                         pose_rate_param, rate_param, seconds, subscribe_with_info,
                                         twist_predictor)
 from nmr_formation.nodes.lockstep_nodes import ObserverLockstep
@@ -65,6 +66,7 @@ PARAMS = [
     pose_rate_param(),
     Param('parent_timeout', 0.35, 'an input older than this [s] is stale: stop publishing estimates',
           min=1e-3, dynamic=True),
+    *jump_params(),
 ]
 
 

@@ -20,7 +20,9 @@ the path.  Sample k is announced by the node clock reaching t_k = k T (a /clock 
 
 A non-finite input is counted (`rejected_nonfinite`) and replaced by that input's last valid value; a
 stamped input off the sample grid, or of a sample already computed, is counted (`rejected_misdated`) and
-dropped: neither stalls the step.
+dropped: neither stalls the step.  A pose that jumps farther than the robot can move in the samples since
+the last accepted one (`ShellNode.plausible`, judged by sample numbers) is counted (`rejected_jump`) and
+never replaces a value of its sample (a forger's Pose2D is numbered by its own publication sequence).
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from rclpy.time import Time
 from nmr_formation.core.kinematics import wrap
 from nmr_formation.core.step import controller_step, observer_step, plant_step
 from nmr_formation.lockstep import SampleBuffer, SeqCounter, period_ns, stamp_ns, step_of
-from nmr_formation.nodes.common import (ERROR, OK, SENSOR_QOS, all_finite, is_finite_pose,
+from nmr_formation.nodes.common import (ERROR, OK, SENSOR_QOS, Input, all_finite, is_finite_pose,
                                         is_finite_twist, quaternion_from_yaw, subscribe_with_info)
 
 LOCKSTEP_QOS = SENSOR_QOS
@@ -109,6 +111,7 @@ class SimLockstep:
                                'command stays for this sample')
             cmd = self.ls_applied
         else:
+            self.check_limits(msg.linear.x, msg.angular.z)
             cmd = self.limits.clip(msg.linear.x, msg.angular.z)[:2]
         if self.ls_published < self.ls_k:
             self.ls_pending = cmd
@@ -201,6 +204,16 @@ class _Stepper:
             value = None
         else:
             value = (msg.x, msg.y, msg.theta)
+            inp = self.__dict__.setdefault('ls_inputs', {}).get(name)
+            if inp is None:
+                topic = self.resolve_topic_name('pose' if name == 'own' else 'parent/pose')
+                inp = self.ls_inputs[name] = Input(f'{name} pose', topic)
+            if not self.plausible(inp, value, sim_time(stamp_ns(k, self.ls_period)), None, self.timeout):
+                # a jump (a forged sample): never in place of a value of that sample; as a placeholder its
+                # last valid one stands in, unless the sample's own value comes after it
+                if name not in self.ls_buffer.samples.get(k, {}):
+                    self._lockstep_put(name, k, None)
+                return
         self._lockstep_put(name, k, value)
 
     def _lockstep_stamped(self, name: str, stamp, value) -> None:

@@ -28,7 +28,9 @@ Before the start it publishes the initial pose, stamped now, at `publish_rate`.
 
 Watchdog: without a cmd_vel for `cmd_timeout` the robot holds v = w = 0 (it
 stops, as a real base does) from exactly that instant, with WARN diagnostics, until the next cmd_vel.
-A cmd_vel with a non-finite field is ignored and counted.
+A cmd_vel with a non-finite field is ignored and counted.  A cmd_vel beyond the limits (by more than 1 %:
+no sender of the plan sends one) is clipped and counted (`over_limit_commands`, WARN, a log line at most
+every 5 s).
 
 Writable while running: `v_max`, `w_max` (the held command is clipped by the new limits at once) and
 `cmd_timeout`; the rest is read-only.
@@ -42,6 +44,7 @@ from geometry_msgs.msg import Pose2D, Twist, TwistStamped
 from nav_msgs.msg import Odometry
 from rclpy.time import Duration, Time
 
+from nmr_formation.core.plausibility import over_limit
 from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
                                            wrap)
 from nmr_formation.nodes.common import (COMMAND_QOS, OK, PUBLISHER_QOS, WARN, ConfigError, Param, ShellNode,
@@ -50,6 +53,7 @@ from nmr_formation.nodes.common import (COMMAND_QOS, OK, PUBLISHER_QOS, WARN, Co
 from nmr_formation.nodes.lockstep_nodes import SimLockstep
 from nmr_formation.nodes.process import run_node
 
+OVER_LIMIT_COUNTER = 'over_limit_commands'
 MAX_STEPS_PER_CALL = 20000  # plant steps integrated per integrate_held call (bounds memory after a pause)
 PHASE_TOLERANCE = 0.25     # of a period: a publish tick later than this after its t_k is late ...
 PHASE_PATIENCE = 10        # ... and this many late ticks in a row re-align the timer
@@ -93,6 +97,7 @@ class RobotSim(SimLockstep, ShellNode):
                               'the sample period must be a whole number of plant steps')
         self.sample = None                  # (k, state (3,), (v, w) held up to t_k) at the latest t_k passed
         self.health.count('late_samples', 0)                    # listed in the diagnostics from the start
+        self.health.count(OVER_LIMIT_COUNTER, 0)
         self.last_published_k = None
         self.late_ticks = 0
         self.align_timer = None
@@ -155,12 +160,20 @@ class RobotSim(SimLockstep, ShellNode):
             self._watchdog(now)
             self._advance_to(self.gate.elapsed(now))
         self.raw_cmd = (msg.linear.x, msg.angular.z)
+        self.check_limits(*self.raw_cmd)
         self.cmd = self.limits.clip(*self.raw_cmd)[:2]
         self._publish_applied(now)
         self.last_cmd_time = now
         if self.timed_out:
             self.timed_out = False
             self.health.set(OK, 'running', 'cmd_vel resumed')
+
+    def check_limits(self, v: float, w: float) -> None:
+        """Count (over_limit_commands), WARN and log (rate-limited) a command beyond the limits: it is
+        clipped, as a real base does, but no sender of the plan sends one (`core.plausibility.over_limit`)."""
+        what = over_limit(v, w, self.limits.v_max, self.limits.w_max)
+        if what is not None:
+            self.health.reject(OVER_LIMIT_COUNTER, f'clipped a cmd_vel beyond the limits ({what})', repeat_log=True)
 
     def prepare_parameters(self, p, changed):
         base = super().prepare_parameters(p, changed)
