@@ -107,6 +107,7 @@ class RunData:
     latencies: Dict[str, dict]                 # topic -> {count, median_ms, p95_ms, max_ms, mean_ms}
     complete: bool                             # the MCAP file ends with its footer/magic
     notes: List[str] = field(default_factory=list)
+    refused: Dict[str, int] = field(default_factory=dict)   # odom topic -> samples refused as jumps
 
     @property
     def followers(self) -> List[str]:
@@ -293,6 +294,28 @@ def _series(tp: Optional[_Topic], names: Sequence[str], start_ns: int, clock_shi
     return Series(t[order], {n: data[order, i] for i, n in enumerate(names)}, topic)
 
 
+def _refuse_jumps(topics: Dict[str, _Topic], odom_topics: Dict[str, str], scn, notes: List[str]) -> Dict[str, int]:
+    """Drop the odometry samples that the nodes' jump check refuses (`core.plausibility`, the same bounds:
+    the scenario's limits, slip and noise), in the order the recorder received them: a forged publisher's
+    samples on a robot's odom are not that robot.  topic -> samples dropped (also in the notes)."""
+    from .core.plausibility import refused_samples, scenario_bounds
+    if scn is None or not scenario_bounds(scn).active:
+        return {}
+    bounds, period = scenario_bounds(scn), 1.0 / min(scn.publish_rate, scn.control_rate)
+    out = {}
+    for topic in odom_topics.values():
+        tp = topics[topic]
+        bad = refused_samples([row[:3] for row in tp.rows], [s * 1e-9 for s in tp.stamp],
+                              [t * 1e-9 for t in tp.log], bounds, scn.parent_timeout, period)
+        if any(bad):
+            keep = [not b for b in bad]
+            tp.rows, tp.stamp, tp.log = ([v for v, k in zip(col, keep) if k] for col in (tp.rows, tp.stamp, tp.log))
+            out[topic] = sum(bad)
+            notes.append(f'{topic}: {out[topic]} samples refused, farther from the last accepted one than the '
+                         'robot can move (a forged or foreign publisher?); analysed without them')
+    return out
+
+
 def _interp(t_grid, t, y):
     """Linear interpolation; the end values held up to 5 steps beyond the samples' span, NaN further out."""
     if t.size == 0:
@@ -400,6 +423,7 @@ def load_run(bag_path) -> RunData:
         clock_shift = 0
 
     scn, info = _scenario_from(topics.get('/formation/scenario'), path, notes)
+    refused = _refuse_jumps(topics, odom_topics, scn, notes)
     start_tp = topics.get('/formation/start')
     if start_tp is not None and start_tp.rows:
         start_ns, start_source = int(start_tp.rows[0][0]), '/formation/start'
@@ -577,7 +601,8 @@ def load_run(bag_path) -> RunData:
                    scenario=scn, info=info, start_ns=start_ns, start_source=start_source, duration=duration,
                    robots=robots, leader=leader, parents=parents, geometries=geometries, t=t_grid,
                    columns=columns, recorded=recorded, observer_errors=observer_errors,
-                   diagnostics=diagnostics, rates=rates, latencies=latencies, complete=complete, notes=notes)
+                   diagnostics=diagnostics, rates=rates, latencies=latencies, complete=complete, notes=notes,
+                   refused=refused)
 
 
 # -------------------------------------------------------------------------------------------- summary
@@ -586,6 +611,8 @@ def summary_from_run(run: RunData) -> dict:
     """summary.json of `nmr-formation sim`, from the recorded poses."""
     summary = build_summary(run.feedback, run.parents, run.t, run.columns, task=run.task)
     summary['scenario'] = run.info.get('scenario_path') or run.path
+    if run.refused:                                     # recorded odometry left out as jumps (_refuse_jumps)
+        summary['refused_samples'] = dict(run.refused)
     if run.task == 'formation':
         summary['controller'] = run.controller
         summary['feasibility'] = run.scenario.feasibility() if run.scenario is not None else None

@@ -287,6 +287,7 @@ class Stack:
         self._shut = False
         self.failures: list[str] = []        # one line per node death / failure
         self.lockstep = None                 # LockstepWatch of a lockstep run (after ros_init)
+        self.guards = None                   # GuardWatch: foreign publishers, the nodes' guard counters
         self.wall_start = None
 
     # processes
@@ -355,6 +356,8 @@ class Stack:
                                       QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         if self.scenario.clock == 'lockstep':
             self.lockstep = LockstepWatch(self)
+        from .guard_watch import GuardWatch
+        self.guards = GuardWatch(self)
 
     def ros_close(self) -> None:
         import rclpy
@@ -726,6 +729,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
             while True:
                 executor.spin_once(timeout_sec=POLL)
                 prog.update()
+                stack.guards.poll(log)
                 if lockstep and progress:
                     stack.lockstep.progress(log)
                 stack.check_children()
@@ -762,6 +766,8 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
                 log(f'error: {exc}')
         finally:
             codes = stack.shutdown()
+            if stack.guards is not None:
+                stack.guards.drain()          # the nodes' last diagnostics, sent as they stopped
             stack.ros_close()
     died = {c.name for c in stack.children if c.deaths and c.popen is None}   # died and not restarted
     # A node that ran to the end but ignored SIGINT and SIGTERM at shutdown (an intermittent rclpy hang,
@@ -780,6 +786,10 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
     extra = {'clock': scenario.clock, 'compose': compose}
+    if stack.guards is not None:
+        for line in stack.guards.lines():
+            log(line)
+        extra['input_guards'] = stack.guards.report()
     if lockstep:
         extra.update(stack.lockstep.rtf() if stack.lockstep is not None else {})
         if extra.get('real_time_factor'):

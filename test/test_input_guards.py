@@ -124,3 +124,269 @@ def test_analysis_filter_and_scenario_bounds():
     poses[4] = (100.0, 0.0, 0.0)
     t = [0.01 * k for k in range(10)]
     assert refused_samples(poses, t, t, b, 0.35, 0.01) == [k == 4 for k in range(10)]
+
+
+# -- the nodes ------------------------------------------------------------------------------------------------
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped  # noqa: E402
+from nav_msgs.msg import Odometry  # noqa: E402
+from test_nodes import Harness, diag_of, diag_until, level, twist  # noqa: E402
+
+from nmr_formation.nodes.common import SENSOR_QOS, quaternion_from_yaw  # noqa: E402
+from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
+from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
+from nmr_formation.nodes.robot_sim import RobotSim  # noqa: E402
+
+F1 = {'parent': 'leader', 'separation': 1.0, 'bearing': math.radians(240.0), 'offset': 0.6}
+GUARD = {'jump_speed': 1.5, 'jump_turn_rate': 3.0}       # launch_plan.jump_parameters of the fleet file
+PARENT_V = 0.5                                           # m/s, the genuine parent's speed
+
+
+@pytest.fixture
+def ros():
+    h = Harness()
+    yield h
+    h.close()
+
+
+def odom_msg(node, x, y=0.0, v=PARENT_V):
+    msg = Odometry()
+    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.header.frame_id = 'world'
+    quaternion_from_yaw(msg.pose.pose.orientation, 0.0)
+    msg.pose.pose.position.x, msg.pose.pose.position.y = float(x), float(y)
+    msg.twist.twist.linear.x = float(v)
+    return msg
+
+
+class Parent:
+    """A genuine parent on /leader/odom (or /leader/pose): moving along x at `speed`, from the probe node."""
+
+    def __init__(self, ros, pose2d=False, speed=PARENT_V, period=0.02):
+        self.ros, self.pose2d, self.speed, self.t0 = ros, pose2d, speed, time.monotonic()
+        self.pub = ros.probe.create_publisher(Pose2D if pose2d else Odometry,
+                                              '/leader/pose' if pose2d else '/leader/odom', SENSOR_QOS)
+        self.on = True
+        ros.probe.create_timer(period, self.publish)
+
+    def x(self):
+        return self.speed * (time.monotonic() - self.t0)
+
+    def publish(self):
+        if not self.on:
+            return
+        self.pub.publish(Pose2D(x=self.x(), y=0.0, theta=0.0) if self.pose2d else odom_msg(self.ros.probe, self.x()))
+
+
+def controller_with_own_sim(ros, params=None, output=False):
+    ros.add(RobotSim, 'f1', {'initial_pose': [-1.3, -0.6, 0.0], 'cmd_timeout': 1.0})
+    remap = {'parent/pose': '/leader/pose'} if output else {'parent/odom': '/leader/odom'}
+    return ros.add(FormationControllerNode, 'f1', {**F1, **GUARD, **(params or {})}, remap=remap)
+
+
+def counter(ros, box, name, key):
+    st = diag_of(box, name)
+    return None if st is None else int({kv.key: kv.value for kv in st.values}.get(key, -1))
+
+
+def test_controller_refuses_a_forged_parent_odom_100_m_away(ros):
+    """A second publisher (another node) on /leader/odom sends the leader 100 m away among the genuine
+    samples: every forged sample is refused and counted, the controller keeps the genuine parent, the
+    diagnostics WARN naming both publishers, one log line (not one per sample)."""
+    node = controller_with_own_sim(ros)
+    parent = Parent(ros)
+    diags = ros.record(DiagnosticArray, '/diagnostics')
+    forger_node = ros.add_node(__import__('rclpy').node.Node('intruder', context=ros.context))
+    forger = forger_node.create_publisher(Odometry, '/leader/odom', SENSOR_QOS)
+    assert ros.spin_until(lambda: node.parent.value is not None and forger.get_subscription_count() >= 1)
+    sent = 0
+    for _ in range(50):
+        forger.publish(odom_msg(forger_node, parent.x() + 100.0, 100.0))
+        sent += 1
+        ros.spin_for(0.01)
+        assert abs(node.parent.value[0][0] - parent.x()) < 0.5          # the genuine parent, always
+    assert diag_until(ros, diags, '/f1/controller', lambda st, v: int(v['rejected_jump']) == sent)
+    assert diag_until(ros, diags, '/f1/controller', lambda st, v: level(st) >= WARN
+                      and '/intruder' in st.message and '/probe' in st.message and v['extra_publishers'] == '1')
+    # genuine samples keep being accepted (the parent is fresh, the robot is driven)
+    n = node.parent.received
+    assert ros.spin_until(lambda: node.parent.received != n)
+
+
+def test_controller_accepts_a_parent_drifting_within_the_limits(ros):
+    """A parent moving at 1.4 m/s (just under v_max = 1.5) is never refused."""
+    node = controller_with_own_sim(ros)
+    Parent(ros, speed=1.4, period=0.01)
+    diags = ros.record(DiagnosticArray, '/diagnostics')
+    assert ros.spin_until(lambda: node.parent.value is not None and node.parent.value[0][0] > 2.0)
+    assert counter(ros, diags, '/f1/controller', 'rejected_jump') in (0, None)
+    assert node.health.counters['rejected_jump'] == 0
+
+
+def test_foreign_publisher_with_plausible_data_is_reported(ros):
+    """A second node publishing the very same (plausible) parent pose: nothing to refuse, but the
+    controller's diagnostics name the extra publisher for as long as it is there."""
+    import rclpy.node
+    node = controller_with_own_sim(ros)
+    parent = Parent(ros)
+    diags = ros.record(DiagnosticArray, '/diagnostics')
+    other = ros.add_node(rclpy.node.Node('echo_leader', namespace='/tools', context=ros.context))
+    pub = other.create_publisher(Odometry, '/leader/odom', SENSOR_QOS)
+    timer = other.create_timer(0.02, lambda: pub.publish(odom_msg(other, parent.x())))
+    assert diag_until(ros, diags, '/f1/controller', lambda st, v: level(st) == WARN
+                      and v['extra_publishers'] == '1' and '/tools/echo_leader' in st.message)
+    assert node.health.counters['rejected_jump'] == 0
+    timer.cancel()
+    other.destroy_publisher(pub)
+    assert diag_until(ros, diags, '/f1/controller', lambda st, v: v['extra_publishers'] == '0'
+                      and 'echo_leader' not in st.message)
+
+
+def test_observer_refuses_a_forged_parent_pose(ros):
+    """Output feedback: a forged /leader/pose 100 m away is refused by the observer and the controller."""
+    ros.add(RobotSim, 'f1', {'initial_pose': [-1.3, -0.6, 0.0], 'cmd_timeout': 1.0})
+    obs = ros.add(HgoObserverNode, 'f1', {**F1, **GUARD, 'observer_type': 'parent_velocity'},
+                  remap={'parent/pose': '/leader/pose'})
+    ctl = ros.add(FormationControllerNode, 'f1', {**F1, **GUARD, 'feedback': 'output',
+                                                 'observer_type': 'parent_velocity'},
+                  remap={'parent/pose': '/leader/pose'})
+    parent = Parent(ros, pose2d=True)
+    forger = ros.probe.create_publisher(Pose2D, '/leader/pose', SENSOR_QOS)   # the same node, a second writer
+    assert ros.spin_until(lambda: obs.parent.value is not None and ctl.parent.value is not None)
+    for _ in range(30):
+        forger.publish(Pose2D(x=parent.x(), y=-100.0, theta=0.0))
+        ros.spin_for(0.01)
+        assert abs(obs.parent.value[1]) < 0.1 and abs(ctl.parent.value[1]) < 0.1
+    assert ros.spin_until(lambda: obs.health.counters['rejected_jump'] == 30
+                          and ctl.health.counters['rejected_jump'] == 30)
+    assert all(math.isfinite(q) for q in obs.estimate)
+
+
+def test_sim_counts_and_diagnoses_an_over_limit_command(ros):
+    """cmd_vel of 50 m/s to a sim with v_max = 1: clipped (as before), and now counted, WARN, logged."""
+    ros.add(RobotSim, 'r1', {'v_max': 1.0, 'w_max': 2.0, 'cmd_timeout': 1.0})
+    odom = ros.record(Odometry, '/r1/odom')
+    diags = ros.record(DiagnosticArray, '/diagnostics')
+    cmd = ros.probe.create_publisher(Twist, '/r1/cmd_vel', SENSOR_QOS)
+    timer = ros.probe.create_timer(0.05, lambda: cmd.publish(twist(0.5, 0.0)))
+    assert ros.spin_until(lambda: odom and odom[-1][1].twist.twist.linear.x == 0.5)
+    assert counter(ros, diags, '/r1/sim', 'over_limit_commands') in (0, None)
+    timer.cancel()
+    cmd.publish(twist(50.0, -9.0))
+    assert diag_until(ros, diags, '/r1/sim', lambda st, v: int(v['over_limit_commands']) == 1
+                      and level(st) == WARN and 'beyond the limits' in st.message and '50' in st.message)
+    assert ros.spin_until(lambda: odom[-1][1].twist.twist.linear.x == 1.0 and odom[-1][1].twist.twist.angular.z == -2.0)
+
+
+def test_controller_takes_a_genuine_new_place_once_the_old_one_is_silent(ros):
+    """The parent's sim restarted elsewhere (the old place silent): after the timeout and 10 agreeing
+    samples the new place is the parent's (jump_reinit), and the controller runs on it."""
+    node = controller_with_own_sim(ros, {'parent_timeout': 0.3})
+    parent = Parent(ros)
+    assert ros.spin_until(lambda: node.parent.value is not None)
+    parent.on = False
+    new = ros.probe.create_publisher(Odometry, '/leader/odom', SENSOR_QOS)
+    ros.probe.create_timer(0.02, lambda: new.publish(odom_msg(ros.probe, 20.0, 20.0, 0.0)))
+    assert ros.spin_until(lambda: node.health.counters.get('jump_reinit', 0) == 1)
+    assert node.parent.value[0][:2] == pytest.approx((20.0, 20.0))
+    assert 10 <= node.health.counters['rejected_jump'] <= 40
+
+
+# -- distributed runs with an intruder ---------------------------------------------------------------------
+
+class Intruder:
+    """A foreign ROS node on a run's domain (as the issue's second publisher): publishes `msg()` on `topic`
+    at `rate` for `seconds` once at least `subscribers` subscriptions are matched."""
+
+    def __init__(self, domain_id: int, topic: str, msg_type):
+        import rclpy
+        from rclpy.context import Context
+
+        from nmr_formation.nodes.common import PUBLISHER_QOS
+        from nmr_formation.orchestrator import use_fleet_transport
+        use_fleet_transport(os.environ)
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node('intruder', context=self.context)
+        self.pub = self.node.create_publisher(msg_type, topic, PUBLISHER_QOS)
+        self.sent = 0
+
+    def burst(self, msg, seconds: float = 1.0, rate: float = 100.0, subscribers: int = 2) -> None:
+        deadline = time.monotonic() + 30.0
+        while self.pub.get_subscription_count() < subscribers and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert self.pub.get_subscription_count() >= subscribers, self.pub.get_subscription_count()
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.pub.publish(msg(self.node))
+            self.sent += 1
+            time.sleep(1.0 / rate)
+
+    def close(self) -> None:
+        import rclpy
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _forged_pose(node):
+    return Pose2D(x=100.0, y=100.0, theta=0.0)
+
+
+def _forged_odom(node):
+    return odom_msg(node, 100.0, 100.0)
+
+
+def _guards_reported(out: Path, topic: str, nodes) -> dict:
+    """run.json, the logs and the recorded diagnostics all say what the intruder did; run.json's guards."""
+    from test_faults import Recording
+    info = json.loads((out / 'run.json').read_text())
+    guards = info['input_guards']
+    assert {'topic': topic, 'node': '/intruder'} in [
+        {k: f[k] for k in ('topic', 'node')} for f in guards['foreign_publishers']], guards
+    for name in nodes:
+        assert guards['refused'][name]['rejected_jump'] > 0, guards
+        assert guards['extra_publishers'][name] >= 1, guards
+        log = (out / 'logs' / f"{name.strip('/').replace('/', '_')}.log").read_text()
+        lines = [ln for ln in log.splitlines() if 'refused a' in ln and topic in ln]
+        assert 1 <= len(lines) <= 5, lines               # logged, rate-limited
+    rec = Recording(next(p for p in out.iterdir() if p.is_dir() and (p / 'metadata.yaml').exists()))
+    for name in nodes:
+        warned = [st for _, st, v in rec.statuses(name) if st.level[0] == WARN and int(v['rejected_jump']) > 0]
+        assert warned and any('intruder' in st.message for st in warned), name
+    return guards
+
+
+def test_lockstep_run_with_a_forged_leader_pose_equals_the_reference(tmp_path):
+    """The issue's case in lockstep: a second publisher on /leader/pose sends the leader 100 m away for 1 s.
+    f1's and f2's controllers (the leader's children) refuse every forged sample: the recorded poses,
+    commands and errors of every follower still equal the headless reference (the requirement: within
+    1 cm), and diagnostics, logs and run.json name the intruder."""
+    from test_faults import CliRun
+
+    from nmr_formation.equality import compare_with_reference
+    from nmr_formation.scenario import load_scenario
+    from nmr_formation.sim import simulate
+    path, duration = ROOT / 'config/v_formation.yaml', 10.0
+    run = CliRun(path, tmp_path, duration, '--clock', 'lockstep', '--feedback', 'state')
+    intruder = None
+    try:
+        domain = run.domain_id
+        run.wait_line('ready:')
+        intruder = Intruder(domain, '/leader/pose', Pose2D)
+        intruder.burst(_forged_pose, subscribers=3)          # f1's and f2's controllers, the recorder
+        assert run.wait() == 0, run.text
+    finally:
+        if intruder is not None:
+            intruder.close()
+        run.close()
+    print(run.text[-1500:])
+    assert 'foreign publisher /intruder on /leader/pose' in run.text
+    assert 'input guards: rejected_jump' in run.text
+    scn = load_scenario(path).with_overrides(feedback='state', duration=duration, clock='lockstep')
+    got = compare_with_reference(run.bag, scn, simulate(scn))
+    print(f'forged /leader/pose, {intruder.sent} samples: max |recorded - reference| {got}')
+    assert not got['missing'], got['missing']
+    assert got['error'] <= 0.01 and got['pose'] <= 0.01, got
+    guards = _guards_reported(tmp_path, '/leader/pose', ['/f1/controller', '/f2/controller'])
+    assert guards['totals']['rejected_jump'] >= 2 * 50, guards
