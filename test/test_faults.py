@@ -522,9 +522,10 @@ def test_nonfinite_parent_pose_ignored_and_counted(bad_data):
     # reliable, depth 10: a message may be lost to a full queue when a node stalls; not half of them
     assert all(NAN_BURST // 2 <= c <= NAN_BURST for c in counts.values()), \
         f'rejected_nonfinite after {NAN_BURST} sent: {counts}'
+    # (the test's publisher is a second one on /f1/odom: the controllers also WARN about that, input guards)
     warned = [st for st, v in _statuses_between(s.rec, '/f3/controller', a, freeze)
-              if st.level[0] == WARN and v['state'] == 'running']
-    assert warned and 'non-finite' in warned[0].message and 'f1' in warned[0].message, \
+              if st.level[0] == WARN and v['state'] == 'running' and 'non-finite' in st.message]
+    assert warned and 'f1' in warned[0].message, \
         'no WARN diagnostics of /f3/controller for the NaN parent poses'
     assert all(math.isfinite(v) and math.isfinite(w) for _, v, w in s.rec.cmds('f3'))
     assert all(math.isfinite(o[3]) and math.isfinite(o[4]) for o in s.rec.odom('f3'))

@@ -390,3 +390,64 @@ def test_lockstep_run_with_a_forged_leader_pose_equals_the_reference(tmp_path):
     assert got['error'] <= 0.01 and got['pose'] <= 0.01, got
     guards = _guards_reported(tmp_path, '/leader/pose', ['/f1/controller', '/f2/controller'])
     assert guards['totals']['rejected_jump'] >= 2 * 50, guards
+
+
+def _errors_by_time(bag) -> dict:
+    """follower -> [(t since the start, |e|)] of its recorded formation/error."""
+    from test_faults import Recording
+    rec = Recording(bag)
+    out = {}
+    for topic, msgs in rec.topics.items():
+        if topic.endswith('/formation/error'):
+            out[topic.split('/')[1]] = sorted((rec.t(m.msg.header.stamp.sec * 10**9 + m.msg.header.stamp.nanosec),
+                                               math.hypot(m.msg.vector.x, m.msg.vector.y)) for m in msgs)
+    return out
+
+
+WALL_SETTLE = 0.5            # s: the start-up transient, where two wall-clock runs differ by themselves
+
+
+def test_wall_run_with_a_forged_leader_odom_changes_no_error_by_1_cm(tmp_path):
+    """Wall-clock time, state feedback, the followers starting in their slots (test_faults' scenario): the
+    same run twice, the second with a second publisher on /leader/odom sending the leader 100 m away for
+    1 s (stamped now, as a forger would).  Every follower's recorded error differs from the clean run's by
+    less than 1 cm at every instant after the first 0.5 s, and the analysis (which drops the forged
+    odometry) agrees.  (In the first half second two wall-clock runs differ by up to 1.4 cm anyway, with or
+    without a forger: the nodes' start spread, measured here; the burst comes at t = 2-3 s.)"""
+    import numpy as np
+    from test_faults import CliRun, v_formation, write_scenario
+
+    from nmr_formation.analysis import summary_from_bag
+    path = write_scenario(tmp_path / 'scn', v_formation())
+    duration, runs = 8.0, {}
+    for name in ('clean', 'forged'):
+        out = tmp_path / name
+        run = CliRun(path, out, duration, '--feedback', 'state')
+        intruder = None
+        try:
+            domain = run.domain_id
+            run.wait_line('ready:')
+            if name == 'forged':
+                intruder = Intruder(domain, '/leader/odom', Odometry)
+                time.sleep(2.0)
+                intruder.burst(_forged_odom, subscribers=3)   # f1's and f2's controllers, the recorder
+            assert run.wait() == 0, run.text
+        finally:
+            if intruder is not None:
+                intruder.close()
+            run.close()
+        runs[name] = run
+    clean, forged = _errors_by_time(runs['clean'].bag), _errors_by_time(runs['forged'].bag)
+    worst = {}
+    for f, series in clean.items():
+        t0, e0 = np.array(series).T
+        t1, e1 = np.array(forged[f]).T
+        keep = (t1 >= max(t0[0], WALL_SETTLE)) & (t1 <= min(t0[-1], duration))
+        worst[f] = float(np.max(np.abs(e1[keep] - np.interp(t1[keep], t0, e0))))
+    print(f'wall, forged /leader/odom ({intruder.sent} samples): max |e_forged - e_clean| per follower {worst}')
+    assert max(worst.values()) < 0.01, worst
+    guards = _guards_reported(tmp_path / 'forged', '/leader/odom', ['/f1/controller', '/f2/controller'])
+    summary = summary_from_bag(str(runs['forged'].bag))
+    assert summary['refused_samples']['/leader/odom'] >= intruder.sent // 2, summary.get('refused_samples')
+    assert all(r['final_error_m'] < 0.01 for r in summary['followers'].values()), summary['followers']
+    print('run.json input_guards:', guards)

@@ -9,3 +9,7 @@
     phi: 0.05
     rate: 100.0
     pose_rate: 100.0
+    jump_speed: 0.0
+    jump_turn_rate: 0.0
+    jump_slack: 0.02
+    jump_heading_slack: 0.02

@@ -11,3 +11,7 @@
     reference_pose: [0.0, 0.0, 0.0]
     trajectory: circle
     trajectory_params: '{"v": 1.0, "w": 0.5}'
+    jump_speed: 0.0
+    jump_turn_rate: 0.0
+    jump_slack: 0.02
+    jump_heading_slack: 0.02

@@ -21,3 +21,7 @@
     w_max: 3.0
     parent_timeout: 0.35
     pose_rate: 100.0
+    jump_speed: 1.511180339887499
+    jump_turn_rate: 3.0
+    jump_slack: 0.02
+    jump_heading_slack: 0.02

@@ -14,3 +14,7 @@
     sigma_bound: 300.0
     parent_timeout: 0.35
     pose_rate: 100.0
+    jump_speed: 0.0
+    jump_turn_rate: 0.0
+    jump_slack: 0.02
+    jump_heading_slack: 0.02
