@@ -14,9 +14,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
@@ -24,8 +21,7 @@ import pytest
 
 os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'   # before any rclpy context exists
 
-from nmr_formation.core.kinematics import Limits  # noqa: E402
-from nmr_formation.core.plausibility import (ACCEPT, REINIT, REINIT_SAMPLES, REJECT, JumpBounds,  # noqa: E402
+from nmr_formation.core.plausibility import (ACCEPT, REINIT, REINIT_SAMPLES, REJECT,  # noqa: E402
                                              JumpGuard, allowed_dt, jump, jump_bounds, over_limit,
                                              refused_samples, scenario_bounds)
 
@@ -129,7 +125,7 @@ def test_analysis_filter_and_scenario_bounds():
 # -- the nodes ------------------------------------------------------------------------------------------------
 
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped  # noqa: E402
+from geometry_msgs.msg import Pose2D, Twist  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from test_nodes import Harness, diag_of, diag_until, level, twist  # noqa: E402
 

@@ -55,8 +55,7 @@ from rclpy.time import Duration, Time
 from std_msgs.msg import Header
 
 from nmr_formation.core.kinematics import Limits, integrate_held
-from nmr_formation.core.plausibility import (HEADING_FLOOR, JUMP_FLOOR, REINIT, REJECT, JumpBounds, JumpGuard,
-                                             jump_bounds)
+from nmr_formation.core.plausibility import (HEADING_FLOOR, JUMP_FLOOR, REINIT, REJECT, JumpBounds, JumpGuard)
 
 # -- QoS (docs/interfaces.md) --------------------------------------------------------------------------
 SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
