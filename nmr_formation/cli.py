@@ -2,8 +2,11 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 
+from .outdir import OutDirError, analysis_policy, claim, claim_fresh
 from .scenario import FEEDBACKS, OBSERVERS, ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
@@ -31,13 +34,24 @@ def cmd_check(args) -> int:
     return 0
 
 
+def out_claim(args, default, kind: str, source):
+    """The output directory of a command (nmr_formation.outdir): `--out` must be new or empty; the default
+    name, when taken, becomes the first free numbered one, and a note says so."""
+    if args.out is not None:
+        return claim(args.out, kind, source)
+    got = claim_fresh(default, kind, source)
+    if str(got.path) != str(default):
+        print(f'note: {default} holds an earlier result; writing to {got.path}', file=sys.stderr)
+    return got
+
+
 def cmd_sim(args) -> int:
     from .sim import format_table, simulate, write_outputs
     scn = _load(args)
     warn_infeasible(scn)
-    result = simulate(scn)
-    out = args.out or f'out/sim_{scn.feedback}'
-    summary_path, csv_path = write_outputs(result, out)
+    with out_claim(args, f'out/sim_{scn.feedback}', 'sim', scn.path) as out:
+        result = simulate(scn)
+        summary_path, csv_path = write_outputs(result, out.path, claimed=True)
     print(f'{scn.task}, {scn.feedback} feedback, {scn.duration:g} s, controller {scn.controller_type}')
     print(format_table(result.summary))
     print(f'wrote {summary_path} and {csv_path}')
@@ -47,45 +61,82 @@ def cmd_sim(args) -> int:
 def cmd_run(args) -> int:
     scn = _load(args)                       # a bad scenario exits 2 before anything starts
     warn_infeasible(scn)
-    from pathlib import Path
     from .orchestrator import SAFE_DOMAIN_IDS, SAFE_DOMAIN_TEXT, run
     if args.domain_id is not None and args.domain_id not in SAFE_DOMAIN_IDS:
         raise ScenarioError('--domain-id', f'must be in {SAFE_DOMAIN_TEXT} (0 is the shared default, 102..214 '
                             f'collide with ephemeral ports), got {args.domain_id}')
 
-    out = args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
-    return run(scn, out, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress,
-               compose=args.compose)
+    out = out_claim(args, f'out/{Path(scn.path).stem}_{scn.feedback}', 'run', scn.path)
+    return run(scn, out.path, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress,
+               compose=args.compose, claim=out)
 
 
 def cmd_plan(args) -> int:
     from .launch_plan import LaunchFileError, launch_params_dir, write_launch
+    from .outdir import check_path
     scn = _load(args)
-    try:
-        written = write_launch(scn, args.launch, share=args.share)
-    except (LaunchFileError, OSError) as exc:
+    launch = Path(args.launch)
+    try:                       # checked before anything is written: where the file and its parameters go
+        check_path(launch.parent, '--launch')
+        check_path(launch_params_dir(launch), '--launch')
+        if launch.is_dir():
+            raise OutDirError(f'--launch {launch}: is a directory; name the launch file, e.g. '
+                              f'{launch / (Path(scn.path).stem + "_" + scn.feedback + ".launch.xml")}')
+    except OutDirError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(f'wrote {written[0]} and {len(written) - 1} parameter files in {launch_params_dir(args.launch)}')
+    try:
+        written = write_launch(scn, args.launch, share=args.share)
+    except LaunchFileError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OSError as exc:
+        print(f'error: --launch {args.launch}: cannot write {exc.filename or "it"}: {exc.strerror or exc}',
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    # the parameter files of an earlier plan of this launch file that this one did not write (fewer robots)
+    params = launch_params_dir(args.launch)
+    stale = sorted(set(params.glob('*.yaml')) - {Path(w) for w in written})
+    for old in stale:
+        old.unlink()
+    print(f'wrote {written[0]} and {len(written) - 1} parameter files in {params}'
+          + (f' (removed {len(stale)} of an earlier plan)' if stale else ''))
     return 0
 
 
 def cmd_analyze(args) -> int:
-    from .analysis import AnalysisError, analyze
+    from .analysis import AnalysisError, analyze, default_out_dir
+    from .bag import BagError, locate_bag
     from .sim import format_table
     try:
-        result = analyze(args.bag, args.out, compare=args.compare)
-    except AnalysisError as exc:
+        where = locate_bag(args.bag)
+    except BagError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
+    bag = where.directory or where.file
+    default = default_out_dir(args.bag)
+    # an analysis is derived data: it may replace the analysis of the same recording (outdir.analysis_policy)
+    with claim(default if args.out is None else args.out, 'analysis', os.path.abspath(bag),
+               may_replace=analysis_policy(bag, default if args.out is None else None)) as out:
+        try:
+            result = analyze(args.bag, str(out.path), compare=args.compare)
+        except AnalysisError as exc:
+            out.abandon()
+            print(f'error: {exc}', file=sys.stderr)
+            return EXIT_BAD_INPUT
+        written = [result['summary_json'], result['timeseries_csv'], result['report_md'], result['report_html'],
+                   *result['figures'].values()]
+        removed = out.remove_stale(written)
+        out.update(compare=[os.path.abspath(c) for c in args.compare], files=sorted(Path(w).name for w in written))
     print(format_table(result['summary']))
     for run in result['runs']:
         for note in run['notes']:
             print(f"note: {run['path']}: {note}")
-    for claim in result['claims']:
-        print(f"{claim['claim']}: {claim['status']} ({claim['detail'].split(';')[0]})")
+    for judged in result['claims']:
+        print(f"{judged['claim']}: {judged['status']} ({judged['detail'].split(';')[0]})")
     print(f"wrote {result['report_md']}, {result['report_html']}, {result['summary_json']} and "
-          f"{len(result['figures'])} figures")
+          f"{len(result['figures'])} figures" + (f" (replacing this recording's earlier analysis; removed "
+                                                  f"{', '.join(removed)})" if removed else ''))
     return 0
 
 
@@ -115,14 +166,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--feedback', choices=FEEDBACKS)
     s.add_argument('--observer', choices=OBSERVERS, help="observer type in output feedback (default: the file's)")
     s.add_argument('--duration', type=float)
-    s.add_argument('--out', help='output directory (default out/sim_<feedback>)')
+    s.add_argument('--out', help='output directory, new or empty (default out/sim_<feedback>, or the first free '
+                                 'out/sim_<feedback>-N)')
     s.set_defaults(func=cmd_sim)
     r = sub.add_parser('run', help='run the scenario as ROS 2 nodes (one process each) and record it')
     r.add_argument('scenario')
     r.add_argument('--feedback', choices=FEEDBACKS)
     r.add_argument('--observer', choices=OBSERVERS, help="observer type in output feedback (default: the file's)")
     r.add_argument('--duration', type=float, help='scenario time to run [s]')
-    r.add_argument('--out', help='output directory (default out/<scenario-stem>_<feedback>)')
+    r.add_argument('--out', help='output directory, new or empty (default out/<scenario-stem>_<feedback>, or the '
+                                 'first free ...-N)')
     r.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the run (default: a free one in 1..101 or 215..232)')
     r.add_argument('--respawn', action='store_true', help='restart a node that dies (up to 3 times)')
     r.add_argument('--compose', choices=['node', 'robot', 'fleet'], default='node',
@@ -145,7 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     a = sub.add_parser('analyze', help='figures, summary.json and a report from a recording (a rosbag2 bag)')
     a.add_argument('bag', help='recording of a run: its bag directory (OUT/<scenario>) or its .mcap file')
     a.add_argument('--out', help='output directory (default: the directory holding the bag directory, i.e. '
-                                 "the run's OUT; for a bare .mcap file, the file's directory)")
+                                 "the run's OUT; for a bare .mcap file, the file's directory); new or empty, or "
+                                 'holding an earlier analysis of the same recording, which is replaced')
     a.add_argument('--compare', nargs='+', action='extend', default=[], metavar='OTHER',
                    help='other recordings (bag directories or .mcap files) to compare with (e.g. output vs '
                         'state feedback)')
@@ -173,6 +227,9 @@ def main(argv=None) -> int:
         return args.func(args)
     except ScenarioError as exc:
         print(f'error: {exc.line()}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except OutDirError as exc:
+        print(f'error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

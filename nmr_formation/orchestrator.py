@@ -690,11 +690,29 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
 
 def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
         progress: bool = True, ready_timeout: float = READY_TIMEOUT, max_respawns: int = MAX_RESPAWNS,
-        compose: str = 'node') -> int:
-    """Run the scenario as ROS processes; exit code per the module docstring."""
+        compose: str = 'node', claim=None) -> int:
+    """Run the scenario as ROS processes; exit code per the module docstring.
+
+    `out_dir` is claimed first (nmr_formation.outdir: new or empty, locked for the run; OutDirError, before
+    anything starts, otherwise) unless the caller passes its `claim` of it."""
+    from . import outdir
     age0 = process_age()
+    held = claim if claim is not None else outdir.claim(out_dir, 'run', scenario.path)
+    with held:
+        try:
+            code = _run(scenario, Path(out_dir), domain_id, respawn, progress, ready_timeout, max_respawns,
+                        compose, age0)
+        except OSError as err:              # e.g. the disk filled up: one line, the run failed
+            print(f'error: {out_dir}: {err.strerror or err}' + (f' ({err.filename})' if err.filename else ''),
+                  flush=True)
+            code = 1
+        held.state = 'done' if code == 0 else 'failed'
+    return code
+
+
+def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_timeout, max_respawns,
+         compose, age0) -> int:
     t0 = time.monotonic()
-    out_dir = Path(out_dir)
 
     def log(line):
         print(line, flush=True)

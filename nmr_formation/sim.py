@@ -190,9 +190,14 @@ def _simulate_single(scn: Scenario) -> SimResult:
     return SimResult(rec.data['t'], rec.data, summary)
 
 
-def write_outputs(result: SimResult, out_dir) -> tuple[Path, Path]:
+def write_outputs(result: SimResult, out_dir, claimed: bool = False) -> tuple[Path, Path]:
+    """summary.json and timeseries.csv in out_dir, which is claimed (nmr_formation.outdir: new or empty,
+    else OutDirError) unless the caller holds its claim (`claimed`)."""
+    if not claimed:
+        from .outdir import claim
+        with claim(out_dir, 'sim', result.summary.get('scenario')):
+            return write_outputs(result, out_dir, claimed=True)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     summary_path, csv_path = out / 'summary.json', out / 'timeseries.csv'
     summary_path.write_text(json.dumps(result.summary, indent=2) + '\n')
     names = list(result.columns)
