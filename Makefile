@@ -1,6 +1,6 @@
 # nmr_formation: every target creates or refreshes the local virtual environment first.
 #   make demo   - the paper's V in lockstep simulation time and the fleet's V in wall time, state and
-#                 output feedback: recordings, summaries, reports
+#                 output feedback: recordings, summaries, reports, in a fresh $(OUT)/demo[-N] each time
 #   make test   - the whole test suite (what CI runs)
 #   make bench  - benchmarks that print the figures quoted in README.md
 VENV   ?= .venv
@@ -26,20 +26,24 @@ install: $(VENV)/.deps
 
 venv: install
 
+# Each `make demo` writes into a fresh directory, $(OUT)/demo, or $(OUT)/demo-2, -3, ... when that holds an
+# earlier demo (claimed atomically by nmr_formation.outdir, printed first): no demo output is ever replaced.
 DEMO := config/v_formation.yaml
 demo: install
-	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback state --out $(OUT)/sim_paper_state
-	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback output --out $(OUT)/sim_paper_output
+	@set -e; D=$$($(PY) -m nmr_formation.outdir new $(OUT)/demo); echo "make demo: writing to $$D"; set -x; \
+	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback state --out $$D/sim_paper_state; \
+	$(PY) -m nmr_formation.cli sim config/v_formation_paper.yaml --feedback output --out $$D/sim_paper_output; \
 	$(PY) -m nmr_formation.cli run config/v_formation_paper.yaml --clock lockstep --feedback state \
-		--out $(OUT)/paper_lockstep_state
+		--out $$D/paper_lockstep_state; \
 	$(PY) -m nmr_formation.cli run config/v_formation_paper.yaml --clock lockstep --feedback output \
-		--out $(OUT)/paper_lockstep_output
-	$(PY) -m nmr_formation.cli analyze $(OUT)/paper_lockstep_output/v_formation_paper \
-		--compare $(OUT)/paper_lockstep_state/v_formation_paper --out $(OUT)/paper_lockstep_compare
-	$(PY) -m nmr_formation.cli run $(DEMO) --feedback state --out $(OUT)/v_formation_state
-	$(PY) -m nmr_formation.cli run $(DEMO) --feedback output --out $(OUT)/v_formation_output
-	$(PY) -m nmr_formation.cli analyze $(OUT)/v_formation_output/v_formation \
-		--compare $(OUT)/v_formation_state/v_formation --out $(OUT)/v_formation_compare
+		--out $$D/paper_lockstep_output; \
+	$(PY) -m nmr_formation.cli analyze $$D/paper_lockstep_output/v_formation_paper \
+		--compare $$D/paper_lockstep_state/v_formation_paper --out $$D/paper_lockstep_compare; \
+	$(PY) -m nmr_formation.cli run $(DEMO) --feedback state --out $$D/v_formation_state; \
+	$(PY) -m nmr_formation.cli run $(DEMO) --feedback output --out $$D/v_formation_output; \
+	$(PY) -m nmr_formation.cli analyze $$D/v_formation_output/v_formation \
+		--compare $$D/v_formation_state/v_formation --out $$D/v_formation_compare; \
+	set +x; echo "make demo: results in $$D"
 
 test: install
 	$(PY) -m pytest -q -p no:cacheprovider
