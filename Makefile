@@ -51,8 +51,9 @@ test: install
 bench: install
 	$(PY) bench/bench_core.py
 	$(PY) bench/bench_executor.py
-	$(PY) bench/bench_stack.py --feedback both --duration 8
-	$(PY) bench/bench_timing.py out/bench_stack/state/v_formation out/bench_stack/output/v_formation
+	@set -e; B=$$($(PY) -m nmr_formation.outdir new $(OUT)/bench_stack); set -x; \
+	$(PY) bench/bench_stack.py --feedback both --duration 8 --out $$B; \
+	$(PY) bench/bench_timing.py $$B/state/v_formation $$B/output/v_formation
 	$(PY) bench/bench_analysis.py
 	$(PY) bench/profile_controller.py --feedback output --top 15
 	$(PY) bench/bench_agreement.py --scenario config/v_formation.yaml

@@ -32,6 +32,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from nmr_formation.outdir import claim_fresh  # noqa: E402
 
 PAPER = ROOT / 'config' / 'v_formation_paper.yaml'
 PING_RATE = 50.0
@@ -123,8 +124,9 @@ def run_once(scenario: Path, out: Path, feedback: str, duration: float, compose:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
     env.pop('ROS_DOMAIN_ID', None)
     env.update(env_extra or {})
-    out.mkdir(parents=True, exist_ok=True)
-    log = open(out / 'bench.log', 'w')
+    work = out.parent / f'{out.name}.bench'          # the run's own OUT must be new (nmr_formation.outdir)
+    work.mkdir(parents=True, exist_ok=True)
+    log = open(work / 'bench.log', 'w')
     proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(scenario), '--clock', 'lockstep',
                              '--feedback', feedback, '--duration', str(duration), '--compose', compose,
                              '--out', str(out), '--no-progress'], cwd=ROOT, env=env, stdout=log,
@@ -135,7 +137,7 @@ def run_once(scenario: Path, out: Path, feedback: str, duration: float, compose:
     loads = []
     try:
         while proc.poll() is None:
-            text = (out / 'bench.log').read_text()
+            text = (work / 'bench.log').read_text()
             kids = _children(proc.pid)
             if 'ready:' in text and at_ready is None:
                 at_ready = kids
@@ -144,7 +146,7 @@ def run_once(scenario: Path, out: Path, feedback: str, duration: float, compose:
                     benv = dict(env, ROS_DOMAIN_ID=domain, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
                                 FASTRTPS_DEFAULT_PROFILES_FILE=str(ROOT / 'nmr_formation' / 'fastdds_loopback.xml'))
                     pong = subprocess.Popen([sys.executable, __file__, '--pong'], env=benv)
-                    ping = subprocess.Popen([sys.executable, __file__, '--ping', str(out / 'rtt.json')], env=benv)
+                    ping = subprocess.Popen([sys.executable, __file__, '--ping', str(work / 'rtt.json')], env=benv)
             if at_ready is not None:
                 loads.append(float(loadavg()))
             if 'real-time factor' in text or 'FAILED' in text:
@@ -170,13 +172,13 @@ def run_once(scenario: Path, out: Path, feedback: str, duration: float, compose:
     for pid, (name, c) in (at_end or {}).items():
         c0 = (at_ready or {}).get(pid, (name, 0.0))[1]
         cpu[name] = cpu.get(name, 0.0) + (c - c0)
-    rtt = json.loads((out / 'rtt.json').read_text()) if (out / 'rtt.json').exists() else []
+    rtt = json.loads((work / 'rtt.json').read_text()) if (work / 'rtt.json').exists() else []
     rtt = sorted(rtt)
     return {'ok': info.get('ok'), 'ready_s': info.get('ready_s'), 'wall_s': info.get('wall_s'),
             'rtf': info.get('real_time_factor'), 'cpu_ms_per_step': {k: 1e3 * v / steps for k, v in cpu.items()},
             'rtt_ms': 1e3 * rtt[len(rtt) // 2] if rtt else None,
             'rtt_p90_ms': 1e3 * rtt[int(len(rtt) * 0.9)] if rtt else None, 'load': max(loads) if loads else None,
-            'bag': str(out / scenario.stem), 'log': (out / 'bench.log').read_text()}
+            'bag': str(out / scenario.stem), 'log': (work / 'bench.log').read_text()}
 
 
 def equality(bag: str, scenario: Path, feedback: str, duration: float) -> float:
@@ -228,7 +230,10 @@ def main() -> None:
         return pong_main()
     if args.ping:
         return ping_main(args.ping)
-    out = Path(args.out)
+    fresh = claim_fresh(args.out, 'bench', 'bench_lockstep.py')    # an earlier benchmark stays as it is
+    fresh.finish()
+    out = fresh.path
+    print(f'runs in {out}')
     if args.feedback:
         print(f'Part 1: {PAPER.name}, {args.duration:g} s of simulation time, recorded (load average now '
               f'{loadavg()})')

@@ -29,6 +29,7 @@ import math
 import os
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import defaultdict
@@ -42,6 +43,7 @@ sys.path.insert(0, str(ROOT))
 from nmr_formation.bag import bag_info, read_bag  # noqa: E402
 from nmr_formation.launch_plan import bag_path, plan  # noqa: E402
 from nmr_formation.orchestrator import child_env, pick_domain_id  # noqa: E402
+from nmr_formation.outdir import claim_fresh  # noqa: E402
 from nmr_formation.scenario import load_scenario  # noqa: E402
 
 SCENARIO = ROOT / 'config' / 'v_formation.yaml'
@@ -294,12 +296,13 @@ def losses(scn, bag, observer_stamps: dict, start_ns: int) -> tuple[list, list]:
 
 def bench(feedback: str, duration: float, out: Path, count: bool) -> dict:
     scn = load_scenario(SCENARIO).with_overrides(feedback=feedback, duration=duration)
-    out.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
     domain = pick_domain_id()
     env = child_env(domain)
-    specs = plan(scn, out)
+    with tempfile.TemporaryDirectory() as scratch:  # the run's own OUT must be new (nmr_formation.outdir)
+        specs = plan(scn, scratch)
     observer = None
-    me, rtt_file = str(Path(__file__).resolve()), out / 'ping_rtt.json'
+    me, rtt_file = str(Path(__file__).resolve()), out.parent / f'{out.name}_ping_rtt.json'
     pong = subprocess.Popen([sys.executable, me, '--pong'], env=env,
                             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ping = subprocess.Popen([sys.executable, me, '--ping', str(rtt_file)], env=env,
@@ -436,9 +439,15 @@ def main(argv=None) -> int:
         ping_main(args.ping)
         return 0
     modes = ['state', 'output'] if args.feedback == 'both' else [args.feedback]
+    root = Path(args.out)
+    if any((root / fb).exists() for fb in modes):      # an earlier benchmark: keep it, write beside it
+        fresh = claim_fresh(root, 'bench', 'bench_stack.py', what='--out')
+        fresh.finish()
+        root = fresh.path
+    print(f'runs in {root}')
     rc = 0
     for fb in modes:
-        r = bench(fb, args.duration, Path(args.out) / fb, not args.no_count)
+        r = bench(fb, args.duration, root / fb, not args.no_count)
         report(r)
         rc |= r['rc']
     return rc
