@@ -33,9 +33,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import textwrap
-from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any, Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -50,6 +49,8 @@ from rclpy.time import Duration, Time
 from std_msgs.msg import Header
 
 from nmr_formation.core.kinematics import Limits, integrate_held
+# the parameter specs are ROS-free (nmr-formation check validates a run's parameters against them)
+from nmr_formation.node_params import COMMON_PARAMS, POSE_TIMEOUT_PARAM, Param, pose_rate_param
 
 # -- QoS (docs/interfaces.md) --------------------------------------------------------------------------
 SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -88,50 +89,10 @@ class ConfigError(ValueError):
 
 # -- parameters --------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class Param:
-    """One parameter: name, default, description and constraints (the descriptor is built from them).
-
-    `dynamic`: writable while the node runs (`ros2 param set`), checked against the same constraints and
-    applied by the node (`ShellNode.prepare_parameters`); every other parameter is read-only, read once at
-    start-up (names, topics, rates, the structure of the node).
-    """
-    name: str
-    default: Any
-    description: str
-    type: Optional[int] = None          # ParameterType.PARAMETER_*; inferred from `default` when None
-    min: Optional[float] = None         # inclusive range for numbers
-    max: Optional[float] = None
-    choices: tuple = ()                 # allowed values of a string parameter
-    length: Optional[int] = None        # required length of an array parameter
-    dynamic: bool = False               # writable at run time (else read-only)
-
-    @property
-    def ptype(self) -> int:
-        return self.type if self.type is not None else _infer_type(self.default)
-
-
 TYPE_NAMES = {ParameterType.PARAMETER_BOOL: 'bool', ParameterType.PARAMETER_INTEGER: 'integer',
               ParameterType.PARAMETER_DOUBLE: 'double', ParameterType.PARAMETER_STRING: 'string',
               ParameterType.PARAMETER_DOUBLE_ARRAY: 'double[]', ParameterType.PARAMETER_STRING_ARRAY: 'string[]',
               ParameterType.PARAMETER_INTEGER_ARRAY: 'integer[]', ParameterType.PARAMETER_BOOL_ARRAY: 'bool[]'}
-
-
-def _infer_type(default) -> int:
-    if isinstance(default, bool):
-        return ParameterType.PARAMETER_BOOL
-    if isinstance(default, int):
-        return ParameterType.PARAMETER_INTEGER
-    if isinstance(default, float):
-        return ParameterType.PARAMETER_DOUBLE
-    if isinstance(default, str):
-        return ParameterType.PARAMETER_STRING
-    if isinstance(default, (list, tuple)) and default:
-        if all(isinstance(v, float) for v in default):
-            return ParameterType.PARAMETER_DOUBLE_ARRAY
-        if all(isinstance(v, str) for v in default):
-            return ParameterType.PARAMETER_STRING_ARRAY
-    raise TypeError(f'give an explicit type for a parameter with default {default!r}')
 
 
 def _constraints(spec: Param) -> list[str]:
@@ -312,15 +273,6 @@ def limits_from(v_max: float, w_max: float) -> Limits:
     return Limits(v_max if v_max > 0.0 else math.inf, w_max if w_max > 0.0 else math.inf)
 
 
-def rate_param(default: float = 100.0, what: str = 'control') -> Param:
-    return Param('rate', default, f'{what} rate [Hz]', min=0.1, max=10000.0)
-
-
-def limit_params() -> list[Param]:
-    return [Param('v_max', 0.0, 'linear speed limit |v| <= v_max [m/s]; 0.0 = unlimited', min=0.0, dynamic=True),
-            Param('w_max', 0.0, 'turn rate limit |w| <= w_max [rad/s]; 0.0 = unlimited', min=0.0, dynamic=True)]
-
-
 # -- small helpers -----------------------------------------------------------------------------------------
 
 def all_finite(*values) -> bool:
@@ -479,11 +431,6 @@ def twist_predictor(inp: 'Input', v: float, w: float):
 def sample_period_ns(rate: float) -> int:
     """The sample period 1/rate in whole ns (the grid of `measurement_time`)."""
     return int(round(1e9 / rate))
-
-
-def pose_rate_param() -> 'Param':
-    return Param('pose_rate', 0.0, "rate [Hz] of the sims' sample grid (their publish_rate): a Pose2D is "
-                 'dated by snapping its publication time down to it; 0.0 = use the publication time', min=0.0)
 
 
 class Input:
@@ -663,14 +610,6 @@ class StartGate:
 
 # -- the node base ----------------------------------------------------------------------------------------
 
-COMMON_PARAMS = [
-    Param('wait_for_start', False, 'hold still until /formation/start, and count time from its stamp'),
-    Param('robot', '', "robot name (default: the node's namespace without '/')"),
-    Param('lockstep', False, 'step in simulation time on /clock, one sample per step (use with use_sim_time; '
-          'docs/interfaces.md, lockstep)'),
-]
-
-
 MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher
 UNMATCHED_KEY = 'unmatched_inputs'
 
@@ -808,10 +747,6 @@ def subscribe_with_info(node: Node, msg_type, topic: str, callback: Callable, qo
     sub = node.create_subscription(msg_type, topic, deliver, qos, **kwargs)
     sub._callback_type = Subscription.CallbackType.WithMessageInfo
     return sub
-
-
-POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.35, 'the pose is stale when older than this [s]: publish '
-                           'v = w = 0', min=1e-3, dynamic=True)
 
 
 class SingleRobotNode(ShellNode):

@@ -47,53 +47,19 @@ from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.time import Time
 
-from nmr_formation.core.formation import LAWS, FormationController, FormationGains, Geometry, check_gains
+from nmr_formation.core.formation import FormationController, FormationGains, Geometry, check_gains
 from nmr_formation.nodes.common import (ERROR, OK, RESET_AFTER_STOP, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD,
-                                        CommandHistory, ConfigError, Input, Param, ShellNode, advance_pose,
-                                        all_finite, is_finite_odom, limit_params, limits_from, pose_from_odom,
-                                        pose_rate_param, rate_param, seconds, subscribe_with_info,
-                                        twist_predictor)
+                                        CommandHistory, ConfigError, Input, ShellNode, advance_pose,
+                                        all_finite, is_finite_odom, limits_from, pose_from_odom, seconds,
+                                        subscribe_with_info, twist_predictor)
 from nmr_formation.nodes.lockstep_nodes import ControllerLockstep
 from nmr_formation.nodes.process import run_node
 
-FEEDBACKS = ('state', 'output')
-OBSERVER_TYPES = ('extended', 'parent_velocity')
-_D = FormationGains()
 MISDATED_WARMUP = 1.0     # s after the start before parent poses are checked against the estimate
 ALIGN_DT = 0.001          # s, RK4 step when advancing an odom pose from its stamp to the control instant
 
 
-def geometry_params() -> list[Param]:
-    return [
-        Param('parent', '', 'name of the parent robot (for messages; the orchestrator remaps parent/*)'),
-        Param('separation', 1.0, 'desired separation L^d from the parent [m]', min=1e-6),
-        Param('bearing', math.radians(240.0), 'desired bearing psi^d, counter-clockwise from the '
-              "parent's heading [rad]"),
-        Param('offset', 0.6, 'offset d of the controlled point ahead of the axle [m]', min=1e-6),
-    ]
-
-
-PARAMS = [
-    *geometry_params(),
-    Param('law', 'ism', 'formation law', choices=LAWS),
-    Param('k', [float(v) for v in _D.k], 'K = diag(k1, k2) [1/s], both > 0', length=2, dynamic=True),
-    Param('switching_gain', _D.a, 'switching gain a [m/s], > sup |eta|', min=0.0, dynamic=True),
-    Param('boundary_layer', _D.boundary_layer, 'boundary layer eps [m]', min=1e-9, dynamic=True),
-    Param('reaching_gain', _D.reaching, 'reaching gain q [1/s]; 0 = the paper\'s law', min=0.0, dynamic=True),
-    Param('damping', _D.damping, 'delta [m] of the damped inverse of G', min=0.0, dynamic=True),
-    Param('anti_windup_tau', _D.anti_windup_tau, 'anti-windup time constant [s]', min=1e-9, dynamic=True),
-    Param('desai_k', [float(v) for v in _D.desai_k], '(k_L, k_psi) of the desai baseline [1/s], both > 0',
-          length=2, dynamic=True),
-    rate_param(100.0),
-    Param('feedback', 'state', 'state: odom of both robots; output: poses and the observer estimate',
-          choices=FEEDBACKS),
-    Param('observer_type', 'extended', 'observer whose estimate is used in output feedback',
-          choices=OBSERVER_TYPES),
-    *limit_params(),
-    pose_rate_param(),
-    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3,
-          dynamic=True),
-]
+from nmr_formation.node_params import FORMATION_CONTROLLER as PARAMS  # noqa: E402  ROS-free, read by check
 
 
 def gains_from(p) -> FormationGains:

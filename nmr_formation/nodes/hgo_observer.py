@@ -28,44 +28,21 @@ Writable while running: `epsilon` (the estimate is kept, the discretisation redo
 """
 from __future__ import annotations
 
-from types import SimpleNamespace
 
 from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
 from rclpy.time import Duration
 
 from nmr_formation.core.formation import Geometry, input_term, offset_point_error
-from nmr_formation.core.kinematics import Limits
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
 from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD, CommandHistory,
-                                        Input, Param, ShellNode, is_finite_twist, measurement_time,
-                                        pose_rate_param, rate_param, seconds, subscribe_with_info,
-                                        twist_predictor)
+                                        Input, ShellNode, is_finite_twist, measurement_time, seconds,
+                                        subscribe_with_info, twist_predictor)
 from nmr_formation.nodes.lockstep_nodes import ObserverLockstep
 from nmr_formation.nodes.process import run_node
-from nmr_formation.nodes.formation_controller import OBSERVER_TYPES, geometry_params
-from nmr_formation.sim import observer_bounds
 
 WARMUP_SAMPLES = 100     # parent poses before the misdating check (about 1 s: the estimate has converged)
 
-# the reference's bounds for a scenario without limits and without observer.estimate_bound
-V_BOUND, W_BOUND, SIGMA_BOUND = observer_bounds(SimpleNamespace(limits=Limits(), observer_bound=None))
-
-PARAMS = [
-    *geometry_params(),
-    Param('observer_type', 'extended', 'extended: lumped term of the error (HGO-B); parent_velocity: the '
-          "parent's v, w (HGO-A)", choices=OBSERVER_TYPES),
-    Param('epsilon', 0.01, 'observer time scale eps [s] (poles at -1/eps)', min=1e-6, dynamic=True),
-    rate_param(100.0, 'observer'),
-    Param('v_bound', V_BOUND, 'saturation of v_i^ [m/s] (nmr_formation.sim.observer_bounds)', min=1e-9,
-          dynamic=True),
-    Param('w_bound', W_BOUND, 'saturation of w_i^ [rad/s] (nmr_formation.sim.observer_bounds)', min=1e-9,
-          dynamic=True),
-    Param('sigma_bound', SIGMA_BOUND, 'saturation of sigma^ [m/s] (nmr_formation.sim.observer_bounds)',
-          min=1e-9, dynamic=True),
-    pose_rate_param(),
-    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: stop publishing estimates',
-          min=1e-3, dynamic=True),
-]
+from nmr_formation.node_params import HGO_OBSERVER as PARAMS  # noqa: E402  ROS-free, read by check too
 
 
 class HgoObserverNode(ObserverLockstep, ShellNode):

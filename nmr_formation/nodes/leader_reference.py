@@ -11,19 +11,13 @@ import json
 
 from geometry_msgs.msg import Twist, TwistStamped
 
-from nmr_formation.core.trajectories import TRAJECTORIES, make_trajectory
-from nmr_formation.nodes.common import (OK, PUBLISHER_QOS, ConfigError, Param, ShellNode,
-                                        limit_params, limits_from, rate_param)
+from nmr_formation.core.trajectories import make_trajectory
+from nmr_formation.nodes.common import (OK, PUBLISHER_QOS, ConfigError, ShellNode,
+                                        limits_from)
 from nmr_formation.nodes.lockstep_nodes import ReferenceLockstep
 from nmr_formation.nodes.process import run_node
 
-PARAMS = [
-    Param('trajectory', 'paper_sine', 'reference trajectory', choices=tuple(TRAJECTORIES)),
-    Param('trajectory_params', '{}', "JSON object of the trajectory's parameters, e.g. "
-          '{"v": 1.0, "w": 0.5} for circle'),
-    rate_param(100.0, 'publish'),
-    *limit_params(),
-]
+from nmr_formation.node_params import LEADER_REFERENCE as PARAMS  # ROS-free, read by nmr-formation check too
 
 
 def build_trajectory(kind: str, params_json: str):

@@ -28,7 +28,7 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
 from nmr_formation.lockstep import STATUS_TOPIC, StepBarrier, header_stamp_ns, period_ns, stamp_ns, step_of
-from nmr_formation.nodes.common import ERROR, OK, SENSOR_QOS, Param, ShellNode, steady_clock
+from nmr_formation.nodes.common import ERROR, OK, SENSOR_QOS, ShellNode, steady_clock
 from nmr_formation.nodes.process import run_node
 
 PROGRESS_EVERY = 100           # samples between `running` reports
@@ -39,16 +39,8 @@ STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=R
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
 
-PARAMS = [
-    Param('robots', [''], 'namespaces of the sims whose cmd_vel_out acknowledges a sample', type=None),
-    Param('rate', 100.0, 'sample rate [Hz]: t_k = k / rate', min=1e-3),
-    Param('steps', 1, 'samples to run (k = 0 .. steps - 1)', min=1),
-    Param('stall_timeout', 1.0, 'report a stall after this long [s, wall] without a completed sample', min=0.01),
-    Param('resend', 0.1, 'publish the current /clock again after this long [s, wall] without progress',
-          min=0.001),
-    Param('recorder_lag', 0, 'hold the clock while the recorder (its /formation/recorded reports) is more than '
-          'this many samples behind; 0 = do not wait for a recorder', min=0),
-]
+from nmr_formation.node_params import LOCKSTEP_CLOCK as PARAMS  # ROS-free, read by nmr-formation check too
+
 
 
 class LockstepClock(ShellNode):

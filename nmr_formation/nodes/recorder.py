@@ -32,16 +32,15 @@ import time
 
 import rclpy
 import rclpy.logging
-from rcl_interfaces.msg import ParameterType
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
-from nmr_formation.bag import (DEFAULT_EXCLUDE, BagError, BagWriter, load_message_class, qos_profiles_yaml,
+from nmr_formation.bag import (BagError, BagWriter, load_message_class, qos_profiles_yaml,
                                storage_path)
-from nmr_formation.nodes.common import Param, declare_parameters, steady_clock, subscribe_with_info
+from nmr_formation.nodes.common import declare_parameters, steady_clock, subscribe_with_info
 
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
@@ -50,14 +49,8 @@ LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
 RECORDED_TOPIC = '/formation/recorded'  # with use_sim_time: the last /clock written (std_msgs/Header)
 PROGRESS_EVERY = 20  # /clock messages between two reports on RECORDED_TOPIC
 
-# All read-only: what is recorded where is fixed for the recording.
-PARAMS = [
-    Param('output', '', 'the bag directory to write; empty = rosbag2_<date>-<time> here'),
-    # unset (the empty default) = record all topics
-    Param('topics', [], 'topics to record; empty or unset = all', type=ParameterType.PARAMETER_STRING_ARRAY),
-    Param('exclude', DEFAULT_EXCLUDE, "regex of topics not to record (searched in the name); '' = none"),
-    Param('include_hidden', False, 'also record hidden topics'),
-]
+from nmr_formation.node_params import RECORDER as PARAMS  # ROS-free, read by nmr-formation check too
+
 
 
 def default_output() -> str:

@@ -44,8 +44,8 @@ from rclpy.time import Duration, Time
 
 from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
                                            wrap)
-from nmr_formation.nodes.common import (COMMAND_QOS, OK, PUBLISHER_QOS, WARN, ConfigError, Param, ShellNode,
-                                        is_finite_twist, limit_params, limits_from, quaternion_from_yaw,
+from nmr_formation.nodes.common import (COMMAND_QOS, OK, PUBLISHER_QOS, WARN, ConfigError, ShellNode,
+                                        is_finite_twist, limits_from, quaternion_from_yaw,
                                         sample_period_ns)
 from nmr_formation.nodes.lockstep_nodes import SimLockstep
 from nmr_formation.nodes.process import run_node
@@ -54,18 +54,7 @@ MAX_STEPS_PER_CALL = 20000  # plant steps integrated per integrate_held call (bo
 PHASE_TOLERANCE = 0.25     # of a period: a publish tick later than this after its t_k is late ...
 PHASE_PATIENCE = 10        # ... and this many late ticks in a row re-align the timer
 
-PARAMS = [
-    Param('initial_pose', [0.0, 0.0, 0.0], 'initial pose [x m, y m, theta rad]', length=3),
-    Param('plant_dt', 0.001, 'plant integration step [s] (RK4)', min=1e-6, max=1.0),
-    Param('publish_rate', 100.0, 'rate of pose and odom [Hz]', min=0.1, max=10000.0),
-    *limit_params(),
-    Param('disturbance', 'none', 'slip disturbance acting on this robot', choices=tuple(DISTURBANCES)),
-    Param('noise_position_std', 0.0, 'std of the noise on the published pose position [m]', min=0.0),
-    Param('noise_heading_std', 0.0, 'std of the noise on the published pose heading [rad]', min=0.0),
-    Param('noise_seed', 0, 'seed of the measurement noise', min=0, max=2**31 - 1),
-    Param('cmd_timeout', 0.35, 'stop (hold v = w = 0) when no cmd_vel arrives within this [s]',
-          min=1e-3, dynamic=True),
-]
+from nmr_formation.node_params import ROBOT_SIM as PARAMS  # ROS-free, read by nmr-formation check too
 
 
 class RobotSim(SimLockstep, ShellNode):

@@ -13,21 +13,13 @@ from geometry_msgs.msg import Vector3Stamped
 
 from nmr_formation.core.kinematics import wrap
 from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains, check_gains
-from nmr_formation.nodes.common import (RESET_AFTER_STOP, PUBLISHER_QOS, ConfigError, Param, SingleRobotNode,
-                                        all_finite, limit_params, limits_from, rate_param)
+from nmr_formation.nodes.common import (RESET_AFTER_STOP, PUBLISHER_QOS, ConfigError, SingleRobotNode,
+                                        all_finite, limits_from)
 from nmr_formation.nodes.process import run_node
 
-_D = StabilizerGains()
 
-PARAMS = [
-    Param('k0', _D.k0, 'heading rate gain k0 [1/s]', min=1e-9, dynamic=True),
-    Param('eps0', _D.eps0, 'heading saturation eps0 [rad]: |w| <= k0 eps0', min=1e-9, dynamic=True),
-    Param('lam', _D.lam, 'sliding-surface slope lambda [1/s], > k0', min=1e-9, dynamic=True),
-    Param('a', _D.a, 'switching gain a [m/s]', min=1e-9, dynamic=True),
-    Param('phi', _D.phi, 'boundary layer phi [m]', min=1e-9, dynamic=True),
-    rate_param(100.0),
-    *limit_params(),
-]
+from nmr_formation.node_params import STABILIZER as PARAMS  # ROS-free, read by nmr-formation check too
+
 
 
 def gains_from(p) -> StabilizerGains:

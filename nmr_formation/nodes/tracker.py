@@ -16,27 +16,14 @@ from geometry_msgs.msg import Pose2D, Vector3Stamped
 
 from nmr_formation.core.kinematics import integrate_held, wrap
 from nmr_formation.core.tracking import SlidingModeTracker, TrackerGains
-from nmr_formation.core.trajectories import TRAJECTORIES
-from nmr_formation.nodes.common import (PUBLISHER_QOS, Param, SingleRobotNode, all_finite, limit_params,
-                                        limits_from, rate_param)
+from nmr_formation.nodes.common import (PUBLISHER_QOS, SingleRobotNode, all_finite, limits_from)
 from nmr_formation.nodes.process import run_node
 from nmr_formation.nodes.leader_reference import build_trajectory
 
 REFERENCE_DT = 0.001      # s, RK4 step of the reference unicycle (the plant's default step)
-_D = TrackerGains()
 
-PARAMS = [
-    Param('k1', _D.k1, 'gain K1 of s1 = e_x', min=1e-9, dynamic=True),
-    Param('k2', _D.k2, 'gain K2 of s2 = e_theta + atan(v_r e_y)', min=1e-9, dynamic=True),
-    Param('phi', _D.phi, 'boundary layer phi', min=1e-9, dynamic=True),
-    Param('d_min', _D.d_min, 'divide by D = 1 - b_y e_x only while D >= d_min', min=1e-9, dynamic=True),
-    rate_param(100.0),
-    Param('reference_pose', [0.0, 0.0, 0.0], 'initial pose of the reference unicycle [x m, y m, theta rad]',
-          length=3),
-    Param('trajectory', 'circle', 'trajectory of the reference unicycle', choices=tuple(TRAJECTORIES)),
-    Param('trajectory_params', '{}', "JSON object of the trajectory's parameters"),
-    *limit_params(),
-]
+from nmr_formation.node_params import TRACKER as PARAMS  # ROS-free, read by nmr-formation check too
+
 
 
 def gains_from(p) -> TrackerGains:

@@ -1,0 +1,309 @@
+"""The nodes' parameters, ROS-free: each executable's `Param` specs (name, default, range, choices, length).
+
+One definition for two users: the nodes declare these specs (`nodes/common.py` builds the descriptors rclpy
+enforces from them), and `nmr-formation check` (`preflight`) checks every parameter a run would give a node
+against the same specs before anything starts, so that a scenario which passes `check` is one the nodes
+accept.  Nothing here imports rclpy; the type codes are rcl_interfaces' ParameterType values (a test checks
+them).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Optional
+
+from .core.formation import LAWS, FormationGains
+from .core.kinematics import DISTURBANCES
+from .core.stabilization import StabilizerGains
+from .core.tracking import TrackerGains
+from .core.trajectories import TRAJECTORIES
+
+# rcl_interfaces/msg/ParameterType
+PARAMETER_BOOL, PARAMETER_INTEGER, PARAMETER_DOUBLE, PARAMETER_STRING = 1, 2, 3, 4
+PARAMETER_BOOL_ARRAY, PARAMETER_INTEGER_ARRAY, PARAMETER_DOUBLE_ARRAY, PARAMETER_STRING_ARRAY = 6, 7, 8, 9
+INT64_MIN, INT64_MAX = -2**63, 2**63 - 1
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: name, default, description and constraints (the descriptor is built from them).
+
+    `dynamic`: writable while the node runs (`ros2 param set`), checked against the same constraints and
+    applied by the node (`ShellNode.prepare_parameters`); every other parameter is read-only, read once at
+    start-up (names, topics, rates, the structure of the node).
+    """
+    name: str
+    default: Any
+    description: str
+    type: Optional[int] = None          # ParameterType.PARAMETER_*; inferred from `default` when None
+    min: Optional[float] = None         # inclusive range for numbers
+    max: Optional[float] = None
+    choices: tuple = ()                 # allowed values of a string parameter
+    length: Optional[int] = None        # required length of an array parameter
+    dynamic: bool = False               # writable at run time (else read-only)
+
+    @property
+    def ptype(self) -> int:
+        return self.type if self.type is not None else _infer_type(self.default)
+
+
+def _infer_type(default) -> int:
+    if isinstance(default, bool):
+        return PARAMETER_BOOL
+    if isinstance(default, int):
+        return PARAMETER_INTEGER
+    if isinstance(default, float):
+        return PARAMETER_DOUBLE
+    if isinstance(default, str):
+        return PARAMETER_STRING
+    if isinstance(default, (list, tuple)) and default:
+        if all(isinstance(v, float) for v in default):
+            return PARAMETER_DOUBLE_ARRAY
+        if all(isinstance(v, str) for v in default):
+            return PARAMETER_STRING_ARRAY
+    raise TypeError(f'give an explicit type for a parameter with default {default!r}')
+
+
+# -- the specs ---------------------------------------------------------------------------------------------
+
+def rate_param(default: float = 100.0, what: str = 'control') -> Param:
+    return Param('rate', default, f'{what} rate [Hz]', min=0.1, max=10000.0)
+
+
+def limit_params() -> list[Param]:
+    return [Param('v_max', 0.0, 'linear speed limit |v| <= v_max [m/s]; 0.0 = unlimited', min=0.0, dynamic=True),
+            Param('w_max', 0.0, 'turn rate limit |w| <= w_max [rad/s]; 0.0 = unlimited', min=0.0, dynamic=True)]
+
+
+def pose_rate_param() -> Param:
+    return Param('pose_rate', 0.0, "rate [Hz] of the sims' sample grid (their publish_rate): a Pose2D is "
+                 'dated by snapping its publication time down to it; 0.0 = use the publication time', min=0.0)
+
+
+COMMON_PARAMS = [
+    Param('wait_for_start', False, 'hold still until /formation/start, and count time from its stamp'),
+    Param('robot', '', "robot name (default: the node's namespace without '/')"),
+    Param('lockstep', False, 'step in simulation time on /clock, one sample per step (use with use_sim_time; '
+          'docs/interfaces.md, lockstep)'),
+]
+
+POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.35, 'the pose is stale when older than this [s]: publish '
+                           'v = w = 0', min=1e-3, dynamic=True)
+
+ROBOT_SIM = [
+    Param('initial_pose', [0.0, 0.0, 0.0], 'initial pose [x m, y m, theta rad]', length=3),
+    Param('plant_dt', 0.001, 'plant integration step [s] (RK4)', min=1e-6, max=1.0),
+    Param('publish_rate', 100.0, 'rate of pose and odom [Hz]', min=0.1, max=10000.0),
+    *limit_params(),
+    Param('disturbance', 'none', 'slip disturbance acting on this robot', choices=tuple(DISTURBANCES)),
+    Param('noise_position_std', 0.0, 'std of the noise on the published pose position [m]', min=0.0),
+    Param('noise_heading_std', 0.0, 'std of the noise on the published pose heading [rad]', min=0.0),
+    Param('noise_seed', 0, 'seed of the measurement noise', min=0, max=2**31 - 1),
+    Param('cmd_timeout', 0.35, 'stop (hold v = w = 0) when no cmd_vel arrives within this [s]',
+          min=1e-3, dynamic=True),
+]
+
+LEADER_REFERENCE = [
+    Param('trajectory', 'paper_sine', 'reference trajectory', choices=tuple(TRAJECTORIES)),
+    Param('trajectory_params', '{}', "JSON object of the trajectory's parameters, e.g. "
+          '{"v": 1.0, "w": 0.5} for circle'),
+    rate_param(100.0, 'publish'),
+    *limit_params(),
+]
+
+FEEDBACKS = ('state', 'output')
+OBSERVER_TYPES = ('extended', 'parent_velocity')
+_FG = FormationGains()
+
+
+def geometry_params() -> list[Param]:
+    return [
+        Param('parent', '', 'name of the parent robot (for messages; the orchestrator remaps parent/*)'),
+        Param('separation', 1.0, 'desired separation L^d from the parent [m]', min=1e-6),
+        Param('bearing', math.radians(240.0), 'desired bearing psi^d, counter-clockwise from the '
+              "parent's heading [rad]"),
+        Param('offset', 0.6, 'offset d of the controlled point ahead of the axle [m]', min=1e-6),
+    ]
+
+
+FORMATION_CONTROLLER = [
+    *geometry_params(),
+    Param('law', 'ism', 'formation law', choices=LAWS),
+    Param('k', [float(v) for v in _FG.k], 'K = diag(k1, k2) [1/s], both > 0', length=2, dynamic=True),
+    Param('switching_gain', _FG.a, 'switching gain a [m/s], > sup |eta|', min=0.0, dynamic=True),
+    Param('boundary_layer', _FG.boundary_layer, 'boundary layer eps [m]', min=1e-9, dynamic=True),
+    Param('reaching_gain', _FG.reaching, 'reaching gain q [1/s]; 0 = the paper\'s law', min=0.0, dynamic=True),
+    Param('damping', _FG.damping, 'delta [m] of the damped inverse of G', min=0.0, dynamic=True),
+    Param('anti_windup_tau', _FG.anti_windup_tau, 'anti-windup time constant [s]', min=1e-9, dynamic=True),
+    Param('desai_k', [float(v) for v in _FG.desai_k], '(k_L, k_psi) of the desai baseline [1/s], both > 0',
+          length=2, dynamic=True),
+    rate_param(100.0),
+    Param('feedback', 'state', 'state: odom of both robots; output: poses and the observer estimate',
+          choices=FEEDBACKS),
+    Param('observer_type', 'extended', 'observer whose estimate is used in output feedback',
+          choices=OBSERVER_TYPES),
+    *limit_params(),
+    pose_rate_param(),
+    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3,
+          dynamic=True),
+]
+
+
+def _observer_defaults() -> tuple[float, float, float]:
+    """The reference's bounds for a scenario without limits and without observer.estimate_bound."""
+    from types import SimpleNamespace
+    from .core.kinematics import Limits
+    from .sim import observer_bounds
+    return observer_bounds(SimpleNamespace(limits=Limits(), observer_bound=None))
+
+
+V_BOUND, W_BOUND, SIGMA_BOUND = _observer_defaults()
+
+HGO_OBSERVER = [
+    *geometry_params(),
+    Param('observer_type', 'extended', 'extended: lumped term of the error (HGO-B); parent_velocity: the '
+          "parent's v, w (HGO-A)", choices=OBSERVER_TYPES),
+    Param('epsilon', 0.01, 'observer time scale eps [s] (poles at -1/eps)', min=1e-6, dynamic=True),
+    rate_param(100.0, 'observer'),
+    Param('v_bound', V_BOUND, 'saturation of v_i^ [m/s] (nmr_formation.sim.observer_bounds)', min=1e-9,
+          dynamic=True),
+    Param('w_bound', W_BOUND, 'saturation of w_i^ [rad/s] (nmr_formation.sim.observer_bounds)', min=1e-9,
+          dynamic=True),
+    Param('sigma_bound', SIGMA_BOUND, 'saturation of sigma^ [m/s] (nmr_formation.sim.observer_bounds)',
+          min=1e-9, dynamic=True),
+    pose_rate_param(),
+    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: stop publishing estimates',
+          min=1e-3, dynamic=True),
+]
+
+_SG = StabilizerGains()
+STABILIZER = [
+    Param('k0', _SG.k0, 'heading rate gain k0 [1/s]', min=1e-9, dynamic=True),
+    Param('eps0', _SG.eps0, 'heading saturation eps0 [rad]: |w| <= k0 eps0', min=1e-9, dynamic=True),
+    Param('lam', _SG.lam, 'sliding-surface slope lambda [1/s], > k0', min=1e-9, dynamic=True),
+    Param('a', _SG.a, 'switching gain a [m/s]', min=1e-9, dynamic=True),
+    Param('phi', _SG.phi, 'boundary layer phi [m]', min=1e-9, dynamic=True),
+    rate_param(100.0),
+    *limit_params(),
+]
+
+_TG = TrackerGains()
+TRACKER = [
+    Param('k1', _TG.k1, 'gain K1 of s1 = e_x', min=1e-9, dynamic=True),
+    Param('k2', _TG.k2, 'gain K2 of s2 = e_theta + atan(v_r e_y)', min=1e-9, dynamic=True),
+    Param('phi', _TG.phi, 'boundary layer phi', min=1e-9, dynamic=True),
+    Param('d_min', _TG.d_min, 'divide by D = 1 - b_y e_x only while D >= d_min', min=1e-9, dynamic=True),
+    rate_param(100.0),
+    Param('reference_pose', [0.0, 0.0, 0.0], 'initial pose of the reference unicycle [x m, y m, theta rad]',
+          length=3),
+    Param('trajectory', 'circle', 'trajectory of the reference unicycle', choices=tuple(TRAJECTORIES)),
+    Param('trajectory_params', '{}', "JSON object of the trajectory's parameters"),
+    *limit_params(),
+]
+
+
+def _recorder() -> list[Param]:
+    from .bag import DEFAULT_EXCLUDE
+    # All read-only: what is recorded where is fixed for the recording.
+    return [
+        Param('output', '', 'the bag directory to write; empty = rosbag2_<date>-<time> here'),
+        # unset (the empty default) = record all topics
+        Param('topics', [], 'topics to record; empty or unset = all', type=PARAMETER_STRING_ARRAY),
+        Param('exclude', DEFAULT_EXCLUDE, "regex of topics not to record (searched in the name); '' = none"),
+        Param('include_hidden', False, 'also record hidden topics'),
+    ]
+
+
+RECORDER = _recorder()
+
+LOCKSTEP_CLOCK = [
+    Param('robots', [''], 'namespaces of the sims whose cmd_vel_out acknowledges a sample', type=None),
+    Param('rate', 100.0, 'sample rate [Hz]: t_k = k / rate', min=1e-3),
+    Param('steps', 1, 'samples to run (k = 0 .. steps - 1)', min=1),
+    Param('stall_timeout', 1.0, 'report a stall after this long [s, wall] without a completed sample', min=0.01),
+    Param('resend', 0.1, 'publish the current /clock again after this long [s, wall] without progress',
+          min=0.001),
+    Param('recorder_lag', 0, 'hold the clock while the recorder (its /formation/recorded reports) is more than '
+          'this many samples behind; 0 = do not wait for a recorder', min=0),
+]
+
+# executable -> (its own specs, declared after COMMON_PARAMS?, extra single-robot specs?)
+_OWN = {'robot_sim': ROBOT_SIM, 'leader_reference': LEADER_REFERENCE, 'formation_controller': FORMATION_CONTROLLER,
+        'hgo_observer': HGO_OBSERVER, 'stabilizer': STABILIZER, 'tracker': TRACKER, 'recorder': RECORDER,
+        'lockstep_clock': LOCKSTEP_CLOCK}
+SINGLE_ROBOT = ('stabilizer', 'tracker')
+
+
+def specs(executable: str) -> list[Param]:
+    """Every parameter `executable` declares, in order (what `<executable> --help` lists)."""
+    own = _OWN[executable]
+    if executable == 'recorder':
+        return list(own)
+    extra = [POSE_TIMEOUT_PARAM, pose_rate_param()] if executable in SINGLE_ROBOT else []
+    return [*COMMON_PARAMS, *own, *extra]
+
+
+# -- checking values against the specs (what rclpy's descriptor and nodes/common.check_value enforce) -----------
+
+RCLPY_OWN = {'use_sim_time': PARAMETER_BOOL}     # declared by rclpy itself
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def violation(spec: Param, value) -> str | None:
+    """Why a node would refuse `value` for `spec` (type, range, choices, length, finiteness), or None."""
+    ptype = spec.ptype
+    if ptype == PARAMETER_BOOL:
+        return None if isinstance(value, bool) else 'must be true or false'
+    if ptype == PARAMETER_STRING:
+        if not isinstance(value, str):
+            return 'must be a string'
+        if spec.choices and value not in spec.choices:
+            return f"must be one of {', '.join(spec.choices)}"
+        return None
+    if ptype in (PARAMETER_DOUBLE_ARRAY, PARAMETER_STRING_ARRAY, PARAMETER_INTEGER_ARRAY, PARAMETER_BOOL_ARRAY):
+        if not isinstance(value, (list, tuple)):
+            return 'must be a list'
+        if spec.length is not None and len(value) != spec.length:
+            return f'needs exactly {spec.length} values'
+        if ptype == PARAMETER_DOUBLE_ARRAY and not all(_is_number(v) and math.isfinite(v) for v in value):
+            return 'values must be finite numbers'
+        return None
+    if ptype == PARAMETER_INTEGER:
+        if not isinstance(value, int) or isinstance(value, bool):
+            return 'must be an integer'
+        if not INT64_MIN <= value <= INT64_MAX:
+            return 'must fit a 64-bit integer'
+    elif ptype == PARAMETER_DOUBLE:
+        if not _is_number(value):
+            return 'must be a number'
+        if not math.isfinite(float(value)):
+            return 'must be finite'
+    if (spec.min is not None and value < spec.min) or (spec.max is not None and value > spec.max):
+        if spec.min is not None and spec.max is not None:
+            return f'must be in [{_bound(spec.min)}, {_bound(spec.max)}]'
+        return f'must be >= {_bound(spec.min)}' if spec.min is not None else f'must be <= {_bound(spec.max)}'
+    return None
+
+
+def _bound(x) -> str:
+    return str(x) if isinstance(x, int) else f'{x:g}'
+
+
+def check_parameters(executable: str, parameters: dict) -> list[tuple[str, str]]:
+    """(name, why) for every parameter in `parameters` that the node `executable` would refuse."""
+    by_name = {s.name: s for s in specs(executable)}
+    problems = []
+    for name, value in parameters.items():
+        if name in RCLPY_OWN:
+            continue
+        spec = by_name.get(name)
+        if spec is None:
+            problems.append((name, f'is not a parameter of {executable}'))
+            continue
+        why = violation(spec, value)
+        if why:
+            problems.append((name, why))
+    return problems
