@@ -36,26 +36,31 @@ class FormationGraph:
                                  f"{', '.join(sorted(known))})")
             if parent == child:
                 raise GraphError(f'followers[{i}].parent', f"'{child}' cannot be its own parent")
+        rooted = {self.leader}                 # robots known to reach the leader: each walk is O(new robots)
         for i, child in enumerate(self.parents):
-            seen = [child]
+            path, on_path = [], set()
             node = child
-            while node != self.leader:
+            while node not in rooted:
+                if node in on_path:
+                    loop = path[path.index(node):] + [node]
+                    raise GraphError(f'followers[{i}].parent', f"cycle in the digraph: {' -> '.join(loop)}; "
+                                     'every follower must reach the leader')
+                path.append(node)
+                on_path.add(node)
                 node = self.parents[node]
-                if node in seen:
-                    cycle = ' -> '.join(seen[seen.index(node):] + [node])
-                    raise GraphError(f'followers[{i}].parent', f'cycle in the digraph: {cycle}; every '
-                                     'follower must reach the leader')
-                seen.append(node)
+            rooted.update(path)
 
     def _topological_order(self) -> list[str]:
         """Followers ordered parents first (breadth-first from the leader)."""
+        kids: dict[str, list[str]] = {}
+        for c, q in self.parents.items():
+            kids.setdefault(q, []).append(c)
         order, frontier = [], [self.leader]
         while frontier:
             nxt = []
             for p in frontier:
-                kids = [c for c, q in self.parents.items() if q == p]
-                order.extend(kids)
-                nxt.extend(kids)
+                order.extend(kids.get(p, []))
+                nxt.extend(kids.get(p, []))
             frontier = nxt
         return order
 
