@@ -20,6 +20,8 @@ from .core.kinematics import Limits, steps_per_period
 from .core.stabilization import StabilizerGains
 from .core.tracking import TrackerGains
 from .core.trajectories import TRAJECTORIES
+from . import limits as bounds
+from .limits import one_line, short
 
 ROS_NAME = re.compile(r'^[A-Za-z][A-Za-z0-9_]*$')
 
@@ -33,7 +35,7 @@ class ScenarioError(ValueError):
 
     def line(self) -> str:
         where = f'{self.path}: ' if self.path else ''
-        return f'{where}{self.field}: {self.message}' if self.field else f'{where}{self.message}'
+        return one_line(f'{where}{self.field}: {self.message}' if self.field else f'{where}{self.message}')
 
 
 # -- the schema --------------------------------------------------------------------------------------------
@@ -73,9 +75,9 @@ TRAJECTORY_KEYS = {'paper_sine': ['literal', 'v_amplitude'], 'circle': ['v', 'w'
 
 
 def _did_you_mean(key: str, allowed) -> str:
-    close = difflib.get_close_matches(str(key), list(allowed), n=1, cutoff=0.6)
+    close = difflib.get_close_matches(str(key)[:100], list(allowed), n=1, cutoff=0.6)
     hint = f"; did you mean '{close[0]}'?" if close else ''
-    return f"unknown key '{key}'{hint} (allowed: {', '.join(allowed)})"
+    return f"unknown key {short(key)}{hint} (allowed: {', '.join(allowed)})"
 
 
 def _check_keys(mapping, allowed, where: str) -> None:
@@ -92,38 +94,41 @@ def _mapping(value, where: str) -> dict:
 
 def _number(value, where: str, *, positive=False, nonneg=False, allow_inf=False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ScenarioError(where, f'must be a number, got {value!r}')
-    x = float(value)
+        raise ScenarioError(where, f'must be a number, got {short(value)}')
+    try:
+        x = float(value)
+    except OverflowError:                      # an integer beyond the doubles' range (about 1.8e308)
+        raise ScenarioError(where, f'must be finite, got {short(value)}') from None
     if math.isnan(x) or (math.isinf(x) and not allow_inf):
-        raise ScenarioError(where, f'must be finite, got {value!r}')
+        raise ScenarioError(where, f'must be finite, got {short(value)}')
     if positive and not x > 0:
-        raise ScenarioError(where, f'must be > 0, got {value!r}')
+        raise ScenarioError(where, f'must be > 0, got {short(value)}')
     if nonneg and x < 0:
-        raise ScenarioError(where, f'must be >= 0, got {value!r}')
+        raise ScenarioError(where, f'must be >= 0, got {short(value)}')
     return x
 
 
 def _integer(value, where: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ScenarioError(where, f'must be an integer, got {value!r}')
+        raise ScenarioError(where, f'must be an integer, got {short(value)}')
     return value
 
 
 def _boolean(value, where: str) -> bool:
     if not isinstance(value, bool):
-        raise ScenarioError(where, f'must be true or false, got {value!r}')
+        raise ScenarioError(where, f'must be true or false, got {short(value)}')
     return value
 
 
 def _choice(value, choices, where: str) -> str:
     if value not in choices:
-        raise ScenarioError(where, f"must be one of {', '.join(choices)}, got {value!r}")
+        raise ScenarioError(where, f"must be one of {', '.join(choices)}, got {short(value)}")
     return value
 
 
 def _name(value, where: str) -> str:
     if not isinstance(value, str) or not ROS_NAME.match(value) or '__' in value or value.endswith('_'):
-        raise ScenarioError(where, f'{value!r} is not a valid ROS name: use letters, digits and single '
+        raise ScenarioError(where, f'{short(value)} is not a valid ROS name: use letters, digits and single '
                             'underscores, starting with a letter (e.g. f1, robot_2)')
     return value
 
@@ -131,14 +136,14 @@ def _name(value, where: str) -> str:
 def _pose(value, where: str) -> tuple[float, float, float]:
     """[x m, y m, heading deg] -> (x, y, heading rad)."""
     if not isinstance(value, (list, tuple)) or len(value) != 3:
-        raise ScenarioError(where, f'must be [x_m, y_m, heading_deg], got {value!r}')
+        raise ScenarioError(where, f'must be [x_m, y_m, heading_deg], got {short(value)}')
     x, y, deg = (_number(v, f'{where}[{i}]') for i, v in enumerate(value))
     return x, y, math.radians(deg)
 
 
 def _pair(value, where: str, positive=True) -> tuple[float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 2:
-        raise ScenarioError(where, f'must be a pair [k1, k2], got {value!r}')
+        raise ScenarioError(where, f'must be a pair [k1, k2], got {short(value)}')
     return tuple(_number(v, f'{where}[{i}]', positive=positive) for i, v in enumerate(value))
 
 
@@ -253,56 +258,161 @@ class Scenario:
 
     def with_overrides(self, feedback: str | None = None, duration: float | None = None,
                        observer: str | None = None, clock: str | None = None) -> 'Scenario':
-        import dataclasses
-        changes = {}
+        """The scenario with command-line overrides, validated again as a whole (an override can make a valid
+        file invalid: `--duration 0.001`, `--feedback output` with a desai law); errors name the option."""
+        given = {}
         if clock is not None:
-            changes['clock'] = check_clock(_choice(clock, CLOCKS, '--clock'), self.task, self.latency, '--clock')
+            given['simulation.clock'] = ('--clock', _choice(clock, CLOCKS, '--clock'))
         if feedback is not None:
-            changes['feedback'] = _choice(feedback, FEEDBACKS, '--feedback')
+            given['feedback'] = ('--feedback', _choice(feedback, FEEDBACKS, '--feedback'))
         if observer is not None:
-            changes['observer_type'] = _choice(observer, OBSERVERS, '--observer')
+            given['observer.type'] = ('--observer', _choice(observer, OBSERVERS, '--observer'))
         if duration is not None:
-            changes['duration'] = _number(duration, '--duration', positive=True)
-        return dataclasses.replace(self, **changes)
+            given['duration'] = ('--duration', _number(duration, '--duration', positive=True))
+        if not given:
+            return self
+        raw = dict(self.raw)
+        for key, (_, value) in given.items():
+            if '.' in key:
+                section, name = key.split('.')
+                raw[section] = {**(raw.get(section) or {}), name: value}
+            else:
+                raw[key] = value
+        try:
+            return parse_scenario(raw, self.path)
+        except ScenarioError as exc:
+            option = given.get(exc.field, (None,))[0]
+            if option is None:
+                options = ', '.join(opt for opt, _ in given.values())
+                raise ScenarioError(exc.field, f'{exc.message} (with {options})', self.path) from None
+            raise ScenarioError(option, exc.message, self.path) from None
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """SafeLoader that refuses a mapping with the same key twice (PyYAML silently keeps the last)."""
+# libyaml's parser when PyYAML has it (a 1 MB file in about 0.1 s instead of several), else PyYAML's own
+_BaseLoader = getattr(yaml, 'CSafeLoader', yaml.SafeLoader)
+MAX_INTEGER_DIGITS = 100        # longer YAML integers are refused before Python converts them
+
+
+class _UniqueKeyLoader(_BaseLoader):
+    """SafeLoader that refuses a mapping with the same key twice (PyYAML silently keeps the last) and an
+    integer too long to be a number of a scenario (Python refuses to convert more than 4300 digits)."""
 
 
 def _construct_mapping(loader, node, deep=False):
     seen = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
-        if key in seen:
-            raise ScenarioError(str(key), f'appears twice in the same mapping (line {key_node.start_mark.line + 1})')
+        try:
+            twice = key in seen
+        except TypeError:                       # an unhashable key: SafeConstructor says so with its line
+            break
+        if twice:
+            raise ScenarioError(str(key)[:100], f'appears twice in the same mapping (line {key_node.start_mark.line + 1})')
         seen.add(key)
     return yaml.SafeLoader.construct_mapping(loader, node, deep)
 
 
+def _construct_int(loader, node):
+    if len(node.value) > MAX_INTEGER_DIGITS:
+        raise ScenarioError('', f'line {node.start_mark.line + 1}: an integer of {len(node.value):,} characters; '
+                            f'a number in a scenario has at most {MAX_INTEGER_DIGITS} digits')
+    return yaml.SafeLoader.construct_yaml_int(loader, node)
+
+
 _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
+_UniqueKeyLoader.add_constructor('tag:yaml.org,2002:int', _construct_int)
+
+
+def _expanded_size(root, limit: int) -> int:
+    """The number of YAML nodes of the document with every alias expanded, counted without expanding it (a
+    node reached twice through an alias counts twice); ScenarioError beyond `limit` or on a recursive alias."""
+    sizes: dict[int, int] = {}
+    active: set[int] = set()
+
+    def size(node) -> int:
+        key = id(node)
+        if key in sizes:
+            return sizes[key]
+        if key in active:
+            raise ScenarioError('', f'line {node.start_mark.line + 1}: a recursive alias (a node that contains '
+                                'itself); write the values out')
+        n = 1
+        if isinstance(node, (yaml.SequenceNode, yaml.MappingNode)):
+            active.add(key)
+            children = node.value if isinstance(node, yaml.SequenceNode) else [c for kv in node.value for c in kv]
+            for child in children:
+                n += size(child)
+                if n > limit:
+                    break
+            active.discard(key)
+        sizes[key] = n
+        if n > limit:
+            env = bounds.BOUNDS['max_yaml_nodes'].env
+            raise bounds.BoundError(f'the document expands to more than {limit:,} YAML nodes (aliases expanded), '
+                                    f'the bound max_yaml_nodes; raise it with the environment variable {env}=N')
+        return n
+    import sys
+    old = sys.getrecursionlimit()
+    sys.setrecursionlimit(max(old, 10000))
+    try:
+        return size(root)
+    except RecursionError:
+        raise ScenarioError('', 'the YAML nests deeper than a scenario can (thousands of levels)') from None
+    finally:
+        sys.setrecursionlimit(old)
+
+
+def _read_bounded(path: str) -> str:
+    """The file's text, reading at most the `max_scenario_bytes` bound (+1 to see that it is exceeded)."""
+    limit = bounds.value('max_scenario_bytes')
+    with open(path, 'rb') as fh:
+        data = fh.read(limit + 1)
+    if len(data) > limit:
+        raise bounds.BoundError(f'the file has more than {limit:,} bytes, the bound of a scenario file '
+                                f'(max_scenario_bytes); raise it with the environment variable '
+                                f'{bounds.BOUNDS["max_scenario_bytes"].env}=N')
+    return data.decode('utf-8')
+
+
+def load_yaml(text: str):
+    """The YAML document of `text`, within the `max_yaml_nodes` bound; ScenarioError or BoundError."""
+    loader = _UniqueKeyLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _expanded_size(node, bounds.value('max_yaml_nodes'))
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 def load_scenario(path) -> Scenario:
     """Read and validate a scenario file; raises ScenarioError (with `.path` set) on any problem."""
     path = str(path)
     try:
-        text = Path(path).read_text()
+        text = _read_bounded(path)
     except FileNotFoundError:
         raise ScenarioError('', 'no such file; give the path of a scenario YAML (e.g. config/v_formation.yaml)',
                             path) from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError, OSError) as exc:
         raise ScenarioError('', f'cannot read the file ({exc.__class__.__name__})', path) from None
+    except bounds.BoundError as exc:
+        raise ScenarioError('', str(exc), path) from None
     try:
-        raw = yaml.load(text, Loader=_UniqueKeyLoader)
+        raw = load_yaml(text)
     except ScenarioError as exc:
-        exc.path = path
         raise ScenarioError(exc.field, exc.message, path) from None
+    except bounds.BoundError as exc:
+        raise ScenarioError('', str(exc), path) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, 'problem_mark', None)
         where = f' at line {mark.line + 1}, column {mark.column + 1}' if mark else ''
         problem = getattr(exc, 'problem', None) or 'invalid YAML'
         raise ScenarioError('', f'YAML syntax error{where}: {problem}', path) from None
+    except (ValueError, OverflowError, RecursionError) as exc:    # a value PyYAML cannot convert
+        raise ScenarioError('', f'a value that cannot be read ({exc.__class__.__name__}: {short(str(exc))})',
+                            path) from None
     try:
         return parse_scenario(raw, path)
     except ScenarioError as exc:
@@ -381,7 +491,7 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
     w = sections['watchdog']
     rec = sections['recording']
     if not isinstance(rec['exclude'], str):
-        raise ScenarioError('recording.exclude', f'must be a regular expression string, got {rec["exclude"]!r}')
+        raise ScenarioError('recording.exclude', f'must be a regular expression string, got {short(rec["exclude"])}')
     try:
         re.compile(rec['exclude'])
     except re.error as exc:
@@ -500,6 +610,6 @@ def _disturbed(value, robots, task) -> tuple[str, ...]:
     if isinstance(value, list):
         for i, n in enumerate(value):
             if n not in names:
-                raise ScenarioError(f'disturbance.robots[{i}]', f"unknown robot {n!r} (robots: {', '.join(names)})")
+                raise ScenarioError(f'disturbance.robots[{i}]', f"unknown robot {short(n)} (robots: {', '.join(names)})")
         return tuple(value)
-    raise ScenarioError('disturbance.robots', f"must be followers, all, none or a list of robot names, got {value!r}")
+    raise ScenarioError('disturbance.robots', f"must be followers, all, none or a list of robot names, got {short(value)}")
