@@ -4,15 +4,22 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .limits import BoundError, one_line
 from .scenario import FEEDBACKS, OBSERVERS, ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
 
 
-def _load(args):
+def _load(args, command: str, out=None):
+    """The scenario with the command line's overrides, after every check `command` relies on
+    (nmr_formation.preflight): a bad file or a request beyond a bound exits 2 before anything starts."""
+    from .preflight import preflight
     scn = load_scenario(args.scenario)
-    return scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None),
-                              observer=getattr(args, 'observer', None), clock=getattr(args, 'clock', None))
+    scn = scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None),
+                             observer=getattr(args, 'observer', None), clock=getattr(args, 'clock', None))
+    preflight(scn, command, compose=getattr(args, 'compose', None) or 'node',
+              out=out(scn) if callable(out) else out)
+    return scn
 
 
 def warn_infeasible(scn) -> None:
@@ -24,7 +31,7 @@ def warn_infeasible(scn) -> None:
 
 
 def cmd_check(args) -> int:
-    scn = _load(args)
+    scn = _load(args, 'check')
     robots = ', '.join(r.name if r.parent is None else f'{r.parent}->{r.name}' for r in scn.robots)
     print(f'{args.scenario}: ok ({scn.task}, {len(scn.robots)} robots: {robots})')
     warn_infeasible(scn)
@@ -32,10 +39,14 @@ def cmd_check(args) -> int:
 
 
 def cmd_sim(args) -> int:
-    from .sim import format_table, simulate, write_outputs
-    scn = _load(args)
+    from .sim import Diverged, format_table, simulate, write_outputs
+    scn = _load(args, 'sim')
     warn_infeasible(scn)
-    result = simulate(scn)
+    try:
+        result = simulate(scn)
+    except Diverged as exc:
+        from .preflight import diverged
+        raise diverged(scn, exc, '(nothing written)') from None
     out = args.out or f'out/sim_{scn.feedback}'
     summary_path, csv_path = write_outputs(result, out)
     print(f'{scn.task}, {scn.feedback} feedback, {scn.duration:g} s, controller {scn.controller_type}')
@@ -45,22 +56,25 @@ def cmd_sim(args) -> int:
 
 
 def cmd_run(args) -> int:
-    scn = _load(args)                       # a bad scenario exits 2 before anything starts
-    warn_infeasible(scn)
     from pathlib import Path
+
+    def default_out(scn):
+        return args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
+    scn = _load(args, 'run', out=default_out)   # a bad scenario exits 2 before anything starts
+    warn_infeasible(scn)
     from .orchestrator import SAFE_DOMAIN_IDS, SAFE_DOMAIN_TEXT, run
     if args.domain_id is not None and args.domain_id not in SAFE_DOMAIN_IDS:
         raise ScenarioError('--domain-id', f'must be in {SAFE_DOMAIN_TEXT} (0 is the shared default, 102..214 '
                             f'collide with ephemeral ports), got {args.domain_id}')
 
-    out = args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
+    out = default_out(scn)
     return run(scn, out, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress,
                compose=args.compose)
 
 
 def cmd_plan(args) -> int:
     from .launch_plan import LaunchFileError, launch_params_dir, write_launch
-    scn = _load(args)
+    scn = _load(args, 'plan')
     try:
         written = write_launch(scn, args.launch, share=args.share)
     except (LaunchFileError, OSError) as exc:
@@ -109,6 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser('check', help='validate a scenario file and exit')
     c.add_argument('scenario')
     c.add_argument('--duration', type=float, help='check for this run length [s] (as run --duration)')
+    c.add_argument('--feedback', choices=FEEDBACKS, help='check for this feedback (as sim/run --feedback)')
+    c.add_argument('--observer', choices=OBSERVERS, help='check for this observer (as sim/run --observer)')
+    c.add_argument('--clock', choices=['wall', 'lockstep'], help='check for this clock (as run --clock)')
+    c.add_argument('--compose', choices=['node', 'robot', 'fleet'], default='node',
+                   help='check the process count for this layout (as run --compose)')
     c.set_defaults(func=cmd_check)
     s = sub.add_parser('sim', help='headless lockstep simulation (the reference)')
     s.add_argument('scenario')
@@ -173,6 +192,9 @@ def main(argv=None) -> int:
         return args.func(args)
     except ScenarioError as exc:
         print(f'error: {exc.line()}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except BoundError as exc:
+        print(f'error: {one_line(str(exc))}', file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

@@ -76,7 +76,7 @@ def check(name: str, amount: int, context: str = '') -> None:
 # -- values in messages ----------------------------------------------------------------------------------------
 
 MESSAGE_VALUE_CHARS = 60          # a value is cut to this many characters in a message
-MESSAGE_CHARS = 400               # and a whole message line to this many
+MESSAGE_CHARS = 1000              # and a whole message line to this many
 
 
 class _Short(reprlib.Repr):

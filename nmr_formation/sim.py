@@ -68,9 +68,53 @@ class _Recorder:
         self.data[name][k] = value
 
 
+DIVERGED_M = 1e6        # m: a formation (or tracking) error beyond this is divergence, not a transient
+
+
+class Diverged(ArithmeticError):
+    """The closed loop left every physical scale: an error beyond DIVERGED_M or a non-finite value."""
+
+    def __init__(self, t: float, robot: str, what: str):
+        self.t, self.robot, self.what = t, robot, what
+        super().__init__(f'the closed loop diverges: {robot} {what} at t = {t:.2f} s')
+
+
+def _guard(t: float, robot: str, error) -> None:
+    """Diverged if a robot's error is non-finite or beyond DIVERGED_M (called at every sample)."""
+    ex, ey = error[0], error[1]
+    if not (abs(ex) < DIVERGED_M and abs(ey) < DIVERGED_M):
+        size = math.hypot(ex, ey) if math.isfinite(ex) and math.isfinite(ey) else math.inf
+        raise Diverged(t, robot, f'has an error of {size:.3g} m' if math.isfinite(size)
+                       else 'has a non-finite error')
+
+
+def sim_budget(scn: Scenario) -> tuple[int, int]:
+    """(robot-samples, plant steps) a `simulate(scn)` allocates and integrates (limits.max_sim_*)."""
+    n = _time_grid(scn)[1]
+    robots = len(scn.robots) + (1 if scn.task == 'tracking' else 0)
+    per_sample = max(1, round(1.0 / scn.control_rate / scn.plant_dt))
+    return n * robots, n * robots * per_sample
+
+
+def check_budget(scn: Scenario) -> None:
+    """limits.BoundError (one line) if the simulation would hold or integrate more than its bounds."""
+    from . import limits
+    samples, steps = sim_budget(scn)
+    what = f'a {scn.duration:g} s simulation of {len(scn.robots)} robots at {scn.control_rate:g} Hz'
+    limits.check('max_sim_samples', samples, what)
+    limits.check('max_sim_plant_steps', steps, f'{what} (plant step {scn.plant_dt:g} s)')
+
+
 def simulate(scn: Scenario) -> SimResult:
-    return {'formation': _simulate_formation, 'stabilization': _simulate_single,
-            'tracking': _simulate_single}[scn.task](scn)
+    """The reference run of `scn`; `Diverged` if the closed loop leaves every physical scale, and
+    limits.BoundError, before allocating anything, if it is beyond the sim bounds."""
+    check_budget(scn)
+    try:
+        return {'formation': _simulate_formation, 'stabilization': _simulate_single,
+                'tracking': _simulate_single}[scn.task](scn)
+    except (OverflowError, ZeroDivisionError, ValueError, FloatingPointError) as exc:
+        # the math of a loop that left the doubles' range (e.g. cos(inf)) before an error passed DIVERGED_M
+        raise Diverged(math.nan, 'a robot', f'overflows the arithmetic ({exc})') from None
 
 
 def _time_grid(scn: Scenario) -> tuple[float, int]:
@@ -126,6 +170,7 @@ def _simulate_formation(scn: Scenario) -> SimResult:
             out = controller_step(controllers[f.name], output, extended, measured[j], measured[i], applied[i],
                                   estimate, T)
             cmd[j] = (out.v, out.w)
+            _guard(t, f.name, out.error)
             for q, val in zip(('e_x', 'e_y', 'e_theta', 's_x', 's_y'), out.error + out.sliding):
                 rec.put(k, f'{f.name}.{q}', val)
         rec.put(k, 't', t)
@@ -175,6 +220,7 @@ def _simulate_single(scn: Scenario) -> SimResult:
             x0 = (pose[2] + math.pi) % (2 * math.pi) - math.pi
             e, s = (pose[0], pose[1], x0), (s1, 0.0)
         cmd[0] = scn.limits.clip(v, w)[:2]
+        _guard(t, robot.name, e)
         rec.put(k, 't', t)
         for i, nm in enumerate(names):
             for q, val in zip(('x', 'y', 'theta', 'v', 'w'), (*state[i], *cmd[i])):
