@@ -10,7 +10,6 @@ import difflib
 import math
 import re
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import yaml
 
