@@ -7,15 +7,22 @@ import sys
 from pathlib import Path
 
 from .outdir import OutDirError, analysis_policy, claim, claim_fresh
+from .limits import BoundError, one_line
 from .scenario import FEEDBACKS, OBSERVERS, ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
 
 
-def _load(args):
+def _load(args, command: str, out=None):
+    """The scenario with the command line's overrides, after every check `command` relies on
+    (nmr_formation.preflight): a bad file or a request beyond a bound exits 2 before anything starts."""
+    from .preflight import preflight
     scn = load_scenario(args.scenario)
-    return scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None),
-                              observer=getattr(args, 'observer', None), clock=getattr(args, 'clock', None))
+    scn = scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None),
+                             observer=getattr(args, 'observer', None), clock=getattr(args, 'clock', None))
+    preflight(scn, command, compose=getattr(args, 'compose', None) or 'node',
+              out=out(scn) if callable(out) else out)
+    return scn
 
 
 def warn_infeasible(scn) -> None:
@@ -27,7 +34,7 @@ def warn_infeasible(scn) -> None:
 
 
 def cmd_check(args) -> int:
-    scn = _load(args)
+    scn = _load(args, 'check')
     robots = ', '.join(r.name if r.parent is None else f'{r.parent}->{r.name}' for r in scn.robots)
     print(f'{args.scenario}: ok ({scn.task}, {len(scn.robots)} robots: {robots})')
     warn_infeasible(scn)
@@ -46,11 +53,15 @@ def out_claim(args, default, kind: str, source):
 
 
 def cmd_sim(args) -> int:
-    from .sim import format_table, simulate, write_outputs
-    scn = _load(args)
+    from .sim import Diverged, format_table, simulate, write_outputs
+    scn = _load(args, 'sim')
     warn_infeasible(scn)
     with out_claim(args, f'out/sim_{scn.feedback}', 'sim', scn.path) as out:
-        result = simulate(scn)
+        try:
+            result = simulate(scn)
+        except Diverged as exc:
+            from .preflight import diverged
+            raise diverged(scn, exc, '(no results written)') from None
         summary_path, csv_path = write_outputs(result, out.path, claimed=True)
     print(f'{scn.task}, {scn.feedback} feedback, {scn.duration:g} s, controller {scn.controller_type}')
     print(format_table(result.summary))
@@ -59,7 +70,9 @@ def cmd_sim(args) -> int:
 
 
 def cmd_run(args) -> int:
-    scn = _load(args)                       # a bad scenario exits 2 before anything starts
+    def default_out(scn):
+        return args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
+    scn = _load(args, 'run', out=default_out)   # a bad scenario exits 2 before anything starts
     warn_infeasible(scn)
     from .orchestrator import SAFE_DOMAIN_IDS, SAFE_DOMAIN_TEXT, run
     if args.domain_id is not None and args.domain_id not in SAFE_DOMAIN_IDS:
@@ -74,7 +87,7 @@ def cmd_run(args) -> int:
 def cmd_plan(args) -> int:
     from .launch_plan import LaunchFileError, launch_params_dir, write_launch
     from .outdir import check_path
-    scn = _load(args)
+    scn = _load(args, 'plan')
     launch = Path(args.launch)
     try:                       # checked before anything is written: where the file and its parameters go
         check_path(launch.parent, '--launch')
@@ -160,6 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser('check', help='validate a scenario file and exit')
     c.add_argument('scenario')
     c.add_argument('--duration', type=float, help='check for this run length [s] (as run --duration)')
+    c.add_argument('--feedback', choices=FEEDBACKS, help='check for this feedback (as sim/run --feedback)')
+    c.add_argument('--observer', choices=OBSERVERS, help='check for this observer (as sim/run --observer)')
+    c.add_argument('--clock', choices=['wall', 'lockstep'], help='check for this clock (as run --clock)')
+    c.add_argument('--compose', choices=['node', 'robot', 'fleet'], default='node',
+                   help='check the process count for this layout (as run --compose)')
     c.set_defaults(func=cmd_check)
     s = sub.add_parser('sim', help='headless lockstep simulation (the reference)')
     s.add_argument('scenario')
@@ -230,6 +248,9 @@ def main(argv=None) -> int:
         return EXIT_BAD_INPUT
     except OutDirError as exc:
         print(f'error: {exc}', file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except BoundError as exc:
+        print(f'error: {one_line(str(exc))}', file=sys.stderr)
         return EXIT_BAD_INPUT
 
 

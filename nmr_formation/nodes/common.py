@@ -38,9 +38,8 @@ import dataclasses
 import math
 import textwrap
 import time
-from dataclasses import dataclass
 from types import SimpleNamespace
-from typing import Any, Callable, Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -55,7 +54,9 @@ from rclpy.time import Duration, Time
 from std_msgs.msg import Header
 
 from nmr_formation.core.kinematics import Limits, integrate_held
-from nmr_formation.core.plausibility import (HEADING_FLOOR, JUMP_FLOOR, REINIT, REJECT, JumpBounds, JumpGuard)
+from nmr_formation.core.plausibility import JumpBounds, JumpGuard, REINIT, REJECT
+# the parameter specs are ROS-free (nmr-formation check validates a run's parameters against them)
+from nmr_formation.node_params import COMMON_PARAMS, SINGLE_ROBOT_EXTRA, Param
 
 # -- QoS (docs/interfaces.md) --------------------------------------------------------------------------
 SENSOR_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
@@ -96,50 +97,10 @@ class ConfigError(ValueError):
 
 # -- parameters --------------------------------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class Param:
-    """One parameter: name, default, description and constraints (the descriptor is built from them).
-
-    `dynamic`: writable while the node runs (`ros2 param set`), checked against the same constraints and
-    applied by the node (`ShellNode.prepare_parameters`); every other parameter is read-only, read once at
-    start-up (names, topics, rates, the structure of the node).
-    """
-    name: str
-    default: Any
-    description: str
-    type: Optional[int] = None          # ParameterType.PARAMETER_*; inferred from `default` when None
-    min: Optional[float] = None         # inclusive range for numbers
-    max: Optional[float] = None
-    choices: tuple = ()                 # allowed values of a string parameter
-    length: Optional[int] = None        # required length of an array parameter
-    dynamic: bool = False               # writable at run time (else read-only)
-
-    @property
-    def ptype(self) -> int:
-        return self.type if self.type is not None else _infer_type(self.default)
-
-
 TYPE_NAMES = {ParameterType.PARAMETER_BOOL: 'bool', ParameterType.PARAMETER_INTEGER: 'integer',
               ParameterType.PARAMETER_DOUBLE: 'double', ParameterType.PARAMETER_STRING: 'string',
               ParameterType.PARAMETER_DOUBLE_ARRAY: 'double[]', ParameterType.PARAMETER_STRING_ARRAY: 'string[]',
               ParameterType.PARAMETER_INTEGER_ARRAY: 'integer[]', ParameterType.PARAMETER_BOOL_ARRAY: 'bool[]'}
-
-
-def _infer_type(default) -> int:
-    if isinstance(default, bool):
-        return ParameterType.PARAMETER_BOOL
-    if isinstance(default, int):
-        return ParameterType.PARAMETER_INTEGER
-    if isinstance(default, float):
-        return ParameterType.PARAMETER_DOUBLE
-    if isinstance(default, str):
-        return ParameterType.PARAMETER_STRING
-    if isinstance(default, (list, tuple)) and default:
-        if all(isinstance(v, float) for v in default):
-            return ParameterType.PARAMETER_DOUBLE_ARRAY
-        if all(isinstance(v, str) for v in default):
-            return ParameterType.PARAMETER_STRING_ARRAY
-    raise TypeError(f'give an explicit type for a parameter with default {default!r}')
 
 
 def _constraints(spec: Param) -> list[str]:
@@ -320,15 +281,6 @@ def limits_from(v_max: float, w_max: float) -> Limits:
     return Limits(v_max if v_max > 0.0 else math.inf, w_max if w_max > 0.0 else math.inf)
 
 
-def rate_param(default: float = 100.0, what: str = 'control') -> Param:
-    return Param('rate', default, f'{what} rate [Hz]', min=0.1, max=10000.0)
-
-
-def limit_params() -> list[Param]:
-    return [Param('v_max', 0.0, 'linear speed limit |v| <= v_max [m/s]; 0.0 = unlimited', min=0.0, dynamic=True),
-            Param('w_max', 0.0, 'turn rate limit |w| <= w_max [rad/s]; 0.0 = unlimited', min=0.0, dynamic=True)]
-
-
 # -- small helpers -----------------------------------------------------------------------------------------
 
 def all_finite(*values) -> bool:
@@ -487,24 +439,6 @@ def twist_predictor(inp: 'Input', v: float, w: float):
 def sample_period_ns(rate: float) -> int:
     """The sample period 1/rate in whole ns (the grid of `measurement_time`)."""
     return int(round(1e9 / rate))
-
-
-def pose_rate_param() -> 'Param':
-    return Param('pose_rate', 0.0, "rate [Hz] of the sims' sample grid (their publish_rate): a Pose2D is "
-                 'dated by snapping its publication time down to it; 0.0 = use the publication time', min=0.0)
-
-
-def jump_params() -> list['Param']:
-    """The jump check of measured poses (`ShellNode.plausible`, `core.plausibility`); the orchestrator sets
-    them from the scenario (`launch_plan.jump_parameters`: its limits, slip disturbance and noise)."""
-    return [
-        Param('jump_speed', 0.0, 'the fastest a measured robot can move [m/s]: a pose farther than jump_speed * '
-              'dt + jump_slack from the last accepted one is refused (rejected_jump); 0.0 = no check', min=0.0),
-        Param('jump_turn_rate', 0.0, 'the fastest a measured robot can turn [rad/s] (the same check on the '
-              'heading, with jump_heading_slack); 0.0 = no heading check', min=0.0),
-        Param('jump_slack', JUMP_FLOOR, 'slack of the jump check [m] (measurement noise, quantisation)', min=0.0),
-        Param('jump_heading_slack', HEADING_FLOOR, 'slack of the heading jump check [rad]', min=0.0),
-    ]
 
 
 def jump_bounds_of(p) -> JumpBounds:
@@ -729,14 +663,6 @@ class StartGate:
 
 
 # -- the node base ----------------------------------------------------------------------------------------
-
-COMMON_PARAMS = [
-    Param('wait_for_start', False, 'hold still until /formation/start, and count time from its stamp'),
-    Param('robot', '', "robot name (default: the node's namespace without '/')"),
-    Param('lockstep', False, 'step in simulation time on /clock, one sample per step (use with use_sim_time; '
-          'docs/interfaces.md, lockstep)'),
-]
-
 
 MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher
 MATCH_REPORT_PERIOD = 1.0     # s of steady time: the matched report is repeated this often until the start
@@ -967,10 +893,6 @@ def subscribe_with_info(node: Node, msg_type, topic: str, callback: Callable, qo
     return sub
 
 
-POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.35, 'the pose is stale when older than this [s]: publish '
-                           'v = w = 0', min=1e-3, dynamic=True)
-
-
 class SingleRobotNode(ShellNode):
     """Base of the section 3 nodes (stabilizer, tracker): one `pose` input with a freshness watchdog.
 
@@ -982,7 +904,7 @@ class SingleRobotNode(ShellNode):
 
     @classmethod
     def parameter_specs(cls, params: Optional[Sequence[Param]] = None) -> list[Param]:
-        return [*super().parameter_specs(params), POSE_TIMEOUT_PARAM, pose_rate_param(), *jump_params()]
+        return [*super().parameter_specs(params), *SINGLE_ROBOT_EXTRA]
 
     def __init__(self, node_name: str, params: Optional[Sequence[Param]] = None, **kwargs):
         super().__init__(node_name, params, **kwargs)
