@@ -6,7 +6,7 @@ import os
 import sys
 from pathlib import Path
 
-from .outdir import OutDirError, analysis_policy, claim, claim_fresh
+from .outdir import OutDirError, analysis_policy, check_path, claim, claim_fresh
 from .limits import BoundError, one_line
 from .scenario import FEEDBACKS, OBSERVERS, ScenarioError, load_scenario
 
@@ -20,8 +20,10 @@ def _load(args, command: str, out=None):
     scn = load_scenario(args.scenario)
     scn = scn.with_overrides(feedback=getattr(args, 'feedback', None), duration=getattr(args, 'duration', None),
                              observer=getattr(args, 'observer', None), clock=getattr(args, 'clock', None))
-    preflight(scn, command, compose=getattr(args, 'compose', None) or 'node',
-              out=out(scn) if callable(out) else out)
+    out = out(scn) if callable(out) else out
+    if out is not None:
+        check_path(out)                     # the directory itself first (outdir), then the files below it
+    preflight(scn, command, compose=getattr(args, 'compose', None) or 'node', out=out)
     return scn
 
 
@@ -86,7 +88,6 @@ def cmd_run(args) -> int:
 
 def cmd_plan(args) -> int:
     from .launch_plan import LaunchFileError, launch_params_dir, write_launch
-    from .outdir import check_path
     scn = _load(args, 'plan')
     launch = Path(args.launch)
     try:                       # checked before anything is written: where the file and its parameters go

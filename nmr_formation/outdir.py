@@ -82,6 +82,15 @@ def _limit(path: Path, name: str, default: int) -> int:
     return default
 
 
+def fs_limits(path) -> tuple[int, int]:
+    """(NAME_MAX, PATH_MAX) of the file system `path` is (or would be) on: its nearest existing ancestor's;
+    255 and 4096 where the system does not say."""
+    probe = os.path.abspath(os.fspath(path) or '.')
+    while not os.path.isdir(probe) and probe != os.path.dirname(probe):
+        probe = os.path.dirname(probe)
+    return _limit(probe, 'PC_NAME_MAX', 255), _limit(probe, 'PC_PATH_MAX', 4096)
+
+
 def check_path(path, what: str = '--out') -> Path:
     """Refuse (OutDirError) a path that cannot be an output directory, before anything is written: empty,
     an existing non-directory, under a file, a name or a path too long.  Returns the absolute path."""
@@ -100,12 +109,11 @@ def check_path(path, what: str = '--out') -> Path:
     if os.path.lexists(p) and not p.is_dir():
         raise OutDirError(f'{what} {_short(text)}: is a file, not a directory; name a new directory, e.g. '
                           f'{what} {_short(free_name(text))}')
-    name_max = _limit(ancestor if ancestor.is_dir() else ancestor.parent, 'PC_NAME_MAX', 255)
+    name_max, path_max = fs_limits(p)
     for part in p.parts:
         if len(os.fsencode(part)) > name_max:
             raise OutDirError(f'{what} {_short(text)}: the name {_short(part, 40)!r} is '
                               f'{len(os.fsencode(part))} bytes, longer than the file system allows ({name_max})')
-    path_max = _limit(ancestor if ancestor.is_dir() else ancestor.parent, 'PC_PATH_MAX', 4096)
     if len(os.fsencode(str(p))) > path_max - RESERVE:
         raise OutDirError(f'{what} {_short(text)}: the absolute path is {len(os.fsencode(str(p)))} bytes; at most '
                           f'{path_max - RESERVE} (the system limit {path_max} less {RESERVE} for the files below it)')

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import sys
 from pathlib import Path
 
 from . import limits as bounds
 from .limits import short
 from .node_params import check_parameters
+from .outdir import fs_limits
 from .scenario import Scenario, ScenarioError
 
 ROS_NAME_MAX = 255 - 8          # rmw: a fully qualified topic or service name (the DDS name adds a prefix)
@@ -90,27 +90,6 @@ def check_node_parameters(scn: Scenario, specs) -> None:
                                 f'{_value(spec.parameters[name])}, which it refuses ({name} {why})')
 
 
-def _name_max(out: Path | None) -> int:
-    """NAME_MAX of the file system the run writes to (its nearest existing ancestor), 255 if unknown."""
-    probe = Path(out if out is not None else '.').absolute()
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    try:
-        return os.pathconf(probe, 'PC_NAME_MAX')
-    except (OSError, ValueError):
-        return 255
-
-
-def _path_max(out: Path) -> int:
-    probe = out.absolute()
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    try:
-        return os.pathconf(probe, 'PC_PATH_MAX')
-    except (OSError, ValueError):
-        return 4096
-
-
 def run_files(scn: Scenario, specs, procs, out) -> list[Path]:
     """Every file (relative to the output directory) whose name a run derives from the scenario."""
     from .bag import storage_path
@@ -132,7 +111,7 @@ def check_names(scn: Scenario, specs, procs, out=None) -> None:
             field = f'{_robot_field(scn, spec.robot)}.name' if spec.robot else '(a name)'
             raise ScenarioError(field, f'makes a ROS name of {len(longest)} characters ({short(longest[:40])}...), '
                                 f'above the {ROS_NAME_MAX} that ROS allows; use a shorter robot name')
-    name_max = _name_max(out)
+    name_max, path_max = fs_limits('.' if out is None else out)
     files = run_files(scn, specs, procs, out)
     for f in files:
         if len(f.name.encode()) > name_max:
@@ -142,7 +121,6 @@ def check_names(scn: Scenario, specs, procs, out=None) -> None:
             raise ScenarioError(field, f'makes a file name of {len(f.name.encode())} bytes ({short(f.name[:40])}...), '
                                 f'above the {name_max} the file system allows (NAME_MAX); {fix}')
     if out is not None:
-        path_max = _path_max(Path(out))
         for f in files:
             full = Path(out).absolute() / f
             if len(str(full).encode()) >= path_max:
