@@ -134,6 +134,10 @@ class MeasurementNoise:
     def active(self) -> bool:
         return self.position_std > 0.0 or self.heading_std > 0.0
 
+    def draws(self, n: int) -> np.ndarray:
+        """The (n, 3) standard normals the next n `apply` calls would use (the same stream, drawn at once)."""
+        return self._rng.standard_normal((n, 3))
+
     def apply(self, pose):
         if not self.active:
             return tuple(pose)

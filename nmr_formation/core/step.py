@@ -8,9 +8,11 @@ commands and errors are equal to it bit for bit:
 * `robot_noise(pos_std, heading_std, seed, index)`: one measurement-noise stream per robot, seeded with
   `seed + index` (as the wall-clock sims always were), drawn once per sample and robot;
 * `plant_step(state, applied, cmd, t, T, ...)`: one robot over one hold interval [t, t + T], the state a
-  tuple (x, y, theta): `integrate_one`, the RK4 steps of `core.kinematics.integrate_held` for one robot
-  (a call vectorised over the fleet sums with another BLAS blocking and differs in the last bits, which
-  the high-gain observers amplify to ~1e-9 m), with the optional pose -> command latency;
+  tuple (x, y, theta): `integrate_one`, the RK4 steps of `core.kinematics.integrate_held` for one robot,
+  with the optional pose -> command latency.  Its Simpson sum is `held_sum`, in index order, which the
+  vectorised engine (`core.fleet`) repeats over an array of robots bit for bit (np.dot's BLAS order
+  depends on the array's shape and differs in the last bits, which the high-gain observers amplify to
+  ~1e-9 m);
 * `observer_step` / `controller_step`: a follower's observer and law on the samples of one instant.
 
 numpy only, no ROS.
@@ -58,6 +60,17 @@ def _eta(disturbance, t0: float, interval: float, dt: float, tau):
     return eta
 
 
+def held_sum(terms):
+    """The sum of `terms` down its first axis, in index order: a scalar for one robot's (M,) stage terms,
+    one value per robot for (M, N).  One robot: np.add.accumulate, sequential by definition (np.sum is
+    pairwise along a contiguous axis, np.dot follows BLAS blocking: both differ in the last bits); N > 1
+    robots: np.add.reduce down axis 0, which adds row after row, the same sequence (and ~20x faster than
+    accumulating down a strided axis).  test/test_fleet_sim.py holds the two to the same bits."""
+    if terms.ndim == 1 or terms.shape[1] == 1:
+        return np.add.accumulate(terms, axis=0)[-1]
+    return np.add.reduce(terms, axis=0)
+
+
 def integrate_one(state, v: float, w: float, t0: float, interval: float, dt: float, disturbance=None,
                   disturbed: bool = False) -> tuple[float, float, float]:
     """One robot (x, y, theta) over a hold interval of (v, w): the RK4 sub-steps of about `dt` of
@@ -71,7 +84,8 @@ def integrate_one(state, v: float, w: float, t0: float, interval: float, dt: flo
         ex, ey = _eta(disturbance, t0, interval, dt, tau)
         fx = fx - (c * ex - s * ey)
         fy = fy - (s * ex + c * ey)
-    return float(x + np.dot(fx, weights)), float(y + np.dot(fy, weights)), float(th0 + w * interval)
+    return (float(x + held_sum(fx * weights)), float(y + held_sum(fy * weights)),
+            float(th0 + w * interval))
 
 
 def plant_step(state, applied, cmd, t: float, T: float, plant_dt: float, latency: float = 0.0,
