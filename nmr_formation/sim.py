@@ -68,7 +68,18 @@ class _Recorder:
         self.data[name][k] = value
 
 
-def simulate(scn: Scenario) -> SimResult:
+ENGINES = ('fleet', 'robot')
+
+
+def simulate(scn: Scenario, engine: str = 'fleet') -> SimResult:
+    """The headless reference.  The formation task runs on `engine`: 'fleet' (core.fleet, vectorised over
+    robots; the default) or 'robot' (the per-robot loop of core.step, the readable specification the
+    vectorised engine is tested against); the two give the same result (test/test_fleet_sim.py)."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine '{engine}' is not one of {', '.join(ENGINES)}")
+    if scn.task == 'formation' and engine == 'fleet':
+        from .batch import simulate_batch
+        return simulate_batch([scn])[0]
     return {'formation': _simulate_formation, 'stabilization': _simulate_single,
             'tracking': _simulate_single}[scn.task](scn)
 
@@ -138,13 +149,18 @@ def _simulate_formation(scn: Scenario) -> SimResult:
         applied = list(cmd)
     for name in names:
         rec.data[f'{name}.theta'] = (rec.data[f'{name}.theta'] + math.pi) % (2 * math.pi) - math.pi
-    summary = build_summary(scn.feedback, {f.name: f.parent for f in followers}, rec.data['t'], rec.data)
+    return formation_result(scn, rec.data)
+
+
+def formation_result(scn: Scenario, columns: dict) -> SimResult:
+    """The SimResult of a formation run from its columns (either engine): summary.json's content."""
+    summary = build_summary(scn.feedback, {f.name: f.parent for f in scn.followers}, columns['t'], columns)
     summary['scenario'] = scn.path
     summary['controller'] = scn.controller_type
     summary['feasibility'] = scn.feasibility()
-    if output:
+    if scn.feedback == 'output':
         summary['observer'] = {'type': scn.observer_type, 'epsilon': scn.observer_eps}
-    return SimResult(rec.data['t'], rec.data, summary)
+    return SimResult(columns['t'], columns, summary)
 
 
 def _simulate_single(scn: Scenario) -> SimResult:
