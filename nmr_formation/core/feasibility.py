@@ -90,22 +90,35 @@ def ideal_commands(leader_pose, trajectory, followers, limits: Limits, duration:
     leader = next(iter({f.parent for f in followers} - {f.name for f in followers}), None)
     if leader is not None:
         poses[leader], cmds[leader] = lp, (lv, lw)
+    # A follower needs its parent's whole path, so the followers go depth by depth (parents first), all of
+    # one depth at once: columns of (n, m) arrays, each the follower's own series computed elementwise
+    # (the same values as one follower at a time), and one heading loop over k per depth, not per follower.
+    depth = {leader: 0}
+    levels: dict = {}
     for f in followers:
-        pp = poses[f.parent]
-        pv, pw = cmds[f.parent]
-        a = pp[:, 2] + f.bearing
-        ux = pv * np.cos(pp[:, 2]) - f.separation * pw * np.sin(a)
-        uy = pv * np.sin(pp[:, 2]) + f.separation * pw * np.cos(a)
-        th = np.empty(n)
-        th[0] = _steady_heading(ux[0], uy[0], pw[0], f.offset, pp[0, 2])
+        depth[f.name] = depth[f.parent] + 1
+        levels.setdefault(depth[f.name], []).append(f)
+    for level in levels.values():
+        sep = np.array([f.separation for f in level])
+        bearing = np.array([f.bearing for f in level])
+        off = np.array([f.offset for f in level])
+        pp = np.stack([poses[f.parent] for f in level], axis=1)           # (n, m, 3)
+        pv = np.stack([cmds[f.parent][0] for f in level], axis=1)         # (n, m)
+        pw = np.stack([cmds[f.parent][1] for f in level], axis=1)
+        a = pp[:, :, 2] + bearing
+        ux = pv * np.cos(pp[:, :, 2]) - sep * pw * np.sin(a)
+        uy = pv * np.sin(pp[:, :, 2]) + sep * pw * np.cos(a)
+        th = np.empty((n, len(level)))
+        th[0] = [_steady_heading(ux[0, j], uy[0, j], pw[0, j], off[j], pp[0, j, 2]) for j in range(len(level))]
         for k in range(n - 1):       # the heading's internal dynamics: th' = u . h_perp(th) / d
-            th[k + 1] = th[k] + dt * (-ux[k] * math.sin(th[k]) + uy[k] * math.cos(th[k])) / f.offset
+            th[k + 1] = th[k] + dt * (-ux[k] * np.sin(th[k]) + uy[k] * np.cos(th[k])) / off
         v = ux * np.cos(th) + uy * np.sin(th)
-        w = (-ux * np.sin(th) + uy * np.cos(th)) / f.offset
-        sx = pp[:, 0] + f.separation * np.cos(a) - f.offset * np.cos(th)
-        sy = pp[:, 1] + f.separation * np.sin(a) - f.offset * np.sin(th)
-        poses[f.name] = np.column_stack([sx, sy, th])
-        cmds[f.name] = (v, w)
+        w = (-ux * np.sin(th) + uy * np.cos(th)) / off
+        sx = pp[:, :, 0] + sep * np.cos(a) - off * np.cos(th)
+        sy = pp[:, :, 1] + sep * np.sin(a) - off * np.sin(th)
+        for j, f in enumerate(level):
+            poses[f.name] = np.column_stack([sx[:, j], sy[:, j], th[:, j]])
+            cmds[f.name] = (v[:, j], w[:, j])
     return times, {name: vw for name, vw in cmds.items() if name != leader}
 
 
