@@ -46,6 +46,7 @@ test: install
 
 bench: install
 	$(PY) bench/bench_core.py
+	$(PY) bench/bench_fleet_sim.py
 	$(PY) bench/bench_executor.py
 	$(PY) bench/bench_stack.py --feedback both --duration 8
 	$(PY) bench/bench_timing.py out/bench_stack/state/v_formation out/bench_stack/output/v_formation

@@ -6,7 +6,8 @@ Prints:
   3. the same under |v| <= 1.5 m/s, |w| <= 3 rad/s with anti-windup (target <= 6.5 s);
   4. the effect of a 10 ms pose -> command latency (what the distributed run has), with and without limits;
   5. a batch of 200 randomised V formations (initial positions +-2 m around the paper's, headings +-180
-     deg), on all cores: the fraction that converged to 1 cm and the worst settle time.
+     deg), simulated as one batch (nmr_formation.batch): the fraction that converged to 1 cm and the worst
+     settle time.
 Run: make bench   (or: python bench/bench_core.py [--batch N] [--seed S])
 """
 from __future__ import annotations
@@ -17,13 +18,13 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 
 from nmr_formation.scenario import load_scenario  # noqa: E402
+from nmr_formation.batch import simulate_batch  # noqa: E402
 from nmr_formation.sim import simulate  # noqa: E402
 
 V = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'config', 'v_formation_paper.yaml')
@@ -50,7 +51,8 @@ def timed(scn, repeat=3):
     return best, r
 
 
-def random_case(seed: int):
+def random_scenario(seed: int):
+    """The paper's V with the followers' initial positions +-2 m and headings +-180 deg (seeded)."""
     base = load_scenario(V)
     rng = np.random.default_rng(seed)
     robots = []
@@ -61,8 +63,7 @@ def random_case(seed: int):
         x, y, _ = r.pose
         robots.append(dataclasses.replace(r, pose=(x + rng.uniform(-2, 2), y + rng.uniform(-2, 2),
                                                    rng.uniform(-math.pi, math.pi))))
-    s = simulate(dataclasses.replace(base, robots=robots))
-    return worst(s.summary)
+    return dataclasses.replace(base, robots=robots)
 
 
 def main() -> int:
@@ -89,12 +90,12 @@ def main() -> int:
         print(f'[latency] {name} V formation with a 10 ms pose->command delay (simulation.latency), state '
               f'feedback: {settle_row(r.summary)}')
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(max_workers=os.cpu_count()) as pool:
-        results = list(pool.map(random_case, range(args.seed, args.seed + args.batch), chunksize=4))
+    batch = [random_scenario(seed) for seed in range(args.seed, args.seed + args.batch)]
+    results = [worst(r.summary) for r in simulate_batch(batch)]       # one vectorised run (nmr_formation.batch)
     wall = time.perf_counter() - t0
     ok = [w for w in results if math.isfinite(w)]
     print(f'[batch] {args.batch} randomised V formations (positions +-2 m, headings +-180 deg, 30 s, state '
-          f'feedback): {wall:.1f} s wall (target <= 60 s); converged to 1 cm: {len(ok)}/{args.batch} '
+          f'feedback), one batch: {wall:.1f} s wall (target <= 2 s); converged to 1 cm: {len(ok)}/{args.batch} '
           f'({100.0 * len(ok) / args.batch:.1f} %); worst settle {max(ok) if ok else float("nan"):.2f} s; '
           f'median {np.median(ok) if ok else float("nan"):.2f} s')
     return 0
