@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nmr_formation.batch import simulate_batch
+from nmr_formation.batch import fleet_spec, simulate_batch
 from nmr_formation.core.feasibility import Follower, ideal_commands
-from nmr_formation.core.fleet import remainder
+from nmr_formation.core.fleet import remainder, run_fleet
 from nmr_formation.core.formation import Geometry
 from nmr_formation.core.graph import FormationGraph
 from nmr_formation.core.step import held_sum
@@ -181,3 +181,21 @@ def test_feasibility_depth_levels_give_the_per_follower_values():
         _, alone = ideal_commands(scn.robots[0].pose, traj, chain, scn.limits, 5.0)
         assert np.array_equal(alone[f.name][0], together[f.name][0])
         assert np.array_equal(alone[f.name][1], together[f.name][1])
+
+
+def test_guard_sees_every_sample_and_can_stop_the_run():
+    scn = dataclasses.replace(load_scenario(ROOT / 'config/v_formation.yaml'), duration=1.0)
+    spec = fleet_spec([scn])
+    seen = []
+
+    def guard(k, ex, ey):
+        seen.append((k, float(np.hypot(ex, ey).max())))
+        if k == 10:
+            raise ArithmeticError('stop')
+    with pytest.raises(ArithmeticError):
+        run_fleet(spec, guard=guard)
+    assert [k for k, _ in seen] == list(range(11))
+    ref = simulate(scn, engine='robot')
+    e0 = max(math.hypot(ref.columns[f'{f.name}.e_x'][0], ref.columns[f'{f.name}.e_y'][0]) for f in scn.followers)
+    assert seen[0][1] == e0
+    assert spec.recorded_floats() == 101 * (5 * 5 + 5 * 4)

@@ -218,10 +218,11 @@ class _Plant:
         return state
 
 
-def run_fleet(spec: FleetSpec) -> dict:
+def run_fleet(spec: FleetSpec, guard=None) -> dict:
     """Simulate the population: {'x', 'y', 'theta' (wrapped), 'v', 'w': (n, R); 'e_x', 'e_y', 'e_theta',
     's_x', 's_y' and the observer's two estimate columns (output feedback): (n, F)}, column r of an array
-    being robot row r (or follower f): a robot's series is a column view, no copy."""
+    being robot row r (or follower f): a robot's series is a column view, no copy.  `guard(k, ex, ey)`, if
+    given, sees every sample's errors (followers in order) before they are recorded and may raise to stop."""
     S, R, n, T = spec.leaders, len(spec.pose), spec.n, spec.T
     F = R - S
     if spec.observer == 'extended' and spec.law != 'ism':
@@ -346,6 +347,8 @@ def run_fleet(spec: FleetSpec) -> dict:
             frec['s_x'][k] = s0
             frec['s_y'][k] = s1
 
+        if guard is not None:
+            guard(k, ex, ey)
         cmd = np.empty((R, 2))
         cmd[:S] = spec.leader_cmd[k]
         cmd[fol, 0] = vc
