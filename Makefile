@@ -50,6 +50,7 @@ test: install
 
 bench: install
 	$(PY) bench/bench_core.py
+	$(PY) bench/bench_fleet_sim.py
 	$(PY) bench/bench_executor.py
 	@set -e; B=$$($(PY) -m nmr_formation.outdir new $(OUT)/bench_stack); set -x; \
 	$(PY) bench/bench_stack.py --feedback both --duration 8 --out $$B; \

@@ -105,13 +105,40 @@ def check_budget(scn: Scenario) -> None:
     limits.check('max_sim_plant_steps', steps, f'{what} (plant step {scn.plant_dt:g} s)')
 
 
-def simulate(scn: Scenario) -> SimResult:
-    """The reference run of `scn`; `Diverged` if the closed loop leaves every physical scale, and
-    limits.BoundError, before allocating anything, if it is beyond the sim bounds."""
+def _fleet_guard(scn: Scenario):
+    """The per-sample divergence check of the vectorised engine (core.fleet.run_fleet's guard): `_guard` on
+    arrays over the followers."""
+    names = [r.name for r in scn.followers]
+
+    def guard(k: int, ex, ey) -> None:
+        bad = ~((np.abs(ex) < DIVERGED_M) & (np.abs(ey) < DIVERGED_M))
+        if bad.any():
+            i = int(np.argmax(bad))
+            _guard(k / scn.control_rate, names[i], (float(ex[i]), float(ey[i])))
+    return guard
+
+
+ENGINES = ('fleet', 'robot')
+
+
+def simulate(scn: Scenario, engine: str = 'fleet') -> SimResult:
+    """The headless reference.  The formation task runs on `engine`: 'fleet' (core.fleet, vectorised over
+    robots; the default) or 'robot' (the per-robot loop of core.step, the readable specification the
+    vectorised engine is tested against); the two give the same result (test/test_fleet_sim.py).
+
+    `Diverged` if the closed loop leaves every physical scale, and limits.BoundError, before allocating
+    anything, if it is beyond the sim bounds."""
+    if engine not in ENGINES:
+        raise ValueError(f"engine '{engine}' is not one of {', '.join(ENGINES)}")
     check_budget(scn)
     try:
-        return {'formation': _simulate_formation, 'stabilization': _simulate_single,
-                'tracking': _simulate_single}[scn.task](scn)
+        # numpy gives inf/nan where the per-robot code's math raises: the guards see both
+        with np.errstate(over='ignore', invalid='ignore', divide='ignore'):
+            if scn.task == 'formation' and engine == 'fleet':
+                from .batch import simulate_batch
+                return simulate_batch([scn], guard=_fleet_guard(scn))[0]
+            return {'formation': _simulate_formation, 'stabilization': _simulate_single,
+                    'tracking': _simulate_single}[scn.task](scn)
     except (OverflowError, ZeroDivisionError, ValueError, FloatingPointError) as exc:
         # the math of a loop that left the doubles' range (e.g. cos(inf)) before an error passed DIVERGED_M
         raise Diverged(math.nan, 'a robot', f'overflows the arithmetic ({exc})') from None
@@ -183,13 +210,18 @@ def _simulate_formation(scn: Scenario) -> SimResult:
         applied = list(cmd)
     for name in names:
         rec.data[f'{name}.theta'] = (rec.data[f'{name}.theta'] + math.pi) % (2 * math.pi) - math.pi
-    summary = build_summary(scn.feedback, {f.name: f.parent for f in followers}, rec.data['t'], rec.data)
+    return formation_result(scn, rec.data)
+
+
+def formation_result(scn: Scenario, columns: dict) -> SimResult:
+    """The SimResult of a formation run from its columns (either engine): summary.json's content."""
+    summary = build_summary(scn.feedback, {f.name: f.parent for f in scn.followers}, columns['t'], columns)
     summary['scenario'] = scn.path
     summary['controller'] = scn.controller_type
     summary['feasibility'] = scn.feasibility()
-    if output:
+    if scn.feedback == 'output':
         summary['observer'] = {'type': scn.observer_type, 'epsilon': scn.observer_eps}
-    return SimResult(rec.data['t'], rec.data, summary)
+    return SimResult(columns['t'], columns, summary)
 
 
 def _simulate_single(scn: Scenario) -> SimResult:
