@@ -603,6 +603,9 @@ class _Index:
         self.counts: Dict[int, int] = {}
         self.first_ns: Dict[int, int] = {}
         self.last_ns: Dict[int, int] = {}
+        self.end = 0                    # offset just after the last complete record read
+        self.footer = False             # the footer record was reached
+        self.zero_tail = False          # the scan stopped at zero bytes (opcode 0 is not MCAP)
 
     def count(self, channel_id: int, log_time: int) -> None:
         self.counts[channel_id] = self.counts.get(channel_id, 0) + 1
@@ -742,9 +745,15 @@ def _scan(path: Any, f: Any, size: int) -> _Index:
     """Read every complete record of an opened bag into an index (messages only counted)."""
     path = os.fspath(path)
     index = _Index()
+    index.end = f.tell()
     in_data = True
     for opcode, offset, body in _iter_records(f, size):
+        if opcode == 0:                 # a file system that lost the data leaves zeros, never opcode 0
+            index.zero_tail = True
+            break
         if opcode == Opcode.FOOTER:
+            index.footer = True
+            index.end = offset + _RECORD_HEADER.size + len(body)
             break
         if opcode == Opcode.DATA_END:
             in_data = False  # the summary only repeats schemas and channels
@@ -755,6 +764,7 @@ def _scan(path: Any, f: Any, size: int) -> _Index:
                 _index_record(path, index, *inner, in_chunk=True)
         elif opcode != Opcode.MESSAGE or in_data:
             _index_record(path, index, opcode, offset, body, in_chunk=False)
+        index.end = offset + _RECORD_HEADER.size + len(body)
     return index
 
 
@@ -827,29 +837,136 @@ def load_message_class(type_name: str) -> Any:
         raise BagError(f'cannot load message type {type_name}: {err}') from None
 
 
-def _index_bag(path: Any) -> _Index:
-    """Index of the MCAP file ``path`` (a file, as :func:`locate_bag` gives it)."""
+def _index_bag(path: Any) -> Tuple[_Index, int]:
+    """Index of the MCAP file ``path`` (a file, as :func:`locate_bag` gives it) and the file's size."""
     f, size = _open_bag(path)
     try:
-        return _scan(path, f, size)
+        return _scan(path, f, size), size
     finally:
         f.close()
+
+
+class BagStatus(NamedTuple):
+    """How complete a bag is, as the scan of its file found it (:attr:`OpenedBag.status`).
+
+    ``problems`` holds one line per way the bag is not as a closed recording leaves it: no MCAP footer (the
+    writer did not finish: killed, or the disk filled), unreadable bytes after the last complete record (cut
+    inside a chunk), a tail of zeros, a bag directory without metadata.yaml, a metadata.yaml that disagrees
+    with the file (more messages or a longer span than the file holds: the file lost data after the bag was
+    closed).  A bare .mcap file is not expected to have a metadata.yaml.
+    """
+
+    file: str
+    directory: Optional[str]
+    metadata: Optional[Dict[str, Any]]     # metadata.yaml's rosbag2_bagfile_information, if any
+    size: int                              # bytes in the file
+    readable: int                          # bytes up to the end of the last complete record
+    footer: bool                           # the file ends with its footer (the writer finished it)
+    messages: int                          # complete messages in the file
+    first_ns: Optional[int]                # log time of the first and the last of them
+    last_ns: Optional[int]
+    listed: Optional[int]                  # messages metadata.yaml lists (None: no metadata.yaml)
+    problems: Tuple[str, ...]
+
+    @property
+    def intact(self) -> bool:
+        return not self.problems
+
+    @property
+    def lost_data(self) -> bool:
+        """Whether data are known to be missing from the file: cut inside a record, zeros where data were,
+        or fewer messages than its metadata.yaml lists.  (No footer alone may have lost only the last
+        unflushed interval, or nothing.)"""
+        return (self.readable < self.size - (len(MCAP_MAGIC) if self.footer else 0)
+                or (self.listed is not None and self.listed > self.messages))
+
+
+def _metadata_total(meta: Dict[str, Any], key: str, inner: str) -> Optional[int]:
+    value = meta.get(key)
+    value = value.get(inner) if isinstance(value, dict) else value
+    return value if isinstance(value, int) and not isinstance(value, bool) else None
+
+
+def _bag_status(where: BagLocation, index: _Index, size: int) -> BagStatus:
+    messages = sum(index.counts.values())
+    first = min(index.first_ns.values()) if index.first_ns else None
+    last = max(index.last_ns.values()) if index.last_ns else None
+    problems = []
+    listed = None
+    if not index.footer:
+        problems.append('the file has no MCAP footer: its writer did not finish it (killed, or the disk filled)')
+    tail = size - index.end - (len(MCAP_MAGIC) if index.footer else 0)
+    if tail > 0:
+        if index.zero_tail:
+            problems.append(f'the file ends in {tail} bytes of zeros after its last complete record (a crash '
+                            'before the file system wrote the data)')
+        else:
+            problems.append(f'{tail} of {size} bytes after the last complete record are unreadable (the file '
+                            'was cut inside a record: a chunk lost)')
+    if where.directory is not None and where.metadata is None:
+        problems.append(f'the bag directory has no {METADATA_FILE} (the recorder did not close it: killed?); '
+                        f'`ros2 bag reindex {where.directory}` rebuilds it for rosbag2')
+    elif where.metadata is not None:
+        listed = _metadata_total(where.metadata, 'message_count', '')
+        span = _metadata_total(where.metadata, 'duration', 'nanoseconds')
+        held = (last - first) if first is not None else 0
+        if listed is not None and listed != messages:
+            span_text = f' over {span / 1e9:.3f} s' if span is not None else ''
+            problems.append(f'{METADATA_FILE} lists {listed} messages{span_text}, the file holds {messages} over '
+                            f'{held / 1e9:.3f} s: '
+                            + ('the file lost data after the bag was closed (cut or partly copied)'
+                               if listed > messages else f'{METADATA_FILE} does not describe this file'))
+    return BagStatus(where.file, where.directory, where.metadata, size, index.end, index.footer, messages,
+                     first, last, listed, tuple(problems))
+
+
+class OpenedBag:
+    """A bag located (:func:`locate_bag`), checked and indexed by one scan of its file: :attr:`status`,
+    :meth:`messages`, :meth:`info`.  Missing or foreign files raise BagError here."""
+
+    def __init__(self, path: Any):
+        self.location = locate_bag(path)
+        self._index, size = _index_bag(self.location.file)
+        self.status = _bag_status(self.location, self._index, size)
+
+    def messages(self, topics: Optional[Iterable[str]] = None, raw: bool = False) -> Iterator[BagMessage]:
+        """The messages in log-time order (file order breaks ties); see :func:`read_bag`."""
+        channels = _selected_channels(self._index, topics)
+        deserialize = None if raw else _Deserializer()
+        return _iter_bag_messages(self.location.file, self._index, channels, deserialize)
+
+    def info(self) -> Dict[str, Dict[str, Any]]:
+        """Per-topic summary; see :func:`bag_info`."""
+        index = self._index
+        info = {}
+        for cid, channel in sorted(index.channels.items()):
+            info[channel.topic] = {
+                'type': _channel_type(index, channel),
+                'count': index.counts.get(cid, 0),
+                'qos': channel.metadata.get('offered_qos_profiles', ''),
+                'type_hash': channel.metadata.get('topic_type_hash', ''),
+                'first_ns': index.first_ns.get(cid),
+                'last_ns': index.last_ns.get(cid),
+            }
+        return info
+
+
+def open_bag(path: Any) -> OpenedBag:
+    """Locate, check and index a bag (a bag directory or an MCAP file) once; BagError if it cannot be read."""
+    return OpenedBag(path)
 
 
 def read_bag(path: Any, topics: Optional[Iterable[str]] = None,
              raw: bool = False) -> Iterator[BagMessage]:
     """Iterate a bag's messages in log-time order (file order breaks ties).
 
-    ``path`` is a bag directory or an MCAP file (:func:`locate_bag`).  Works on closed bags and on bags whose writer was killed (complete chunks are read,
-    the truncated tail is ignored).  ``topics`` limits the topics; ``raw`` yields the CDR
-    bytes instead of deserialized messages (no rclpy needed then).  The file is checked
-    and indexed by this call, so a missing or foreign file raises BagError right away.
+    ``path`` is a bag directory or an MCAP file (:func:`locate_bag`).  Works on closed bags and on bags whose
+    writer was killed (complete chunks are read, the truncated tail is ignored; :func:`bag_status` says what
+    is missing).  ``topics`` limits the topics; ``raw`` yields the CDR bytes instead of deserialized messages
+    (no rclpy needed then).  The file is checked and indexed by this call, so a missing or foreign file raises
+    BagError right away.
     """
-    path = locate_bag(path).file
-    index = _index_bag(path)
-    channels = _selected_channels(index, topics)
-    deserialize = None if raw else _Deserializer()
-    return _iter_bag_messages(path, index, channels, deserialize)
+    return open_bag(path).messages(topics, raw)
 
 
 def _iter_bag_messages(path: str, index: _Index, channels: Dict[int, Channel],
@@ -873,23 +990,18 @@ def bag_info(path: Any) -> Dict[str, Dict[str, Any]]:
     ``path`` is a bag directory or an MCAP file.  ``qos`` is the stored ``offered_qos_profiles``
     YAML text; ``first_ns``/``last_ns`` are log times (None for a topic without messages).
     """
-    index = _index_bag(locate_bag(path).file)
-    info = {}
-    for cid, channel in sorted(index.channels.items()):
-        info[channel.topic] = {
-            'type': _channel_type(index, channel),
-            'count': index.counts.get(cid, 0),
-            'qos': channel.metadata.get('offered_qos_profiles', ''),
-            'type_hash': channel.metadata.get('topic_type_hash', ''),
-            'first_ns': index.first_ns.get(cid),
-            'last_ns': index.last_ns.get(cid),
-        }
-    return info
+    return open_bag(path).info()
+
+
+def bag_status(path: Any) -> BagStatus:
+    """How complete the bag ``path`` is (:class:`BagStatus`)."""
+    return open_bag(path).status
 
 
 __all__ = [
-    'BagError', 'BagLocation', 'BagMessage', 'BagWriter', 'DEFAULT_QOS_PROFILES', 'METADATA_FILE',
-    'METADATA_KEY', 'bag_info', 'dump_metadata', 'has_footer', 'load_message_class', 'locate_bag',
-    'message_definition', 'metadata_path', 'qos_profiles_yaml', 'read_bag', 'read_metadata',
+    'BagError', 'BagLocation', 'BagMessage', 'BagStatus', 'BagWriter', 'DEFAULT_QOS_PROFILES', 'METADATA_FILE',
+    'METADATA_KEY', 'OpenedBag', 'bag_info', 'bag_status', 'dump_metadata', 'has_footer', 'load_message_class',
+    'locate_bag', 'message_definition', 'metadata_path', 'open_bag', 'qos_profiles_yaml', 'read_bag',
+    'read_metadata',
     'storage_path', 'type_description_hash',
 ]
