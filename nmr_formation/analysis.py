@@ -37,7 +37,7 @@ from typing import Any, Dict, List, Optional, Sequence
 import numpy as np
 import yaml
 
-from .bag import METADATA_FILE, BagError, has_footer, load_message_class, locate_bag, read_bag
+from .bag import BagError, BagStatus, load_message_class, locate_bag, open_bag
 from .core.formation import Geometry, offset_point_error, parent_term
 from .core.kinematics import wrap
 from .core.metrics import SETTLE_ABS, SETTLE_REL, build_summary
@@ -51,6 +51,9 @@ RECOVER_REL = 0.20          # OF settle_1cm within 20 % of SF ...
 RECOVER_ABS_S = 0.20        # ... or within 0.2 s, whichever is larger
 OBSERVER_SKIP_S = 1.0       # observer errors are reported after the initial transient
 CLOCK_JUMP_NS = 500_000_000
+STOPPED_S = 1.0             # a robot whose odom ends this long before the leader's had stopped publishing
+RUN_JSON = 'run.json'       # `nmr-formation run`'s record, beside the bag directory
+NOT_JUDGED = 'NOT JUDGED'   # a claim the recording holds too little data for
 
 T_ODOM = 'nav_msgs/msg/Odometry'
 T_POSE2D = 'geometry_msgs/msg/Pose2D'
@@ -107,6 +110,7 @@ class RunData:
     latencies: Dict[str, dict]                 # topic -> {count, median_ms, p95_ms, max_ms, mean_ms}
     complete: bool                             # the MCAP file ends with its footer/magic
     notes: List[str] = field(default_factory=list)
+    recording: dict = field(default_factory=dict)   # summary.json's `recording`: see recording_extent()
 
     @property
     def followers(self) -> List[str]:
@@ -190,8 +194,9 @@ def _short(err: Exception) -> str:
     return str(err).splitlines()[0] if str(err) else type(err).__name__
 
 
-def _read_topics(path: str, notes: List[str]) -> Dict[str, _Topic]:
-    """One pass over the bag: deserialize what the analysis uses (and every stamped type, for latency)."""
+def _read_topics(path: str, notes: List[str]):
+    """One pass over the bag: deserialize what the analysis uses (and every stamped type, for latency).
+    Returns ({topic: _Topic}, the bag's BagStatus)."""
     from rclpy.serialization import deserialize_message
     topics: Dict[str, _Topic] = {}
     classes: Dict[str, Any] = {}
@@ -218,7 +223,8 @@ def _read_topics(path: str, notes: List[str]) -> Dict[str, _Topic]:
             return False
 
     try:
-        for m in read_bag(path, raw=True):
+        bag = open_bag(path)
+        for m in bag.messages(raw=True):
             tp = topics.get(m.topic)
             if tp is None:
                 tp = topics[m.topic] = _Topic(m.type_name)
@@ -249,9 +255,10 @@ def _read_topics(path: str, notes: List[str]) -> Dict[str, _Topic]:
     except (OSError, ValueError, struct.error, EOFError) as err:
         raise AnalysisError(f'{path}: cannot read the bag ({_short(err)})') from None
     if not topics:
+        cut = '' if bag.status.intact else ': ' + '; '.join(bag.status.problems)
         raise AnalysisError(f'{path}: no messages in the bag (empty, or truncated before the first complete '
-                            'chunk)')
-    return topics
+                            f'chunk){cut}')
+    return topics, bag.status
 
 
 # -------------------------------------------------------------------------------------- reconstruction
@@ -368,6 +375,147 @@ def _observer_error(kind: str, est: Series, own_odom: Series, parent_odom: Serie
     return {'type': kind, 'sigma': _stats_after(t, diff)}
 
 
+def _run_json(where) -> Optional[dict]:
+    """The run.json of `nmr-formation run` beside the bag directory, if it describes this bag."""
+    bag_dir = where.directory or os.path.dirname(os.path.abspath(where.file))
+    path = os.path.join(os.path.dirname(os.path.abspath(bag_dir)), RUN_JSON)
+    try:
+        with open(path, encoding='utf-8') as fh:
+            data = json.load(fh)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(data, dict) or not isinstance(data.get('bag'), str):
+        return None
+    mine = {os.path.realpath(p) for p in (bag_dir, where.file)}
+    return data if os.path.realpath(data['bag']) in mine else None
+
+
+def _expected_duration(where, info: dict, duration: Optional[float], notes: List[str]):
+    """(expected duration [s] or None, where it comes from, run.json or None): the recorded
+    /formation/scenario's duration, else run.json's (a disagreement is noted)."""
+    run_json = _run_json(where)
+    from_json = run_json.get('duration') if run_json else None
+    from_json = float(from_json) if isinstance(from_json, (int, float)) and not isinstance(from_json, bool) \
+        and math.isfinite(from_json) and from_json > 0 else None
+    if duration is not None:
+        if from_json is not None and abs(from_json - duration) > 1e-9:
+            notes.append(f'{RUN_JSON} gives the duration {from_json:g} s, /formation/scenario {duration:g} s: '
+                         'the recorded one is used')
+        return float(duration), '/formation/scenario', run_json
+    if from_json is not None:
+        return from_json, RUN_JSON, run_json
+    return None, None, run_json
+
+
+def recording_extent(status: BagStatus, data_until_s: float, expected_s: Optional[float],
+                     source: Optional[str], step: float, stop_reason: Optional[str] = None) -> dict:
+    """summary.json's `recording`: how much of the run the bag holds.
+
+    `data_until_s` is the last scenario instant (t = 0 at the start) with data of every robot, `expected_s`
+    the run's duration (from `source`: /formation/scenario or run.json; None when unknown).  `truncated`:
+    the data end more than two samples before the duration, or, the duration unknown, the file was cut
+    (no footer, or data known to be lost).  `file_intact`: the file is as a closed recording leaves it;
+    `problems` says what is not.
+    """
+    missing = None if expected_s is None else max(0.0, expected_s - data_until_s)
+    file_cut = not status.footer or status.lost_data
+    if missing is not None:
+        truncated = missing > 2 * step
+    else:
+        truncated = file_cut
+    if not truncated:
+        cause = None
+    elif file_cut:
+        cause = 'the file was cut (' + ('no MCAP footer' if not status.footer else 'data lost') + ')'
+    elif stop_reason and stop_reason != 'duration':
+        cause = f'the run stopped early ({stop_reason})'
+    else:
+        cause = 'the data end before the run\'s duration'
+    return {'truncated': bool(truncated), 'data_until_s': data_until_s, 'expected_duration_s': expected_s,
+            'duration_source': source, 'missing_s': missing,
+            'missing_fraction': (missing / expected_s if missing is not None and expected_s > 0 else None),
+            'cause': cause, 'file_intact': status.intact, 'footer': status.footer, 'messages': status.messages,
+            'file_bytes': status.size, 'readable_bytes': status.readable,
+            'metadata_yaml': ('none (a bare .mcap file)' if status.directory is None and status.metadata is None
+                              else 'missing' if status.metadata is None
+                              else 'disagrees' if status.listed != status.messages else 'agrees'),
+            'run_stop_reason': stop_reason, 'problems': list(status.problems)}
+
+
+def common_end(ends: Sequence[float]) -> float:
+    """The last instant with data of every robot in a cut recording, from each robot's last odom time: the
+    earliest of them, leaving out robots silent for more than STOPPED_S before the last one (they had stopped
+    publishing; the cut is not theirs)."""
+    latest = max(ends)
+    return min(e for e in ends if e >= latest - STOPPED_S)
+
+
+def bag_extent(bag, notes: Optional[List[str]] = None) -> dict:
+    """`recording_extent` of an opened bag (`nmr_formation.bag.open_bag`) from its /formation/scenario,
+    /formation/start and the last /<robot>/odom stamps alone (what `replay` needs; `load_run` computes the
+    same from all the data)."""
+    from rclpy.serialization import deserialize_message
+    notes = [] if notes is None else notes
+    info = bag.info()
+    odom = [t for t, m in info.items() if m['type'] == T_ODOM and t.count('/') == 2 and t.endswith('/odom')
+            and m['count'] > 0]
+    wanted = [t for t in ('/formation/scenario', '/formation/start') if t in info] + odom
+    scenario = start = None
+    first: Dict[str, int] = {}
+    last: Dict[str, bytes] = {}
+    for m in bag.messages(topics=wanted, raw=True):
+        if m.topic == '/formation/scenario':
+            scenario = m.msg
+        elif m.topic == '/formation/start':
+            start = start if start is not None else m.msg
+        else:
+            first.setdefault(m.topic, m.msg)
+            last[m.topic] = m.msg
+    stamps = {}
+    try:
+        cls = load_message_class(T_ODOM)
+        for t in last:
+            stamps[t] = (_ns(deserialize_message(first[t], cls).header.stamp),
+                         _ns(deserialize_message(last[t], cls).header.stamp))
+        start_ns = (_ns(deserialize_message(start, load_message_class(T_HEADER)).stamp) if start is not None
+                    else min(a for a, _ in stamps.values()) if stamps else None)
+    except Exception as err:  # noqa: BLE001 - rclpy raises several types
+        raise AnalysisError(f'{bag.location.file}: cannot deserialize a message ({_short(err)})') from None
+    duration = None
+    if scenario is not None:
+        try:
+            data = json.loads(deserialize_message(scenario, load_message_class(T_STRING)).data)
+            value = data.get('duration') if isinstance(data, dict) else None
+            if isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value):
+                duration = float(value)
+        except Exception:  # noqa: BLE001 - an unreadable scenario only costs the expected duration
+            pass
+    expected, source, run_json = _expected_duration(bag.location, {}, duration, notes)
+    if start_ns is None:
+        until, step = 0.0, 0.0
+    else:
+        until = (common_end([b for _, b in stamps.values()]) - start_ns) / 1e9
+        counts = [(info[t]['count'], info[t]['last_ns'] - info[t]['first_ns']) for t in stamps]
+        step = min((span / 1e9 / (n - 1) for n, span in counts if n > 1), default=0.0)
+    if expected is not None:
+        until = min(until, expected)
+    return recording_extent(bag.status, until, expected, source, step,
+                            stop_reason=(run_json or {}).get('stop_reason'))
+
+
+def describe_extent(recording: dict) -> str:
+    """One line on what a truncated recording holds ('' when it is not truncated)."""
+    if not recording.get('truncated'):
+        return ''
+    until, expected = recording['data_until_s'], recording.get('expected_duration_s')
+    if expected is None:
+        held = f'data up to t = {until:.3f} s of a run of unknown duration (no /formation/scenario, no {RUN_JSON})'
+    else:
+        held = (f"data up to t = {until:.3f} s of the {expected:g} s run ({recording['missing_s']:.3f} s, "
+                f"{100 * recording['missing_fraction']:.0f} % missing)")
+    return f"TRUNCATED recording: {held}; {recording['cause']}"
+
+
 def load_run(bag_path) -> RunData:
     """Read a recording of this stack into a RunData (raises AnalysisError)."""
     path = os.fspath(bag_path)
@@ -376,13 +524,11 @@ def load_run(bag_path) -> RunData:
         where = locate_bag(path)
     except BagError as err:
         raise AnalysisError(_short(err)) from None
-    topics = _read_topics(path, notes)
-    complete = has_footer(where.file)
-    if not complete:
-        notes.append('the file has no MCAP footer (recorder killed?): analysed its complete chunks only')
-    if where.directory is not None and where.metadata is None:
-        notes.append(f'the bag directory has no {METADATA_FILE} (the recorder did not close it: killed?); '
-                     f'`ros2 bag reindex {where.directory}` rebuilds it for rosbag2')
+    topics, status = _read_topics(path, notes)
+    complete = status.footer
+    notes.extend(status.problems)
+    if status.problems:
+        notes.append(f'analysed the {status.messages} complete messages the file holds')
 
     odom_topics = {t.split('/')[1]: t for t, tp in topics.items()
                    if tp.type == T_ODOM and len(t.split('/')) == 3 and t.endswith('/odom') and tp.rows}
@@ -494,11 +640,20 @@ def load_run(bag_path) -> RunData:
     if duration is not None:
         mask &= lead.t <= duration + tol
     t_grid = np.unique(lead.t[mask])
+    cut = not status.footer or status.lost_data
+    if cut and t_grid.size:
+        # A cut file lost everything logged after some instant, for every robot: end the grid where every
+        # robot that was publishing towards the end still has odom (a robot silent for more than
+        # STOPPED_S before the leader's last sample stopped publishing; it is not the cut's).
+        t_grid = t_grid[t_grid <= common_end([recorded[f'{r}.odom'].t[-1] for r in robots]) + tol]
+    expected, source, run_json = _expected_duration(where, info, duration, notes)
     if t_grid.size < 2:
-        raise AnalysisError(f'{path}: fewer than two /{leader}/odom samples after the start: nothing to analyse')
-
-    if duration is not None and t_grid[-1] < duration - 2 * step:
-        notes.append(f'the recording ends at t = {t_grid[-1]:.3f} s, before the run\'s duration {duration:g} s')
+        ends = f'the data end at t = {lead.t[-1]:.3f} s' if len(lead) else 'no odom sample'
+        raise AnalysisError(f'{path}: fewer than two /{leader}/odom samples after the start ({ends}'
+                            + (f' of the {expected:g} s run' if expected is not None else '') + '): nothing to analyse'
+                            + ('' if status.intact else ' (' + status.problems[0].split(':')[0] + ')'))
+    recording = recording_extent(status, float(t_grid[-1]), expected, source, step,
+                                 stop_reason=(run_json or {}).get('stop_reason'))
     columns: Dict[str, np.ndarray] = {'t': t_grid}
     per_robot = {}
     for r in robots:
@@ -577,7 +732,8 @@ def load_run(bag_path) -> RunData:
                    scenario=scn, info=info, start_ns=start_ns, start_source=start_source, duration=duration,
                    robots=robots, leader=leader, parents=parents, geometries=geometries, t=t_grid,
                    columns=columns, recorded=recorded, observer_errors=observer_errors,
-                   diagnostics=diagnostics, rates=rates, latencies=latencies, complete=complete, notes=notes)
+                   diagnostics=diagnostics, rates=rates, latencies=latencies, complete=complete, notes=notes,
+                   recording=recording)
 
 
 # -------------------------------------------------------------------------------------------- summary
@@ -586,6 +742,7 @@ def summary_from_run(run: RunData) -> dict:
     """summary.json of `nmr-formation sim`, from the recorded poses."""
     summary = build_summary(run.feedback, run.parents, run.t, run.columns, task=run.task)
     summary['scenario'] = run.info.get('scenario_path') or run.path
+    summary['recording'] = dict(run.recording)
     if run.task == 'formation':
         summary['controller'] = run.controller
         summary['feasibility'] = run.scenario.feasibility() if run.scenario is not None else None
@@ -625,9 +782,30 @@ def _convergence_claim(claim: str, feedback: str, limit: float, runs) -> List[di
             continue
         value, worst = _max_settle(summary)
         met = value is not None and value < limit
+        criterion = f'criterion: |e| <= 1 cm for the rest of the run, limit {limit:g} s'
+        rec = run.recording
+        if rec.get('truncated') and value is not None:
+            # On data that end early a settle time is a lower bound of the whole run's: more data can only
+            # show a later excursion above 1 cm.  So the data can prove NOT MET, never MET.
+            until = rec['data_until_s']
+            proven = value >= limit and (value != math.inf or until >= limit)
+            if not proven:
+                held = (f'not settled by the end of the data' if value == math.inf
+                        else f'max t1cm over followers = {_fmt_s(value)} ({worst}) on the data')
+                out.append({'claim': claim, 'status': NOT_JUDGED, 'measured': value, 'run': run.name,
+                            'detail': f'{run.name} holds data up to t = {until:.3f} s only ('
+                                      + (f"{rec['missing_s']:.3f} s of the {rec['expected_duration_s']:g} s run "
+                                         'missing' if rec.get('expected_duration_s') is not None
+                                         else 'duration unknown')
+                                      + f'): {held}, but whether |e| stays <= 1 cm for the rest of the run '
+                                      f'needs the missing data; {criterion}'})
+                continue
+            out.append({'claim': claim, 'status': 'NOT MET', 'measured': value, 'run': run.name,
+                        'detail': f'max t1cm over followers >= {_fmt_s(value)} ({worst}) in {run.name}, shown by '
+                                  f'its data up to t = {until:.3f} s (truncated); {criterion}'})
+            continue
         out.append({'claim': claim, 'status': 'MET' if met else 'NOT MET', 'measured': value, 'run': run.name,
-                    'detail': f'max t1cm over followers = {_fmt_s(value)} ({worst}) in {run.name}; '
-                              f'criterion: |e| <= 1 cm for the rest of the run, limit {limit:g} s'})
+                    'detail': f'max t1cm over followers = {_fmt_s(value)} ({worst}) in {run.name}; {criterion}'})
     if not out:
         kind = 'state' if feedback == 'state' else 'output'
         out.append({'claim': claim, 'status': 'N/A', 'measured': None, 'run': None,
@@ -653,6 +831,12 @@ def _recovers_claim(runs, comparing: bool) -> dict:
     if sf is None or of is None:
         return dict(base, status='N/A', detail='the bags compared are not one state- and one output-feedback '
                                                 'formation run; ' + rule)
+    cut = [r for r, _ in (sf, of) if r.recording.get('truncated')]
+    if cut:
+        held = ', '.join(f"{r.name} up to t = {r.recording['data_until_s']:.3f} s" for r in cut)
+        return dict(base, status=NOT_JUDGED, run=f'{sf[0].name} vs {of[0].name}',
+                    detail=f'truncated recording ({held}): final errors and settle times of the whole runs '
+                           'need the missing data; ' + rule)
     worst, worst_name, failures, finals = 0.0, None, [], 0.0
     common = [f for f in sf[1]['followers'] if f in of[1]['followers']]
     if not common:
@@ -974,6 +1158,8 @@ def _run_blocks(run: RunData, summary: dict, title: str) -> list:
                          'poses and parent twist, so the difference includes the disturbance eta. rms over '
                          f't >= {OBSERVER_SKIP_S:g} s.'),
                    ('table',) + _observer_table(run)]
+    if run.recording.get('truncated'):
+        blocks.insert(2, ('p', describe_extent(run.recording) + '.'))
     if run.notes:
         blocks += [('h3', 'Notes'), ('ul', run.notes)]
     return blocks
@@ -1019,7 +1205,7 @@ def _render_html(blocks, title: str) -> str:
             items = []
             for item in b[1]:
                 text = e(item)
-                for status, cls in (('NOT MET', 'NOT'), ('MET', 'MET'), ('N/A', 'NA')):
+                for status, cls in (('NOT MET', 'NOT'), (NOT_JUDGED, 'NA'), ('MET', 'MET'), ('N/A', 'NA')):
                     marker = f': {status}'
                     if marker in item:
                         text = text.replace(e(marker), f': <span class="{cls}">{e(status)}</span>', 1)
@@ -1069,6 +1255,7 @@ def analyze(bag_path, out_dir=None, compare: Sequence = ()) -> dict:
         raise AnalysisError(f'{out}: cannot write the analysis there ({err.strerror or err})') from None
 
     claims = evaluate_claims(runs, comparing=bool(others))
+    summary['claims'] = claims
     figures: Dict[str, Path] = {}
     figures['paths'] = plot_paths(run, out / 'paths.png')
     key = 'followers' if 'followers' in summary else 'robots'
@@ -1086,7 +1273,13 @@ def analyze(bag_path, out_dir=None, compare: Sequence = ()) -> dict:
     csv_path = write_timeseries(run, out / 'timeseries.csv')
 
     title = f'nmr_formation run report: {run.name}'
-    blocks: list = [('h1', title), ('h2', 'Paper claims'), ('ul', [_claim_line(c) for c in claims]),
+    truncation = [f'{r.name}: {describe_extent(r.recording)}' for r, _ in runs if r.recording.get('truncated')]
+    blocks: list = [('h1', title)]
+    if truncation:
+        blocks += [('h2', 'Truncated recording'), ('ul', truncation),
+                   ('p', 'Settle times, final and rms errors below are those of the data that exist; a claim whose '
+                         f'verdict needs the missing data is {NOT_JUDGED}.')]
+    blocks += [('h2', 'Paper claims'), ('ul', [_claim_line(c) for c in claims]),
                     ('p', f"Settle times: t1cm is the time after which |e| <= {SETTLE_ABS * 100:g} cm for the rest "
                           f"of the run, t5% the same for {SETTLE_REL:.0%} of |e(0)| (core.metrics.settle_time), on "
                           "the offset-point error recomputed from the recorded ground-truth poses (odom).")]
@@ -1114,7 +1307,8 @@ def analyze(bag_path, out_dir=None, compare: Sequence = ()) -> dict:
     return {'summary': summary, 'claims': claims, 'figures': {k: str(v) for k, v in figures.items()},
             'summary_json': str(summary_path), 'timeseries_csv': str(csv_path), 'report_md': str(md_path),
             'report_html': str(html_path),
-            'runs': [{'path': r.path, 'feedback': r.feedback, 'summary': s, 'notes': list(r.notes)}
+            'runs': [{'path': r.path, 'feedback': r.feedback, 'summary': s, 'notes': list(r.notes),
+                      'recording': dict(r.recording), 'truncation': describe_extent(r.recording)}
                      for r, s in runs]}
 
 

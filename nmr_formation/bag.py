@@ -606,6 +606,7 @@ class _Index:
         self.end = 0                    # offset just after the last complete record read
         self.footer = False             # the footer record was reached
         self.zero_tail = False          # the scan stopped at zero bytes (opcode 0 is not MCAP)
+        self.corrupt: Optional[str] = None  # the scan stopped at this corrupt chunk (BagError's text)
 
     def count(self, channel_id: int, log_time: int) -> None:
         self.counts[channel_id] = self.counts.get(channel_id, 0) + 1
@@ -758,9 +759,16 @@ def _scan(path: Any, f: Any, size: int) -> _Index:
         if opcode == Opcode.DATA_END:
             in_data = False  # the summary only repeats schemas and channels
         elif opcode == Opcode.CHUNK and in_data:
-            start_ns = _parse(path, 'chunk', offset, lambda: _CHUNK_HEADER.unpack_from(body)[0])
+            # A chunk that does not decompress or check is where the readable data end (a cut file whose
+            # tail the file system filled with zeros, a write a full disk broke): stop there and say so.
+            try:
+                start_ns = _parse(path, 'chunk', offset, lambda: _CHUNK_HEADER.unpack_from(body)[0])
+                records = _chunk_records(path, offset, body)
+            except BagError as err:
+                index.corrupt = str(err)
+                break
             index.chunks.append(_ChunkRef(start_ns, offset))
-            for inner in _chunk_records(path, offset, body):
+            for inner in records:
                 _index_record(path, index, *inner, in_chunk=True)
         elif opcode != Opcode.MESSAGE or in_data:
             _index_record(path, index, opcode, offset, body, in_chunk=False)
@@ -873,11 +881,16 @@ class BagStatus(NamedTuple):
         return not self.problems
 
     @property
+    def unread(self) -> int:
+        """Bytes after the last complete record (and its closing magic) that could not be read."""
+        return self.size - self.readable - (len(MCAP_MAGIC) if self.footer else 0)
+
+    @property
     def lost_data(self) -> bool:
         """Whether data are known to be missing from the file: cut inside a record, zeros where data were,
         or fewer messages than its metadata.yaml lists.  (No footer alone may have lost only the last
         unflushed interval, or nothing.)"""
-        return (self.readable < self.size - (len(MCAP_MAGIC) if self.footer else 0)
+        return (self.unread > 0
                 or (self.listed is not None and self.listed > self.messages))
 
 
@@ -896,7 +909,10 @@ def _bag_status(where: BagLocation, index: _Index, size: int) -> BagStatus:
     if not index.footer:
         problems.append('the file has no MCAP footer: its writer did not finish it (killed, or the disk filled)')
     tail = size - index.end - (len(MCAP_MAGIC) if index.footer else 0)
-    if tail > 0:
+    if index.corrupt is not None:
+        problems.append(f'{index.corrupt.split(": ", 1)[-1]}: the {tail} of {size} bytes from there on are not '
+                        'read (a broken write, or zeros where data were)')
+    elif tail > 0:
         if index.zero_tail:
             problems.append(f'the file ends in {tail} bytes of zeros after its last complete record (a crash '
                             'before the file system wrote the data)')

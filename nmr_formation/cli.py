@@ -78,6 +78,9 @@ def cmd_analyze(args) -> int:
     except AnalysisError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
+    for run in result['runs']:
+        if run['truncation']:
+            print(f"{run['truncation']} ({run['path']})")
     print(format_table(result['summary']))
     for run in result['runs']:
         for note in run['notes']:

@@ -18,6 +18,7 @@ Ctrl-C (SIGINT) or SIGTERM stops playback cleanly; the function then returns 0.
 """
 from __future__ import annotations
 
+import array
 import gc
 import json
 import math
@@ -31,8 +32,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 import yaml
 
-from .analysis import AnalysisError
-from .bag import BagError, bag_info, load_message_class, read_bag
+from .analysis import AnalysisError, bag_extent, describe_extent
+from .bag import BagError, load_message_class, open_bag, read_bag
 
 DEFAULT_DELAY = 0.5          # s before the first message (discovery)
 DEFAULT_CLOCK_HZ = 100.0
@@ -42,6 +43,7 @@ TRAIL_MAX_POINTS = 5000
 MARKERS_TOPIC = '/formation/markers'
 CLOCK_TOPIC = '/clock'
 ACK_TIMEOUT_S = 1.0
+LATENESS_WINDOW = 65536      # messages whose lateness is kept for the median and p95 (512 KB)
 
 
 # ------------------------------------------------------------------------------------------------ QoS
@@ -101,6 +103,13 @@ class _Plan:
     robots: List[str] = field(default_factory=list)
     edges: List[Tuple[str, str]] = field(default_factory=list)      # (parent, child)
     poses: Dict[str, np.ndarray] = field(default_factory=dict)      # robot -> rows (log_ns, x, y, theta)
+    recording: dict = field(default_factory=dict)    # analysis.recording_extent: how much of the run is there
+    notes: List[str] = field(default_factory=list)   # what is wrong with the file (BagStatus.problems)
+
+    def heading(self) -> List[str]:
+        """The lines replay prints first: the truncation, if any, then the file's problems."""
+        line = describe_extent(self.recording)
+        return ([line + '; replaying what exists'] if line else []) + [f'note: {n}' for n in self.notes]
 
 
 def _short(err: Exception) -> str:
@@ -165,7 +174,8 @@ def load_plan(bag_path, topics: Optional[Sequence[str]] = None, start_offset: fl
     topics not to replay unless named in `topics` (the recorded /clock of a lockstep run under --clock)."""
     path = str(bag_path)
     try:
-        info = bag_info(path)
+        bag = open_bag(path)
+        info = bag.info()
         if not info:
             raise AnalysisError(f'{path}: no topics in the bag (empty or truncated before the first complete '
                                 'chunk)')
@@ -179,7 +189,7 @@ def load_plan(bag_path, topics: Optional[Sequence[str]] = None, start_offset: fl
             selected = [t for t, meta in info.items() if meta['count'] > 0 and t not in drop]
         for t in selected:
             load_message_class(info[t]['type'])
-        messages = [(m.log_time_ns, m.topic, m.msg) for m in read_bag(path, topics=selected, raw=True)]
+        messages = [(m.log_time_ns, m.topic, m.msg) for m in bag.messages(topics=selected, raw=True)]
         if not messages:
             raise AnalysisError(f'{path}: no messages to replay')
         first, last = messages[0][0], messages[-1][0]
@@ -197,6 +207,8 @@ def load_plan(bag_path, topics: Optional[Sequence[str]] = None, start_offset: fl
                 latest[m[1]] = m
         plan = _Plan(path, {t: (info[t]['type'], info[t]['qos']) for t in selected}, messages, index0, start_ns,
                      sorted(latest.values(), key=lambda m: m[0]))
+        plan.notes = list(bag.status.problems)
+        plan.recording = bag_extent(bag, plan.notes)
         if markers:
             plan.robots, plan.edges = _digraph(path, info)
             plan.poses = _poses(path, info, plan.robots)
@@ -276,6 +288,45 @@ class _MarkerBuilder:
 
 # ---------------------------------------------------------------------------------------------- replay
 
+class LatenessStats:
+    """Publication lateness [s] in bounded memory, however long a --loop plays: count, mean and max over
+    every message, median and p95 over the last `window` messages (a preallocated ring buffer)."""
+
+    def __init__(self, window: int = LATENESS_WINDOW):
+        self.window = int(window)
+        self._ring = array.array('d', bytes(8 * self.window))
+        self._next = 0
+        self.count = 0
+        self.total = 0.0
+        self.max = -math.inf
+
+    def add(self, value: float) -> None:
+        self._ring[self._next] = value
+        self._next = (self._next + 1) % self.window
+        self.count += 1
+        self.total += value
+        if value > self.max:
+            self.max = value
+
+    @property
+    def kept(self) -> int:
+        """How many values the window holds (<= window)."""
+        return min(self.count, self.window)
+
+    @property
+    def nbytes(self) -> int:
+        return self._ring.itemsize * len(self._ring)
+
+    def describe(self) -> str:
+        """'lateness median .. ms, p95 .. ms (last N messages), max .. ms, mean .. ms' ('' when empty)."""
+        if not self.count:
+            return ''
+        recent = np.frombuffer(self._ring, dtype=np.float64)[:self.kept] * 1e3
+        scope = '' if self.count <= self.window else f' of the last {self.window}'
+        return (f'lateness median {np.median(recent):.3f} ms, p95 {np.percentile(recent, 95):.3f} ms{scope}, '
+                f'max {self.max * 1e3:.3f} ms, mean {self.total / self.count * 1e3:.3f} ms')
+
+
 def _time_msg(ns: int):
     from builtin_interfaces.msg import Time
     sec, nsec = divmod(int(ns), 1_000_000_000)
@@ -309,6 +360,9 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
     # A lockstep recording holds its own /clock (simulation time, log times alike): replayed as it is by
     # default; with --clock the generated /clock replaces it (two publishers of one clock would jump).
     plan = load_plan(bag_path, topics, start_offset, markers, drop=(CLOCK_TOPIC,) if clock_hz else ())
+    if verbose:
+        for line in plan.heading():
+            print(f'replay: {line}', file=sys.stderr, flush=True)
     gc.collect()
     gc.freeze()          # the loaded messages are permanent: keep the collector from walking them mid-playback
 
@@ -354,7 +408,7 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         for _, topic, data in plan.latched:
             publishers[topic].publish(data)
             published += 1
-        lateness: List[float] = []               # s, publish() return time - scheduled time
+        lateness = LatenessStats()               # s, publish() return time - scheduled time; bounded
         clock_period = 1.0 / clock_hz if clock_hz else math.inf
         marker_period = 1.0 / MARKER_HZ
         while True:                                  # one pass per loop iteration
@@ -385,16 +439,14 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
                 if not context.ok():
                     raise _Stop
                 publishers[topic].publish(data)
-                lateness.append(time.monotonic() - target)
+                lateness.add(time.monotonic() - target)
                 published += 1
                 i += 1
             if not loop:
                 break
             log('loop')
-        late = np.array(lateness) * 1e3
-        log(f'done: {published} messages published' + (
-            f'; lateness median {np.median(late):.3f} ms, p95 {np.percentile(late, 95):.3f} ms, '
-            f'max {np.max(late):.3f} ms' if late.size else ''))
+        stats = lateness.describe()
+        log(f'done: {published} messages published' + (f'; {stats}' if stats else ''))
         deadline = time.monotonic() + ACK_TIMEOUT_S
         from rclpy.duration import Duration
         for pub in publishers.values():
@@ -420,4 +472,4 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
     return 0
 
 
-__all__ = ['replay', 'load_plan', 'qos_from_yaml', 'MARKERS_TOPIC', 'CLOCK_TOPIC']
+__all__ = ['replay', 'load_plan', 'qos_from_yaml', 'LatenessStats', 'MARKERS_TOPIC', 'CLOCK_TOPIC']

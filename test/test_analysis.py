@@ -67,7 +67,9 @@ def test_summary_reproduces_simulate(bags, which):
     made = bags[which]
     got = summary_from_bag(made.path)
     want = made.sim.summary
-    assert set(got) == set(want)
+    assert set(got) == set(want) | {'recording'}          # the analysis adds how complete the bag is
+    assert got['recording']['truncated'] is False and got['recording']['file_intact'] is True
+    assert got['recording']['data_until_s'] == pytest.approx(made.scenario.duration)
     assert got['feedback'] == want['feedback'] and got['task'] == want['task']
     assert got['controller'] == want['controller']
     assert got.get('observer') == want.get('observer')
@@ -196,7 +198,9 @@ def test_report_and_claims(analysed, bags):
         assert heading.replace('|', '\\|') in md or heading in md, heading
     assert '/f1/observer/parent_velocity' in md and '/diagnostics' in md
     import json
-    assert json.loads((out / 'summary.json').read_text()) == result['summary']
+    written = json.loads((out / 'summary.json').read_text())
+    assert written == result['summary']
+    assert [c['status'] for c in written['claims']] == [c['status'] for c in result['claims']]
 
 
 def test_single_bag_claims_not_applicable(bags, tmp_path):
@@ -273,6 +277,7 @@ def test_partial_bag_still_analysed(bags, tmp_path):
     for given in (killed, part):
         run = load_run(given)
         assert not run.complete and any('no MCAP footer' in n for n in run.notes)
+        assert run.recording['truncated'] and not run.recording['file_intact']
         assert any('no metadata.yaml' in n and 'ros2 bag reindex' in n for n in run.notes), run.notes
         assert 0.5 < run.t[-1] < 6.0
     result = analyze(killed, tmp_path / 'out')
