@@ -17,9 +17,15 @@ by rclpy) and rebuilds the run:
 Times: stamped messages are placed at their header stamp, others at their log time (shifted into the stamp
 clock when the two clocks differ by more than 0.5 s, e.g. a sim-time run).  Latency = log time - header stamp.
 
-`summary_from_bag` gives summary.json exactly as `nmr-formation sim` writes it (`core.metrics.build_summary`
-on the recorded poses); `analyze` also writes the figures (matplotlib, Agg), report.md and a self-contained
-report.html.  Anything unreadable raises `AnalysisError` with a one-line message.
+`summary_from_bag` gives summary.json as `nmr-formation sim` writes it (`core.metrics.build_summary` on the
+recorded poses) plus `recording`: how much of the run the bag holds (`recording_extent`); `analyze` adds the
+claims and writes the figures (matplotlib, Agg), report.md and a self-contained report.html.
+
+A truncated recording (a cut file: no footer, a chunk lost, zeros, metadata.yaml listing more than the file
+holds; or a run stopped early) is a result, not an error: `recording` says up to which instant data exist and
+how much of the expected duration (/formation/scenario's, else run.json's) is missing, and a claim the data
+cannot decide is NOT JUDGED (docs/interfaces.md, "Truncated recordings").  Anything unreadable, or a bag with
+nothing after the start, raises `AnalysisError` with a one-line message.
 """
 from __future__ import annotations
 
@@ -425,8 +431,13 @@ def recording_extent(status: BagStatus, data_until_s: float, expected_s: Optiona
         truncated = file_cut
     if not truncated:
         cause = None
+    elif status.unread > 0:
+        cause = (f'the file was cut: readable up to byte {status.readable} of {status.size}'
+                 + ('' if status.footer else ', no MCAP footer'))
+    elif not status.footer:
+        cause = 'the file was cut (no MCAP footer)'
     elif file_cut:
-        cause = 'the file was cut (' + ('no MCAP footer' if not status.footer else 'data lost') + ')'
+        cause = 'the file holds fewer messages than its metadata.yaml lists'
     elif stop_reason and stop_reason != 'duration':
         cause = f'the run stopped early ({stop_reason})'
     else:

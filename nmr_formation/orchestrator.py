@@ -779,7 +779,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     lost = recorder_lost(stack)
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
-    extra = {'clock': scenario.clock, 'compose': compose}
+    extra = {'clock': scenario.clock, 'compose': compose, 'duration': scenario.duration}
     if lockstep:
         extra.update(stack.lockstep.rtf() if stack.lockstep is not None else {})
         if extra.get('real_time_factor'):

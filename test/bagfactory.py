@@ -61,11 +61,16 @@ def _stamp(msg, ns: int) -> None:
 
 def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: str | None = None,
               observer_type: str | None = None, start_ns: int = START_NS, seed: int = 0,
-              compression: str = 'zstd', keep_records: bool = False, omit_topics=()) -> FactoryBag:
+              compression: str = 'zstd', keep_records: bool = False, omit_topics=(),
+              flush_period: float | None = None, stop_at: float | None = None) -> FactoryBag:
     """Simulate `scenario` (path) headless and write it as a recording, the bag directory `path`; returns a
     FactoryBag.
 
-    `omit_topics` leaves those topics out (e.g. a bag without /formation/scenario).
+    `omit_topics` leaves those topics out (e.g. a bag without /formation/scenario).  `flush_period` [s of
+    recorded time] closes a chunk whenever the log time passes a multiple of it, as the recorder does every
+    `nodes.recorder.FLUSH_PERIOD` of wall time (so a cut file loses what a killed recorder would); the default
+    closes chunks by size only (1 MB).  `stop_at` [s after the start] ends the recording there, the bag
+    closed properly and /formation/scenario still giving the full duration (a run stopped early).
     """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
@@ -206,14 +211,23 @@ def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: 
             arr.status = [st]
             add('/diagnostics', T_DIAG, arr, s + i * 10_000 + 400_000, s + i * 10_000)
 
-    records = sorted((r for r in records if r[1] not in omit_topics), key=lambda r: r[0])
+    records = sorted((r for r in records if r[1] not in omit_topics
+                      and (stop_at is None or r[0] <= start_ns + stop_at * 1e9)), key=lambda r: r[0])
     types = {t: v for t, v in types.items() if t not in omit_topics}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     counts = {}
     with BagWriter(os.fspath(path), compression=compression) as bag:
         for topic in types:
             bag.add_topic(topic, types[topic], qos[topic])
+        period = None if flush_period is None else int(round(flush_period * 1e9))
+        next_flush = None
         for log_ns, topic, data, pub_ns in records:
+            if period is not None:
+                if next_flush is None:
+                    next_flush = log_ns + period
+                elif log_ns >= next_flush:
+                    bag.flush()
+                    next_flush += period * ((log_ns - next_flush) // period + 1)
             bag.write(topic, data, log_ns, pub_ns)
             counts[topic] = counts.get(topic, 0) + 1
     return FactoryBag(os.fspath(path), scn, res, int(start_ns), counts, records if keep_records else [])
