@@ -15,6 +15,11 @@ arrow and a name per robot at its recorded odom pose, a LINE_STRIP trail per rob
 parent -> child as a LINE_LIST, for RViz or Foxglove.  ``delay`` waits before the first message so that
 subscribers started beforehand are discovered (DDS discovery takes a few hundred ms).
 Ctrl-C (SIGINT) or SIGTERM stops playback cleanly; the function then returns 0.
+
+A truncated recording (`analysis.bag_extent`) is announced on the first lines (`TRUNCATED recording: data up
+to t = ... s of the ... s run ...; replaying what exists`, then the file's problems) and played as far as it
+goes.  What playback keeps per message is bounded however long ``loop`` runs: the publication lateness goes
+into `LatenessStats` (count, mean, max; median and p95 over the last LATENESS_WINDOW messages).
 """
 from __future__ import annotations
 
@@ -381,6 +386,7 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         previous_term = signal.signal(signal.SIGTERM, on_term)
     node = None
     published = 0
+    lateness = LatenessStats()                   # s, publish() return time - scheduled time; bounded
     try:
         rclpy.init(context=context, domain_id=None if domain_id is None else int(domain_id))
         node = rclpy.create_node('replay', context=context)
@@ -408,7 +414,6 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         for _, topic, data in plan.latched:
             publishers[topic].publish(data)
             published += 1
-        lateness = LatenessStats()               # s, publish() return time - scheduled time; bounded
         clock_period = 1.0 / clock_hz if clock_hz else math.inf
         marker_period = 1.0 / MARKER_HZ
         while True:                                  # one pass per loop iteration
@@ -455,7 +460,8 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
                 break
             pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9)))
     except (KeyboardInterrupt, ExternalShutdownException, _Stop):
-        log(f'stopped: {published} messages published')
+        stats = lateness.describe()
+        log(f'stopped: {published} messages published' + (f'; {stats}' if stats else ''))
     except Exception as err:  # noqa: BLE001 - after a shutdown rclpy raises from publish()
         if context.ok():
             raise
