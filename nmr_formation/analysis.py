@@ -382,9 +382,14 @@ def _observer_error(kind: str, est: Series, own_odom: Series, parent_odom: Serie
 
 
 def _run_json(where) -> Optional[dict]:
-    """The run.json of `nmr-formation run` beside the bag directory, if it describes this bag."""
-    bag_dir = where.directory or os.path.dirname(os.path.abspath(where.file))
-    path = os.path.join(os.path.dirname(os.path.abspath(bag_dir)), RUN_JSON)
+    """The run.json of `nmr-formation run` beside the bag directory (beside a bare .mcap file), if it
+    describes this bag."""
+    if where.directory is not None:
+        bag_dir = where.directory
+        path = os.path.join(os.path.dirname(os.path.abspath(bag_dir)), RUN_JSON)
+    else:
+        bag_dir = os.path.dirname(os.path.abspath(where.file))
+        path = os.path.join(bag_dir, RUN_JSON)
     try:
         with open(path, encoding='utf-8') as fh:
             data = json.load(fh)
@@ -811,9 +816,12 @@ def _convergence_claim(claim: str, feedback: str, limit: float, runs) -> List[di
                                       + f'): {held}, but whether |e| stays <= 1 cm for the rest of the run '
                                       f'needs the missing data; {criterion}'})
                 continue
+            shown = (f'{worst} is still above 1 cm at t = {until:.3f} s, where the data of {run.name} end '
+                     '(truncated), after the limit' if value == math.inf else
+                     f'max t1cm over followers >= {_fmt_s(value)} ({worst}) in {run.name}, shown by its data up '
+                     f'to t = {until:.3f} s (truncated)')
             out.append({'claim': claim, 'status': 'NOT MET', 'measured': value, 'run': run.name,
-                        'detail': f'max t1cm over followers >= {_fmt_s(value)} ({worst}) in {run.name}, shown by '
-                                  f'its data up to t = {until:.3f} s (truncated); {criterion}'})
+                        'detail': f'{shown}; {criterion}'})
             continue
         out.append({'claim': claim, 'status': 'MET' if met else 'NOT MET', 'measured': value, 'run': run.name,
                     'detail': f'max t1cm over followers = {_fmt_s(value)} ({worst}) in {run.name}; {criterion}'})

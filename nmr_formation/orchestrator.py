@@ -674,6 +674,9 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
         summary = analysis.summary_from_bag(str(stack.bag))
         path = out_dir / 'summary.json'
         path.write_text(json.dumps(summary, indent=2) + '\n')
+        truncated = analysis.describe_extent(summary.get('recording', {}))
+        if truncated:
+            log(truncated)
         log(format_table(summary))
         log(f'wrote {path}')
     except Exception as exc:         # noqa: BLE001 - report in one line, keep going

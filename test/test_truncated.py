@@ -298,6 +298,24 @@ def test_cut_in_the_summary_section_is_not_truncated(source, tmp_path):
     assert {c['claim']: c['status'] for c in summary['claims']}['SF errors converge < 2 s'] == 'MET'
 
 
+def test_claims_judged_only_where_the_data_decide(tmp_path):
+    """The fleet's limited V (followers settle at 3.4-5.6 s): cut at t ~ 3 s, a follower still above 1 cm
+    after the 2 s limit proves NOT MET; cut before the limit, nothing is proven: NOT JUDGED."""
+    from nmr_formation.analysis import evaluate_claims, summary_from_run
+    made = bagfactory.write_bag(tmp_path / 'src' / 'v', scenario=REPO / 'config' / 'v_formation.yaml',
+                                duration=DURATION, flush_period=FLUSH_PERIOD)
+    size = os.path.getsize(made.file)
+    for fraction, status in ((0.5, 'NOT MET'), (0.15, NOT_JUDGED)):
+        bag = write_cut(made, tmp_path / f'cut{fraction}', int(size * fraction))
+        run = load_run(bag)
+        assert run.recording['truncated']
+        until = run.recording['data_until_s']
+        assert (until > 2.0) == (status == 'NOT MET'), until
+        claim = evaluate_claims([(run, summary_from_run(run))], comparing=False)[0]
+        assert claim['status'] == status, claim
+        assert f't = {until:.3f} s' in claim['detail']
+
+
 @pytest.mark.parametrize('size', [9, 300, 'pre-start'])
 def test_cut_before_anything_to_analyse(source, tmp_path, size):
     """Cuts that leave no sample after the start: one line naming how far the data go, exit 2, no traceback."""
