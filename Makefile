@@ -50,6 +50,7 @@ bench: install
 	$(PY) bench/bench_stack.py --feedback both --duration 8
 	$(PY) bench/bench_timing.py out/bench_stack/state/v_formation out/bench_stack/output/v_formation
 	$(PY) bench/bench_analysis.py
+	$(PY) bench/bench_replay_loop.py --rate 50 --seconds 30
 	$(PY) bench/profile_controller.py --feedback output --top 15
 	$(PY) bench/bench_agreement.py --scenario config/v_formation.yaml
 	$(PY) bench/bench_agreement.py --scenario config/v_formation_paper.yaml

@@ -806,7 +806,7 @@ def _convergence_claim(claim: str, feedback: str, limit: float, runs) -> List[di
             until = rec['data_until_s']
             proven = value >= limit and (value != math.inf or until >= limit)
             if not proven:
-                held = (f'not settled by the end of the data' if value == math.inf
+                held = ('not settled by the end of the data' if value == math.inf
                         else f'max t1cm over followers = {_fmt_s(value)} ({worst}) on the data')
                 out.append({'claim': claim, 'status': NOT_JUDGED, 'measured': value, 'run': run.name,
                             'detail': f'{run.name} holds data up to t = {until:.3f} s only ('
