@@ -287,6 +287,7 @@ class Stack:
         self._shut = False
         self.failures: list[str] = []        # one line per node death / failure
         self.lockstep = None                 # LockstepWatch of a lockstep run (after ros_init)
+        self.guards = None                   # GuardWatch: foreign publishers, the nodes' guard counters
         self.wall_start = None
 
     # processes
@@ -343,18 +344,23 @@ class Stack:
         self._start_pub = self.node.create_publisher(Header, START_TOPIC, latched)
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from nmr_formation.nodes.common import DIAGNOSTICS_TOPIC, UNMATCHED_KEY
+        from nmr_formation.nodes.common import DIAGNOSTICS_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY
         self.unmatched = {}               # node FQN -> its last `unmatched_inputs` (nodes.common.ShellNode)
+        self.unmatched_topics = {}        # node FQN -> its last `unmatched_topics`
 
         def on_diagnostics(msg):
             for status in msg.status:
                 for kv in status.values:
                     if kv.key == UNMATCHED_KEY:
                         self.unmatched[status.name] = int(kv.value)
+                    elif kv.key == UNMATCHED_TOPICS_KEY:
+                        self.unmatched_topics[status.name] = kv.value
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics,
                                       QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
         if self.scenario.clock == 'lockstep':
             self.lockstep = LockstepWatch(self)
+        from .guard_watch import GuardWatch
+        self.guards = GuardWatch(self)
 
     def ros_close(self) -> None:
         import rclpy
@@ -409,8 +415,13 @@ class Stack:
                 return time.monotonic() - t0
             poll(0.05)
         what = []
-        if unconnected:
-            what.append(f'nodes without a matched publisher for every subscription: {", ".join(unconnected)}')
+        silent = [n for n in unconnected if n not in self.unmatched]
+        waiting = [f'{n} ({self.unmatched_topics.get(n) or self.unmatched[n]})'
+                   for n in unconnected if n in self.unmatched]
+        if waiting:
+            what.append(f'nodes without a matched publisher for every subscription: {", ".join(waiting)}')
+        if silent:
+            what.append(f'nodes that never reported on /diagnostics: {", ".join(silent)}')
         if missing_nodes:
             what.append(f'nodes not in the graph: {", ".join(missing_nodes)}')
         if missing:
@@ -693,11 +704,29 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
 
 def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
         progress: bool = True, ready_timeout: float = READY_TIMEOUT, max_respawns: int = MAX_RESPAWNS,
-        compose: str = 'node') -> int:
-    """Run the scenario as ROS processes; exit code per the module docstring."""
+        compose: str = 'node', claim=None) -> int:
+    """Run the scenario as ROS processes; exit code per the module docstring.
+
+    `out_dir` is claimed first (nmr_formation.outdir: new or empty, locked for the run; OutDirError, before
+    anything starts, otherwise) unless the caller passes its `claim` of it."""
+    from . import outdir
     age0 = process_age()
+    held = claim if claim is not None else outdir.claim(out_dir, 'run', scenario.path)
+    with held:
+        try:
+            code = _run(scenario, Path(out_dir), domain_id, respawn, progress, ready_timeout, max_respawns,
+                        compose, age0)
+        except OSError as err:              # e.g. the disk filled up: one line, the run failed
+            print(f'error: {out_dir}: {err.strerror or err}' + (f' ({err.filename})' if err.filename else ''),
+                  flush=True)
+            code = 1
+        held.state = 'done' if code == 0 else 'failed'
+    return code
+
+
+def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_timeout, max_respawns,
+         compose, age0) -> int:
     t0 = time.monotonic()
-    out_dir = Path(out_dir)
 
     def log(line):
         print(line, flush=True)
@@ -729,6 +758,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
             while True:
                 executor.spin_once(timeout_sec=POLL)
                 prog.update()
+                stack.guards.poll(log)
                 if lockstep and progress:
                     stack.lockstep.progress(log)
                 stack.check_children()
@@ -765,6 +795,8 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
                 log(f'error: {exc}')
         finally:
             codes = stack.shutdown()
+            if stack.guards is not None:
+                stack.guards.drain()          # the nodes' last diagnostics, sent as they stopped
             stack.ros_close()
     died = {c.name for c in stack.children if c.deaths and c.popen is None}   # died and not restarted
     # A node that ran to the end but ignored SIGINT and SIGTERM at shutdown (an intermittent rclpy hang,
@@ -783,6 +815,10 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
     extra = {'clock': scenario.clock, 'compose': compose, 'duration': scenario.duration}
+    if stack.guards is not None:
+        for line in stack.guards.lines():
+            log(line)
+        extra['input_guards'] = stack.guards.report()
     if lockstep:
         extra.update(stack.lockstep.rtf() if stack.lockstep is not None else {})
         if extra.get('real_time_factor'):
