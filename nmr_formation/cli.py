@@ -142,6 +142,9 @@ def cmd_analyze(args) -> int:
                    *result['figures'].values()]
         removed = out.remove_stale(written)
         out.update(compare=[os.path.abspath(c) for c in args.compare], files=sorted(Path(w).name for w in written))
+    for run in result['runs']:
+        if run['truncation']:
+            print(f"{run['truncation']} ({run['path']})")
     print(format_table(result['summary']))
     for run in result['runs']:
         for note in run['notes']:

@@ -685,6 +685,9 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
         summary = analysis.summary_from_bag(str(stack.bag))
         path = out_dir / 'summary.json'
         path.write_text(json.dumps(summary, indent=2) + '\n')
+        truncated = analysis.describe_extent(summary.get('recording', {}))
+        if truncated:
+            log(truncated)
         log(format_table(summary))
         log(f'wrote {path}')
     except Exception as exc:         # noqa: BLE001 - report in one line, keep going
@@ -811,7 +814,7 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     lost = recorder_lost(stack)
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
-    extra = {'clock': scenario.clock, 'compose': compose}
+    extra = {'clock': scenario.clock, 'compose': compose, 'duration': scenario.duration}
     if stack.guards is not None:
         for line in stack.guards.lines():
             log(line)
