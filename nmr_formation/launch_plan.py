@@ -279,8 +279,8 @@ def recorder_exclude(scenario: Scenario) -> str:
     """The recorder's exclude regex: /rosout always, plus the scenario's `recording.exclude`."""
     extra = scenario.recording.get('exclude') or ''
     base = DEFAULT_EXCLUDE
-    if scenario.clock == 'lockstep':          # the clock's and the recorder's progress reports
-        base = f'{base}|^/formation/(lockstep|recorded)$'
+    if scenario.clock == 'lockstep':          # the clock's and the recorder's progress reports, the snapshots
+        base = f'{base}|^/formation/(lockstep|lockstep/snapshot|recorded)$'
     return f'{base}|{extra}' if extra else base
 
 

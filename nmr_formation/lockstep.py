@@ -16,11 +16,13 @@ no stamp) to step (DDS publication sequence number - 1): a sim publishes exactly
 """
 from __future__ import annotations
 
+import json
 import struct
 from dataclasses import dataclass, field
 
 CLOCK_MODES = ('wall', 'lockstep')
 STATUS_TOPIC = '/formation/lockstep'     # the clock's progress / done / stalled reports (std_msgs/String JSON)
+SNAPSHOT_TOPIC = '/formation/lockstep/snapshot'   # the nodes' per-step states (`--respawn`; std_msgs/String)
 
 
 def period_ns(rate: float) -> int:
@@ -116,13 +118,107 @@ class SampleBuffer:
 
 
 class SeqCounter:
-    """Step numbers of an unstamped topic: the DDS publication sequence number - 1 when the middleware gives
-    it, else the arrival count (reliable, in-order delivery: the same)."""
+    """Step numbers of an unstamped topic (Pose2D, Twist).
 
-    def __init__(self):
-        self.count = 0
+    The first message is step `first` (default: its DDS publication sequence number - 1, i.e. the writer's
+    count of messages, or 0 without one), each later one the previous step plus its sequence-number advance
+    (1 without a sequence number: reliable, in-order delivery).  A sequence number that does not increase
+    comes from a new writer (a restarted node): it continues the count.  `first` is for a restarted
+    receiver, which knows the step of the next message it will get (docs/interfaces.md, respawn)."""
+
+    def __init__(self, first: int | None = None):
+        self.first = first
+        self.last_k = None
+        self.last_seq = None
 
     def step(self, info) -> int:
         seq = info.get('publication_sequence_number') if isinstance(info, dict) else None
-        self.count += 1
-        return int(seq) - 1 if seq else self.count - 1
+        seq = int(seq) if seq else None
+        if self.last_k is None:
+            k = self.first if self.first is not None else (seq - 1 if seq else 0)
+        elif seq is None or self.last_seq is None or seq <= self.last_seq:
+            k = self.last_k + 1
+        else:
+            k = self.last_k + (seq - self.last_seq)
+        self.last_k, self.last_seq = k, seq
+        return k
+
+
+# -- respawn: the snapshots and the resume file (docs/interfaces.md, "Respawn in lockstep") ------------------
+
+def snapshot_text(node: str, state: dict) -> str:
+    """A snapshot's message text: the node's name, a newline, its state as JSON (the clock keys it by the
+    name without parsing the JSON)."""
+    return node + '\n' + json.dumps(state, separators=(',', ':'))
+
+
+def parse_snapshot(text: str) -> tuple[str, dict]:
+    node, _, body = text.partition('\n')
+    return node, json.loads(body)
+
+
+def snapshot_key(cdr: bytes) -> bytes:
+    """The node name of a serialized snapshot (std_msgs/String: the CDR header, uint32 length, chars)."""
+    end = cdr.find(b'\n', 8)
+    return cdr[8:end] if end > 0 else b''
+
+
+@dataclass
+class Resume:
+    """What a restarted node gets (the file named by its `lockstep_resume` parameter): the stalled step,
+    the robots whose acknowledgement it misses, the last snapshot of every node (its own among them) and
+    the last acknowledgement (cmd_vel_out: step, applied (v, w)) of every robot, as the clock kept them."""
+    node: str
+    step: int
+    missing: list
+    run_id: str
+    snapshots: dict
+    acks: dict = field(default_factory=dict)
+    readers: dict = field(default_factory=dict)     # topic -> subscribers to wait for on each publication
+    writers: dict = field(default_factory=dict)     # topic -> publishers to wait for on each subscription
+
+    @classmethod
+    def load(cls, path) -> 'Resume':
+        with open(path) as fh:
+            raw = json.load(fh)
+        return cls(raw['node'], int(raw['step']), list(raw['missing']), raw.get('run_id', ''), raw['snapshots'],
+                   raw.get('acks', {}), raw.get('readers', {}), raw.get('writers', {}))
+
+    def dump(self, path) -> None:
+        with open(path, 'x') as fh:           # never over an earlier file
+            json.dump({'node': self.node, 'step': self.step, 'missing': self.missing, 'run_id': self.run_id,
+                       'snapshots': self.snapshots, 'acks': self.acks, 'readers': self.readers,
+                       'writers': self.writers}, fh)
+
+    @property
+    def own(self) -> dict:
+        return self.snapshots[self.node]
+
+    def output(self, node: str, what: str, step: int):
+        """`what` of `node`'s snapshot if that snapshot is of `step` (None otherwise)."""
+        snap = self.snapshots.get(node)
+        if snap is None or snap.get('step') != step:
+            return None
+        return snap.get(what)
+
+    def applied(self, robot: str, step: int):
+        """What `robot`'s sim applied at sample `step` (its acknowledgement), if that is its last one."""
+        ack = self.acks.get(robot)
+        if ack is None or ack.get('step') != step:
+            return None
+        return float(ack['cmd'][0]), float(ack['cmd'][1])
+
+    def command(self, node: str, step: int):
+        """The command `node` (a controller or leader_reference) sent for sample `step`, from its snapshot."""
+        snap = self.snapshots.get(node) or {}
+        cmd = (snap.get('cmd') or {}).get(str(step))
+        return None if cmd is None else (float(cmd[0]), float(cmd[1]))
+
+
+def last_two(cmds: dict, k: int, value) -> dict:
+    """A commander's `cmd` entry of its snapshot: its commands of samples k and k - 1."""
+    out = {str(k): [float(value[0]), float(value[1])]}
+    prev = cmds.get(str(k - 1))
+    if prev is not None:
+        out[str(k - 1)] = prev
+    return out

@@ -30,7 +30,9 @@ Exit code
         had to be SIGKILLed at shutdown after running to the end is only warned about), the graph
         never became ready, or the analysis failed.  With `respawn=True` a node that died and was
         restarted (at most `max_respawns` times) is reported and kept in run.json's `restarts`, but
-        does not fail the run if the restarted process then runs to the end and exits 0.
+        does not fail the run if the restarted process then runs to the end and exits 0.  In lockstep a
+        restarted sim, controller, observer or reference resumes at the stalled step from its last
+        snapshot (docs/interfaces.md, "Respawn in lockstep"); the clock and the recorder are not restarted.
     The CLI exits 2 for a bad scenario before anything starts.
 """
 from __future__ import annotations
@@ -59,6 +61,8 @@ START_LEAD = 1.0              # s: the start stamp lies this far ahead of its pu
                               # has it (and has finished its own discovery) before the instant comes
 END_MARGIN = 0.25             # s run past `duration` so the bag covers the sample at t = duration
 MAX_RESPAWNS = 3
+RESUME_TIMEOUT = 60.0         # s (wall) for a node restarted in lockstep to rejoin (start-up, discovery, restore)
+RESUMABLE = ('robot_sim', 'formation_controller', 'hgo_observer', 'leader_reference')   # lockstep --respawn
 POLL = 0.05                   # s
 
 PR_SET_PDEATHSIG = 1
@@ -177,19 +181,21 @@ class Child:
     returncode: int | None = None          # final exit code (after shutdown)
     deaths: list = field(default_factory=list)   # exit codes of unexpected deaths
     all_pids: list = field(default_factory=list)  # every pid it had (respawns)
+    pending_resume: bool = False           # died in a lockstep run: restarted once the clock reports the stall
     _log: object = None
 
     @property
     def name(self) -> str:
         return self.spec.fqn
 
-    def start(self, env: dict) -> None:
+    def start(self, env: dict, extra=()) -> None:
         import subprocess
         if self._log is None:
             self._log = open(self.log_path, 'wb' if not self.all_pids else 'ab', buffering=0)
         self._log.write(f'--- {time.strftime("%Y-%m-%d %H:%M:%S")} start #{self.restarts}: '
-                        f'{" ".join(self.spec.cmd)}\n'.encode())
-        self.popen = subprocess.Popen(self.spec.cmd, stdin=subprocess.DEVNULL, stdout=self._log,
+                        f'{" ".join([*self.spec.cmd, *extra])}\n'.encode())
+        self.pending_resume = False
+        self.popen = subprocess.Popen([*self.spec.cmd, *extra], stdin=subprocess.DEVNULL, stdout=self._log,
                                       stderr=subprocess.STDOUT, env=env,
                                       preexec_fn=_preexec(os.getpid()), close_fds=True)
         self.all_pids.append(self.popen.pid)
@@ -288,6 +294,21 @@ class Stack:
         self.failures: list[str] = []        # one line per node death / failure
         self.lockstep = None                 # LockstepWatch of a lockstep run (after ros_init)
         self.wall_start = None
+        # lockstep --respawn: every stepping node publishes its state each step, the clock keeps the last ones
+        self.resume_lockstep = respawn and scenario.clock == 'lockstep' and compose == 'node'
+        self.resume_started = None           # wall time of the last resume, until the clock reports progress
+        if self.resume_lockstep:
+            self._enable_snapshots()
+
+    def _enable_snapshots(self) -> None:
+        from .launch_plan import Pair
+        from .lockstep import SNAPSHOT_TOPIC
+        clock = next(c.spec for c in self.children if c.spec.executable == 'lockstep_clock')
+        for c in self.children:
+            if c.spec.executable in RESUMABLE or c.spec is clock:
+                c.spec.cmd = [*c.spec.cmd, '-p', 'lockstep_snapshots:=true']
+            if c.spec.executable in RESUMABLE:
+                self.pairs.append(Pair(SNAPSHOT_TOPIC, c.spec.fqn, clock.fqn))
 
     # processes
     def launch(self) -> None:
@@ -308,7 +329,13 @@ class Stack:
                 continue
             c.deaths.append(rc)
             dead.append(c)
-            if self.respawn and c.restarts < self.max_respawns:
+            if self.resume_lockstep and c.spec.executable in RESUMABLE and c.restarts < self.max_respawns:
+                line = (f'node {c.name} died with exit code {rc}; restarting it at the stalled step once the '
+                        f'clock reports it')
+                self.restart_log.append(line)
+                self.log(line)
+                c.returncode, c.popen, c.pending_resume = rc, None, True
+            elif self.respawn and c.restarts < self.max_respawns and not self.resume_lockstep:
                 c.restarts += 1
                 line = f'node {c.name} died with exit code {rc}; respawning ({c.restarts}/{self.max_respawns})'
                 self.restart_log.append(line)
@@ -323,7 +350,47 @@ class Stack:
         return dead
 
     def any_dead(self) -> bool:
-        return any(c.popen is None and c.deaths for c in self.children)
+        return any(c.popen is None and c.deaths and not c.pending_resume for c in self.children)
+
+    def pending_resume(self) -> list[Child]:
+        return [c for c in self.children if c.pending_resume]
+
+    def resume_pending(self, report: dict) -> None:
+        """Restart the children that died in a lockstep run, each with a resume file (lockstep.Resume: the
+        stalled step, the robots missing, the clock's last snapshot of every node) in the log directory."""
+        from .lockstep import Resume
+        snapshots = report.get('snapshots') or {}
+        for c in self.pending_resume():
+            if c.name not in snapshots:
+                line = f'node {c.name} died before its first snapshot reached the clock: it cannot resume'
+                self.failures.append(line)
+                self.log(f'error: {line}')
+                c.pending_resume = False
+                c.close_log()
+                continue
+            step = int(report['step'])
+            readers, writers = {}, {}       # the endpoints it must match before it acts (the readiness pairs)
+            for p in self.pairs:
+                if p.publisher == c.name:
+                    readers[p.topic] = readers.get(p.topic, 0) + 1
+                if p.subscriber == c.name:
+                    writers[p.topic] = writers.get(p.topic, 0) + 1
+            n = 0
+            while True:
+                path = self.out_dir / 'logs' / f'{c.spec.key}.resume{c.restarts + 1}{"-" + str(n) if n else ""}.json'
+                try:
+                    Resume(c.name, step, list(report.get('missing', [])), self.run_id, snapshots,
+                           report.get('acks') or {}, readers, writers).dump(path)
+                    break
+                except FileExistsError:
+                    n += 1
+            c.restarts += 1
+            line = (f'node {c.name} restarted ({c.restarts}/{self.max_respawns}): resumes at step {step} from its '
+                    f'snapshot of step {snapshots[c.name].get("step")} ({path.name})')
+            self.restart_log.append(line)
+            self.log(line)
+            c.start(self.env, ['-p', f'lockstep_resume:={path}'])
+            self.resume_started = time.monotonic()
 
     # ROS side
     def ros_init(self, node_name: str = ORCHESTRATOR.lstrip('/')) -> None:
@@ -516,8 +583,9 @@ class LockstepWatch:
             self.done, self.done_wall = report, time.monotonic()
         elif report['state'] == 'stalled':
             self.stalled = report
-        elif report['state'] == 'running':
+        elif report['state'] in ('running', 'resumed'):
             self.stalled = None
+            self.stack.resume_started = None
 
     def progress(self, log, every: float = 5.0) -> None:
         if self.t - self._printed >= every:
@@ -741,6 +809,19 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
                     if stack.lockstep.done is not None:
                         completed, stop_reason = True, 'duration'
                         break
+                    if stack.lockstep.stalled is not None and stack.resume_lockstep and stack.pending_resume():
+                        stack.resume_pending(stack.lockstep.stalled)
+                        continue
+                    if stack.lockstep.stalled is not None and stack.resume_started is not None:
+                        waited = time.monotonic() - stack.resume_started
+                        if waited < RESUME_TIMEOUT:
+                            continue                  # the restarted node is on its way
+                        line = (f'{stack.lockstep.describe_stall()}; the restarted node did not resume within '
+                                f'{RESUME_TIMEOUT:g} s')
+                        stack.failures.append(line)
+                        log(f'error: {line}')
+                        stop_reason = 'stalled'
+                        break
                     if stack.lockstep.stalled is not None:
                         line = stack.lockstep.describe_stall()
                         stack.failures.append(line)
@@ -763,6 +844,10 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
         finally:
             codes = stack.shutdown()
             stack.ros_close()
+    for c in stack.pending_resume():
+        line = f'node {c.name} died (exit code {c.returncode}) and was not restarted: the run ended first'
+        stack.failures.append(line)
+        log(f'error: {line}')
     died = {c.name for c in stack.children if c.deaths and c.popen is None}   # died and not restarted
     # A node that ran to the end but ignored SIGINT and SIGTERM at shutdown (an intermittent rclpy hang,
     # about one run in twenty here) is named, but does not fail a run whose recording is complete; the

@@ -106,3 +106,47 @@ def controller_step(controller, output: bool, extended: bool, own, parent, paren
     if extended:
         return controller.update(own, parent, T, lumped=estimate)
     return controller.update(own, parent, T, parent_velocity=estimate)
+
+
+# -- a node's state between two steps, as plain JSON-able data (the lockstep snapshots: docs/interfaces.md) --
+# Floats go through JSON as repr() (Python's json), which round-trips every float64 exactly, NaN and inf
+# included; the noise stream is numpy's bit-generator state (integers), so a restored stream draws the very
+# numbers the lost one would have.
+
+def noise_state(noise) -> dict | None:
+    """The position of a robot's measurement-noise stream (None: no noise, nothing is drawn)."""
+    return noise._rng.bit_generator.state if noise.active else None
+
+
+def set_noise_state(noise, state) -> None:
+    if state is not None:
+        noise._rng.bit_generator.state = state
+
+
+def controller_state(controller) -> dict:
+    """The formation law's memory: the ISM integral z (None before the first update or after a reset)."""
+    return {'z': None if controller.z is None else [float(q) for q in controller.z]}
+
+
+def set_controller_state(controller, state: dict) -> None:
+    z = state['z']
+    controller.z = None if z is None else [float(q) for q in z]
+
+
+def observer_state(observer) -> dict:
+    """An HGO's memory: (q^, p^, previous measurement) per channel, whether it was initialised and, HGO-A,
+    the unwrapped parent heading.  (The discretisation coefficients are a cache: recomputed bit for bit.)"""
+    out = {'channels': [[ch.q_hat, ch.p_hat, ch._y_prev] for ch in observer.channels],
+           'initialized': bool(observer.initialized)}
+    if hasattr(observer, '_th_unwrapped'):
+        out['th_unwrapped'] = observer._th_unwrapped
+    return out
+
+
+def set_observer_state(observer, state: dict) -> None:
+    for ch, (q, p, y) in zip(observer.channels, state['channels']):
+        ch.q_hat, ch.p_hat, ch._y_prev = float(q), float(p), float(y)
+        ch._T = None
+    observer.initialized = bool(state['initialized'])
+    if 'th_unwrapped' in state:
+        observer._th_unwrapped = state['th_unwrapped']

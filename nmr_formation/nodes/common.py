@@ -668,6 +668,10 @@ COMMON_PARAMS = [
     Param('robot', '', "robot name (default: the node's namespace without '/')"),
     Param('lockstep', False, 'step in simulation time on /clock, one sample per step (use with use_sim_time; '
           'docs/interfaces.md, lockstep)'),
+    Param('lockstep_snapshots', False, 'lockstep: publish this node\'s state every step on '
+          '/formation/lockstep/snapshot, so that a restart can resume it (`run --respawn`)'),
+    Param('lockstep_resume', '', 'lockstep: resume from this file (written by `run --respawn` for a restarted '
+          'node) at the stalled step instead of starting at sample 0'),
 ]
 
 

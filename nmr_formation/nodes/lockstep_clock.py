@@ -14,7 +14,10 @@ topic missing from a 20-robot recording at load average 35).
 Reports on /formation/lockstep (std_msgs/String, JSON; not recorded): `running` every 100 samples,
 `done` (with the wall time from the start and the real-time factor), and `stalled` when no sample has
 completed for `stall_timeout` s of wall time, naming the step and the robots whose acknowledgement is
-missing.  The wall clock only watches (a steady timer): while a step is pending for `resend` s it
+missing, and `resumed` when a sample completes after a stall.  With `lockstep_snapshots` (`run --respawn`)
+it keeps the last snapshot of every node (/formation/lockstep/snapshot, read raw: only the node name is
+decoded) and puts them all in the `stalled` report, from which the orchestrator resumes a restarted node
+(docs/interfaces.md, "Respawn in lockstep").  The wall clock only watches (a steady timer): while a step is pending for `resend` s it
 publishes the current /clock again (rclpy's TimeSource subscribes best effort: a lost /clock would
 otherwise stall the run), which no node takes as a new sample (no time jump).
 """
@@ -27,7 +30,8 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
-from nmr_formation.lockstep import STATUS_TOPIC, StepBarrier, header_stamp_ns, period_ns, stamp_ns, step_of
+from nmr_formation.lockstep import (SNAPSHOT_TOPIC, STATUS_TOPIC, StepBarrier, header_stamp_ns, parse_snapshot,
+                                    period_ns, snapshot_key, stamp_ns, step_of)
 from nmr_formation.nodes.common import ERROR, OK, SENSOR_QOS, Param, ShellNode, steady_clock
 from nmr_formation.nodes.process import run_node
 
@@ -73,6 +77,12 @@ class LockstepClock(ShellNode):
         if self.lag:
             from std_msgs.msg import Header
             self.create_subscription(Header, '/formation/recorded', self._on_recorded, 10)
+        self.snapshots = {}            # node name (bytes) -> its last snapshot, serialized
+        self.acks = {}                 # robot -> its last acknowledgement, serialized (kept with snapshots)
+        if p.lockstep_snapshots:
+            self.create_subscription(String, SNAPSHOT_TOPIC, self._on_snapshot, QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.VOLATILE), raw=True)
         self.t0 = None                 # wall time of the start
         self.last_progress = None      # wall time of the last completed sample
         self.last_resend = None
@@ -100,6 +110,8 @@ class LockstepClock(ShellNode):
         k = step_of(header_stamp_ns(data), self.period)
         if k is None:
             return
+        if self.p.lockstep_snapshots:
+            self.acks[robot] = data
         if self.t0 is None:                # a sim saw the start before this node did
             self.t0 = self.last_progress = time.monotonic()
         action = self.barrier.ack(robot, k)
@@ -118,6 +130,28 @@ class LockstepClock(ShellNode):
             return
         self._publish_clock(self.barrier.k)
         self._progressed(now)
+
+    def _on_snapshot(self, data: bytes) -> None:
+        self.snapshots[snapshot_key(data)] = data
+
+    def _snapshot_report(self) -> dict:
+        from rclpy.serialization import deserialize_message
+        out = {}
+        for data in self.snapshots.values():
+            node, state = parse_snapshot(deserialize_message(data, String).data)
+            out[node] = state
+        return out
+
+    def _ack_report(self) -> dict:
+        from geometry_msgs.msg import TwistStamped
+        from rclpy.serialization import deserialize_message
+        out = {}
+        for robot, data in self.acks.items():
+            msg = deserialize_message(data, TwistStamped)
+            st = msg.header.stamp
+            out[robot] = {'step': step_of(st.sec * 1_000_000_000 + st.nanosec, self.period),
+                          'cmd': [msg.twist.linear.x, msg.twist.angular.z]}
+        return out
 
     def _done(self, now: float) -> None:
         wall = now - self.t0
@@ -149,6 +183,7 @@ class LockstepClock(ShellNode):
         if self.stalled:
             self.stalled = False
             self.health.set(OK, 'running', 'resumed')
+            self._status('resumed', wall_s=now - self.t0)
         if self.barrier.k % PROGRESS_EVERY == 0:
             self._status('running', wall_s=now - self.t0)
 
@@ -166,7 +201,9 @@ class LockstepClock(ShellNode):
             missing = ['recorder'] if self.held else self.barrier.missing()
             self.health.set(ERROR, 'stalled', f'sample {self.barrier.k} not acknowledged by '
                             f'{", ".join(missing)} for {idle:.2f} s')
-            self._status('stalled', missing=missing, idle_s=idle)
+            extra = ({'snapshots': self._snapshot_report(), 'acks': self._ack_report()}
+                     if self.p.lockstep_snapshots else {})
+            self._status('stalled', missing=missing, idle_s=idle, **extra)
 
 
 def main(args=None):

@@ -21,6 +21,11 @@ the path.  Sample k is announced by the node clock reaching t_k = k T (a /clock 
 A non-finite input is counted (`rejected_nonfinite`) and replaced by that input's last valid value; a
 stamped input off the sample grid, or of a sample already computed, is counted (`rejected_misdated`) and
 dropped: neither stalls the step.
+
+Respawn (docs/interfaces.md, "Respawn in lockstep"): with `lockstep_snapshots: true` every node publishes
+its state on /formation/lockstep/snapshot once per step, *before* the outputs it describes (so whatever a
+node published is in its last snapshot); with `lockstep_resume: <file>` a restarted node restores its last
+snapshot, waits until its endpoints are matched, then rejoins at the stalled step (`_Resume`).
 """
 from __future__ import annotations
 
@@ -31,12 +36,16 @@ from rclpy.duration import Duration
 from rclpy.time import Time
 
 from nmr_formation.core.kinematics import wrap
-from nmr_formation.core.step import controller_step, observer_step, plant_step
-from nmr_formation.lockstep import SampleBuffer, SeqCounter, period_ns, stamp_ns, step_of
+from nmr_formation.core.step import (controller_state, controller_step, noise_state, observer_state, observer_step,
+                                     plant_step, set_controller_state, set_noise_state, set_observer_state)
+from nmr_formation.lockstep import (SNAPSHOT_TOPIC, Resume, SampleBuffer, SeqCounter, last_two, period_ns,
+                                    snapshot_text, stamp_ns, step_of)
 from nmr_formation.nodes.common import (ERROR, OK, SENSOR_QOS, all_finite, is_finite_pose,
-                                        is_finite_twist, quaternion_from_yaw, subscribe_with_info)
+                                        is_finite_twist, quaternion_from_yaw, steady_clock, subscribe_with_info)
 
 LOCKSTEP_QOS = SENSOR_QOS
+RESUME_GRACE = 1.0        # s (wall) a restarted node waits once its endpoints are matched before it acts: the
+                          # peers' side of the discovery (their writers learning of its readers) is not visible
 
 
 def on_clock_steps(node, period: int, callback):
@@ -73,7 +82,83 @@ def _lockstep_started(node, k: int) -> bool:
     return node.gate.start_time is not None
 
 
-class SimLockstep:
+class _Resume:
+    """Snapshots and the restart of a node in lockstep (shared by every lockstep node)."""
+
+    def _resume_init(self, publishers=()) -> Resume | None:
+        """Snapshot publisher (`lockstep_snapshots`) and, for a restarted node (`lockstep_resume`), its resume
+        file: the gate counts as started (the run did), and `_resume_check` runs until the node acts."""
+        self.ls_fqn = self.get_fully_qualified_name()
+        self.ls_snap = None
+        if self.p.lockstep_snapshots:
+            from std_msgs.msg import String
+            from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+            self.ls_snap = self.create_publisher(String, SNAPSHOT_TOPIC, QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                durability=DurabilityPolicy.VOLATILE))
+            self.ls_snap_msg = String()
+        self.ls_resume = None
+        if not self.p.lockstep_resume:
+            return None
+        self.ls_resume = Resume.load(self.p.lockstep_resume)
+        if self.ls_resume.node != self.ls_fqn or self.ls_fqn not in self.ls_resume.snapshots:
+            raise RuntimeError(f'parameter lockstep_resume: {self.p.lockstep_resume} holds no snapshot of '
+                               f'{self.ls_fqn}')
+        self.gate.start_time = sim_time(0)
+        self.gate.run_id = self.ls_resume.run_id
+        self.ls_matched_since = None
+        self.ls_resume_publishers = publishers
+        self.ls_resume_timer = self.create_timer(0.05, self._resume_check, clock=steady_clock())
+        self.health.set(OK, 'resuming', f'restarted: rejoins at sample {self.ls_resume.step}')
+        return self.ls_resume
+
+    def _publish_snapshot(self, state: dict) -> None:
+        if self.ls_snap is not None:
+            self.ls_snap_msg.data = snapshot_text(self.ls_fqn, state)
+            self.ls_snap.publish(self.ls_snap_msg)
+
+    def _resume_check(self) -> None:
+        import time
+        r = self.ls_resume
+        pubs = [getattr(self, name) for name in self.ls_resume_publishers]
+        unmatched = ([sub.topic_name for sub in self.subscriptions
+                      if sub.get_publisher_count() < max(1, r.writers.get(sub.topic_name, 0))]
+                     + [pub.topic_name for pub in pubs
+                        if pub.get_subscription_count() < max(1, r.readers.get(pub.topic_name, 0))])
+        now = time.monotonic()
+        if unmatched:
+            if self.ls_matched_since is not None or not hasattr(self, 'ls_unmatched_logged'):
+                self.ls_unmatched_logged = True
+                self.get_logger().info(f'resuming: waiting for {", ".join(unmatched)}')
+            self.ls_matched_since = None
+            return
+        if self.ls_matched_since is None:
+            self.ls_matched_since = now
+        if now - self.ls_matched_since < RESUME_GRACE:
+            return
+        _drop_timer(self, self.ls_resume_timer)
+        resume, self.ls_resume = self.ls_resume, None
+        self.get_logger().info(f'resuming at sample {resume.step} from the snapshot of sample '
+                               f'{resume.own["step"]}')
+        try:
+            self._resume(resume)
+        except LookupError as exc:
+            self.health.set(ERROR, 'resume_failed', str(exc))
+            self.get_logger().error(f'cannot resume: {exc}')
+
+    def _resumed_input(self, resume: Resume, node: str, what: str, k: int):
+        value = resume.output(node, what, k)
+        if value is None:
+            raise LookupError(f'no {what} of sample {k} in the snapshot of {node}')
+        return tuple(float(q) for q in value)
+
+
+def _commander(resume: Resume, ns: str) -> str:
+    """The node that sends a robot's cmd_vel: its controller (a follower) or its leader_reference."""
+    return f'{ns}/controller' if f'{ns}/controller' in resume.snapshots else f'{ns}/reference'
+
+
+class SimLockstep(_Resume):
     """robot_sim's lockstep mode."""
 
     def _lockstep_init(self) -> None:
@@ -87,10 +172,43 @@ class SimLockstep:
         self.ls_published = -1                         # the last sample published
         self.ls_pending = None                         # a command for sample ls_k that came before t_k
         self.ls_applied = (0.0, 0.0)                   # held over the last interval
+        resume = self._resume_init(('pose_pub', 'odom_pub', 'applied_pub'))
+        if resume is not None:                         # the state of its last snapshot (sample j published)
+            snap = resume.own
+            self.ls_k = self.ls_published = int(snap['step'])
+            self.ls_state = tuple(float(q) for q in snap['state'])
+            self.ls_applied = tuple(float(q) for q in snap['applied'])
+            set_noise_state(self.noise, snap['noise'])
         on_clock_steps(self, self.ls_period, self._lockstep_clock)
 
+    def _resume(self, resume: Resume) -> None:
+        """Rejoin at the stalled sample c from the snapshot of sample j (pose j published, command j not
+        applied): j = c: apply command c if the commander sent it (from its snapshot), else wait for it;
+        j = c - 1 (command j applied, then the sim died): apply command j again (acknowledged again), and
+        publish sample c now that /clock reads t_c."""
+        j, c = self.ls_k, resume.step
+        commander = _commander(resume, self.get_namespace())
+        if j == c:
+            if self.ls_pending is None:
+                cmd = resume.command(commander, c)
+                if cmd is not None:
+                    self._lockstep_apply(self._lockstep_clip(*cmd))
+            else:
+                cmd, self.ls_pending = self.ls_pending, None
+                self._lockstep_apply(cmd)
+        elif j == c - 1:
+            cmd = resume.command(commander, j)
+            if cmd is None:
+                raise LookupError(f'no command of sample {j} in the snapshot of {commander}')
+            self._lockstep_apply(self._lockstep_clip(*cmd))
+            k = step_of(self.get_clock().now().nanoseconds, self.ls_period)
+            if k == c:
+                self._lockstep_clock(c)
+        else:
+            raise LookupError(f'the snapshot is of sample {j}, the run stalled at {c}')
+
     def _lockstep_clock(self, k: int) -> None:
-        if not _lockstep_started(self, k):
+        if self.ls_resume is not None or not _lockstep_started(self, k):
             return
         if self.ls_published < 0 and self.ls_k == 0 and k > 0 and not self.gate.wait:
             self.ls_k = k                      # external /clock, no start: the initial pose is sample k
@@ -103,14 +221,16 @@ class SimLockstep:
             cmd, self.ls_pending = self.ls_pending, None
             self._lockstep_apply(cmd)
 
-    def _lockstep_cmd(self, msg: Twist) -> None:
-        if not is_finite_twist(msg):
+    def _lockstep_clip(self, v: float, w: float):
+        if not all_finite(v, w):
             self.health.reject('rejected_nonfinite', 'ignored a cmd_vel with a non-finite field: the held '
                                'command stays for this sample')
-            cmd = self.ls_applied
-        else:
-            cmd = self.limits.clip(msg.linear.x, msg.angular.z)[:2]
-        if self.ls_published < self.ls_k:
+            return self.ls_applied
+        return self.limits.clip(v, w)[:2]
+
+    def _lockstep_cmd(self, msg: Twist) -> None:
+        cmd = self._lockstep_clip(msg.linear.x, msg.angular.z)
+        if self.ls_resume is not None or self.ls_published < self.ls_k:
             self.ls_pending = cmd
             return
         self._lockstep_apply(cmd)
@@ -128,6 +248,9 @@ class SimLockstep:
         k = self.ls_k
         x, y, th = self.ls_state
         mx, my, mth = self.noise.apply(self.ls_state)
+        if self.ls_snap is not None:
+            self._publish_snapshot({'step': k, 'state': list(self.ls_state), 'applied': list(self.ls_applied),
+                                    'noise': noise_state(self.noise), 'pose': [float(mx), float(my), float(mth)]})
         pose = self.__dict__.setdefault('ls_pose_msg', Pose2D())
         pose.x, pose.y, pose.theta = float(mx), float(my), float(mth)
         self.pose_pub.publish(pose)
@@ -146,7 +269,7 @@ class SimLockstep:
         self.ls_published = k
 
 
-class ReferenceLockstep:
+class ReferenceLockstep(_Resume):
     """leader_reference's lockstep mode."""
 
     def _lockstep_init(self) -> None:
@@ -155,20 +278,35 @@ class ReferenceLockstep:
         self.ls_period = period_ns(self.p.rate)
         self.ls_T = 1.0 / self.p.rate
         self.ls_last = -1
+        self.ls_cmds = {}
+        resume = self._resume_init(('cmd_pub', 'ref_pub'))
+        if resume is not None:
+            self.ls_last = int(resume.own['step'])
+            self.ls_cmds = dict(resume.own['cmd'])
         on_clock_steps(self, self.ls_period, self._lockstep_clock)
+
+    def _resume(self, resume: Resume) -> None:
+        """Stateless: send the command of the stalled sample c unless the leader's sim acknowledged it."""
+        c = resume.step
+        self.ls_last = c - 1 if self.robot in resume.missing else c
+        if step_of(self.get_clock().now().nanoseconds, self.ls_period) == c:
+            self._lockstep_clock(c)
 
     def on_start(self) -> None:
         if self.p.lockstep:
             self._lockstep_clock(0)
 
     def _lockstep_clock(self, k: int) -> None:
-        if not _lockstep_started(self, k) or k <= self.ls_last:
+        if self.ls_resume is not None or not _lockstep_started(self, k) or k <= self.ls_last:
             return
         self.ls_last = k
         if self.health.state != 'running':
             self.health.set(OK, 'running')
         ref = self.trajectory(k * self.ls_T)
         v, w, _ = self.limits.clip(ref.v, ref.w)
+        if self.ls_snap is not None:
+            self.ls_cmds = last_two(self.ls_cmds, k, (v, w))
+            self._publish_snapshot({'step': k, 'cmd': self.ls_cmds})
         cmd = Twist()
         cmd.linear.x, cmd.angular.z = float(v), float(w)
         self.cmd_pub.publish(cmd)
@@ -179,22 +317,47 @@ class ReferenceLockstep:
         self.ref_pub.publish(msg)
 
 
-class _Stepper:
+class _Stepper(_Resume):
     """The per-sample input handling the observer and the controller share."""
 
     def _lockstep_drop_watchdog(self) -> None:
         _drop_timer(self, getattr(self, 'timer', None))  # the wall-clock watchdog
         self.timer = None
 
-    def _lockstep_setup(self, names) -> None:
+    def _lockstep_setup(self, names, publishers) -> Resume | None:
         self._lockstep_drop_watchdog()
         self.ls_period = period_ns(self.p.rate)
         self.ls_buffer = SampleBuffer(tuple(names))
         self.ls_next = 0                               # the next sample to compute
         self.ls_seq = {}
+        self.ls_first_pose = None                      # a restarted node: the step of the next pose to come
+        resume = self._resume_init(publishers)
+        if resume is not None:
+            snap = resume.own
+            self.ls_next = int(snap['step']) + 1
+            self.ls_buffer.last = {name: tuple(v) for name, v in snap['last'].items()}
+            # the sims published sample c before the stall: the next pose of each is that of c + 1
+            self.ls_first_pose = resume.step + 1
+        return resume
+
+    def _resume_stepper(self, resume: Resume, inputs, republish) -> None:
+        """Rejoin at the stalled sample c: not yet computed (next = c): its inputs from the snapshots of their
+        publishers (the samples were delivered before this process existed); computed (next = c + 1): its
+        outputs again if the own robot still misses its acknowledgement (they never arrived)."""
+        c = resume.step
+        if self.ls_next == c:
+            values = {name: self._resumed_input(resume, node, what, k) for name, (node, what, k) in inputs.items()}
+            for name, value in values.items():
+                self._lockstep_put(name, c, value)
+        elif self.ls_next == c + 1:
+            if self.robot in resume.missing:
+                republish()
+        else:
+            raise LookupError(f'the snapshot is of sample {self.ls_next - 1}, the run stalled at {c}')
+        self._lockstep_put(None, self.ls_next, None)  # compute what the buffer holds (inputs of the wait)
 
     def _lockstep_pose(self, name: str, msg, info) -> None:
-        k = self.ls_seq.setdefault(name, SeqCounter()).step(info)
+        k = self.ls_seq.setdefault(name, SeqCounter(self.ls_first_pose)).step(info)
         if not is_finite_pose(msg):
             self.health.reject('rejected_nonfinite', f'ignored a non-finite {name} pose: its last valid one '
                                'stands in')
@@ -214,10 +377,13 @@ class _Stepper:
             value = None
         self._lockstep_put(name, k, value)
 
-    def _lockstep_put(self, name: str, k: int, value) -> None:
+    def _lockstep_put(self, name: str | None, k: int, value) -> None:
         if k < self.ls_next:
             return
-        self.ls_buffer.put(name, k, value)
+        if name is not None:
+            self.ls_buffer.put(name, k, value)
+        if self.ls_resume is not None:
+            return                   # restarted, not resumed yet: only collect (`_resume_stepper`)
         while True:                  # (samples exist only after the start, even if its message is late here)
             try:
                 got = self.ls_buffer.take(self.ls_next)
@@ -236,11 +402,32 @@ class ObserverLockstep(_Stepper):
 
     def _lockstep_init(self) -> None:
         names = ('own', 'parent', 'cmd') if self.extended else ('parent',)
-        self._lockstep_setup(names)
+        resume = self._lockstep_setup(names, ('pub',))
         self.ls_T = 1.0 / self.p.rate
         self.ls_cmd = SeqCounter()
-        if self.extended:
+        if resume is None and self.extended:
             self.ls_buffer.put('cmd', 0, (0.0, 0.0))   # nothing was applied before the start
+        if resume is not None:
+            snap = resume.own
+            set_observer_state(self.observer, snap['observer'])
+            self.samples = int(snap['samples'])
+            self.estimate = tuple(snap['estimate'])
+            self.ls_cmd = SeqCounter(resume.step)    # the controller's next command is that of sample c
+
+    def _resume(self, resume: Resume) -> None:
+        ns, c = self.get_namespace(), resume.step
+        parent = f'/{self.p.parent}/sim'
+        inputs = {'parent': (parent, 'pose', c)}
+        if self.extended:
+            inputs['own'] = (f'{ns}/sim', 'pose', c)
+            if c > 0 and self.ls_next == c:
+                cmd = resume.command(f'{ns}/controller', c - 1)
+                if cmd is None:
+                    raise LookupError(f'no command of sample {c - 1} in the snapshot of {ns}/controller')
+                self._lockstep_put('cmd', c, cmd)
+            elif self.ls_next == c:
+                self._lockstep_put('cmd', 0, (0.0, 0.0))
+        self._resume_stepper(resume, inputs, lambda: self._publish(sim_time(stamp_ns(c, self.ls_period))))
 
     def _lockstep_on_pose(self, inp, msg, info) -> None:
         self._lockstep_pose('own' if inp is self.own else 'parent', msg, info)
@@ -260,6 +447,10 @@ class ObserverLockstep(_Stepper):
         self.estimate = observer_step(self.observer, self.extended, own, got['parent'], got.get('cmd'),
                                       self.geometry, self.ls_T)
         self.samples += 1
+        if self.ls_snap is not None:
+            self._publish_snapshot({'step': k, 'observer': observer_state(self.observer), 'samples': self.samples,
+                                    'estimate': [float(q) for q in self.estimate],
+                                    'last': {n: list(v) for n, v in self.ls_buffer.last.items()}})
         self._publish(sim_time(stamp_ns(k, self.ls_period)))
 
 
@@ -268,14 +459,19 @@ class ControllerLockstep(_Stepper):
 
     def _lockstep_inputs(self) -> None:
         third = 'estimate' if self.output else 'parent_applied'
-        self._lockstep_setup(('own', 'parent', third))
+        resume = self._lockstep_setup(('own', 'parent', third), ('cmd_pub', 'error_pub', 'sliding_pub'))
+        self.ls_cmds = {}
+        if resume is not None:
+            set_controller_state(self.controller, resume.own['ism'])
+            self.ls_cmds = dict(resume.own['cmd'])
         self.own = self.parent = self.estimate = None
         self.inputs = []
         subscribe_with_info(self, Pose2D, 'pose', lambda m, i: self._lockstep_pose('own', m, i), LOCKSTEP_QOS)
         subscribe_with_info(self, Pose2D, 'parent/pose', lambda m, i: self._lockstep_pose('parent', m, i),
                             LOCKSTEP_QOS)
         if not self.output:
-            self.ls_buffer.put('parent_applied', 0, (0.0, 0.0))     # nothing was applied before the start
+            if resume is None:
+                self.ls_buffer.put('parent_applied', 0, (0.0, 0.0))     # nothing was applied before the start
             self.create_subscription(TwistStamped, 'parent/cmd_vel_out', self._lockstep_parent_applied,
                                      LOCKSTEP_QOS)
         elif self.extended:
@@ -284,6 +480,27 @@ class ControllerLockstep(_Stepper):
         else:
             self.create_subscription(TwistStamped, 'observer/parent_velocity', lambda m: self._lockstep_stamped(
                 'estimate', m.header.stamp, (m.twist.linear.x, m.twist.angular.z)), LOCKSTEP_QOS)
+
+    def _resume(self, resume: Resume) -> None:
+        ns, c = self.get_namespace(), resume.step
+        parent = f'/{self.p.parent}/sim'
+        inputs = {'own': (f'{ns}/sim', 'pose', c), 'parent': (parent, 'pose', c)}
+        if self.output:
+            inputs['estimate'] = (f'{ns}/observer', 'estimate', c)
+        else:
+            inputs['parent_applied'] = (parent, 'applied', c)       # held over [t_c-1, t_c]
+
+        def republish():
+            v, w = self.ls_cmds[str(c)]
+            cmd = self.ls_msgs[0] if getattr(self, 'ls_msgs', None) else Twist()
+            cmd.linear.x, cmd.angular.z = float(v), float(w)
+            self.cmd_pub.publish(cmd)
+        self._resume_stepper(resume, inputs, republish)
+        # the parent's acknowledgement of c (its applied v, w over [t_c, t_c+1], an input of c + 1) may have
+        # been sent before this process existed: the clock kept it
+        applied = None if self.output else resume.applied(self.p.parent, c)
+        if applied is not None:
+            self._lockstep_put('parent_applied', c + 1, applied)
 
     def _lockstep_parent_applied(self, msg: TwistStamped) -> None:
         # applied over [t_j, t_j+1]: the parent's velocity as its odom of sample j + 1 reports it
@@ -312,6 +529,10 @@ class ControllerLockstep(_Stepper):
             for m in self.ls_msgs[1:]:
                 m.header.frame_id = self.base_frame
         cmd, err, sl = self.ls_msgs
+        if self.ls_snap is not None:             # before the command it records (module doc)
+            self.ls_cmds = last_two(self.ls_cmds, k, (v, w))
+            self._publish_snapshot({'step': k, 'ism': controller_state(self.controller), 'cmd': self.ls_cmds,
+                                    'last': {n: list(q) for n, q in self.ls_buffer.last.items()}})
         cmd.linear.x, cmd.angular.z = float(v), float(w)
         self.cmd_pub.publish(cmd)
         sec, nsec = divmod(stamp_ns(k, self.ls_period), 1_000_000_000)
