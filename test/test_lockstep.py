@@ -75,3 +75,46 @@ def test_clock_mode_in_the_scenario():
     assert load_scenario('config/v_formation.yaml').with_overrides(clock='lockstep').clock == 'lockstep'
     with pytest.raises(ScenarioError, match='formation task'):
         load_scenario('config/stabilization.yaml').with_overrides(clock='lockstep')
+
+
+def test_seq_counter_continues_the_count_of_a_restarted_writer():
+    c = SeqCounter()
+    assert [c.step({'publication_sequence_number': s}) for s in (1, 2, 3)] == [0, 1, 2]
+    assert c.step({'publication_sequence_number': 1}) == 3      # a new writer: its first message is the next
+    assert c.step({'publication_sequence_number': 2}) == 4
+    late = SeqCounter(first=40)                                # a restarted receiver knows its next step
+    assert [late.step({'publication_sequence_number': s}) for s in (41, 42)] == [40, 41]
+
+
+def test_snapshots_restore_noise_controller_and_observer_state_exactly():
+    import json
+    from nmr_formation.core.formation import FormationController, Geometry
+    from nmr_formation.core.kinematics import MeasurementNoise
+    from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
+    from nmr_formation.core.step import (controller_state, noise_state, observer_state, set_controller_state,
+                                         set_noise_state, set_observer_state)
+    from nmr_formation.lockstep import parse_snapshot, snapshot_text
+
+    def trip(state):
+        node, back = parse_snapshot(snapshot_text('/f1/x', state))
+        assert node == '/f1/x'
+        return json.loads(json.dumps(back))
+
+    noise = MeasurementNoise(0.01, 0.1, 3)
+    noise.apply((0.0, 0.0, 0.0))
+    twin = MeasurementNoise(0.01, 0.1, 3)
+    set_noise_state(twin, trip(noise_state(noise)))
+    assert noise.apply((1.0, 2.0, 3.0)) == twin.apply((1.0, 2.0, 3.0))
+    geo = Geometry(1.0, 2.0, 0.5)
+    a, b = FormationController(geo), FormationController(geo)
+    a.update((0.1, 0.2, 0.3), (1.0, 1.0, 0.0), 0.01, parent_velocity=(1.0, 0.1))
+    set_controller_state(b, trip(controller_state(a)))
+    args = ((0.15, 0.22, 0.31), (1.01, 1.0, 0.001), 0.01)
+    assert a.update(*args, parent_velocity=(1.0, 0.1)) == b.update(*args, parent_velocity=(1.0, 0.1))
+    for make, inputs in ((lambda: ExtendedErrorObserver(0.01), lambda k: ((0.1 * k, 0.2 / (k + 1), 0.0), (0.3, k))),
+                         (lambda: ParentVelocityObserver(0.01), lambda k: ((0.1 * k, 0.01 * k * k, 3.1 + k),))):
+        o, p = make(), make()
+        for k in range(3):
+            o.update(*inputs(k), 0.01)
+        set_observer_state(p, trip(observer_state(o)))
+        assert o.update(*inputs(3), 0.01) == p.update(*inputs(3), 0.01)

@@ -196,3 +196,43 @@ def test_ctrl_c_stops_a_lockstep_run_with_the_bag_intact(tmp_path):
     info = bag_info(tmp_path / 'v_formation_paper')
     assert info['/clock']['count'] > 10 and info['/f4/formation/error']['count'] > 10
     assert (tmp_path / 'summary.json').exists()
+
+
+@pytest.mark.parametrize('namespace,module,feedback', [('/f4', 'formation_controller', 'state'),
+                                                       ('/f2', 'robot_sim', 'output'),
+                                                       ('/f4', 'hgo_observer', 'output')])
+def test_respawn_resumes_a_killed_node_at_the_stalled_step(tmp_path, namespace, module, feedback):
+    """kill -9 of a controller, a sim (with a child robot) or an observer mid-run with --respawn: the node is
+    restarted from its last snapshot, the run completes (exit 0) naming the restart, and the recording still
+    equals the headless reference sample by sample."""
+    import signal
+    import time
+    path = ROOT / 'config/v_formation_paper.yaml'
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)
+    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
+                             '--feedback', feedback, '--duration', str(DURATION), '--respawn', '--out', str(tmp_path),
+                             '--no-progress'], cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith('ready:'):
+                break
+        time.sleep(0.8)                 # into the run (the start lies 1 s after ready; 3 s of sim time follow)
+        pid = _node_pid(tmp_path, namespace, module)
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        text = ''.join(lines) + proc.stdout.read()
+        proc.wait(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    node = f"{namespace}/{ {'formation_controller': 'controller', 'robot_sim': 'sim', 'hgo_observer': 'observer'}[module]}"
+    assert proc.returncode == 0, text
+    assert f'node {node} restarted (1/3): resumes at step' in text, text
+    info = json.loads((tmp_path / 'run.json').read_text())
+    assert info['restarts'] == {node: 1} and info['ok'], info
+    scn = load_scenario(path).with_overrides(feedback=feedback, duration=DURATION, clock='lockstep')
+    _assert_equal(tmp_path / 'v_formation_paper', scn)
