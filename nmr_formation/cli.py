@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -35,10 +36,55 @@ def warn_infeasible(scn) -> None:
               'raise limits.v_max / w_max or slow the leader)', file=sys.stderr)
 
 
+GRAPH_LINES = 24            # `check` lists every edge of a formation up to this many followers, else the ends
+
+
+def graph_lines(scn, limit: int = GRAPH_LINES) -> list[str]:
+    """The formation's digraph as `check` prints it: a summary line, then `parent -> child  L  psi` per
+    follower (parents first; the first and last limit/2 of a bigger fleet, with what was left out)."""
+    followers = scn.followers
+    depth = {scn.leader.name: 0}
+    for r in followers:                   # parents first: one pass
+        depth[r.name] = depth[r.parent] + 1
+    per_depth: dict[int, int] = {}
+    for r in followers:
+        per_depth[depth[r.name]] = per_depth.get(depth[r.name], 0) + 1
+    kids: dict[str, int] = {}
+    for r in followers:
+        kids[r.parent] = kids.get(r.parent, 0) + 1
+    if scn.fleet is not None:
+        f = scn.fleet
+        extra = ''.join(f', {k} {f[k]}' for k in ('angle', 'branching') if k in f)
+        source = f"generated: fleet {f['shape']} of {f['count']}, spacing {f['spacing']:g} m{extra}"
+    else:
+        source = 'followers as listed'
+    shown = sorted(per_depth.items())
+    levels = ', '.join(f'{d}: {n}' for d, n in shown[:12]) + (', ...' if len(shown) > 12 else '')
+    lines = [f'graph ({source}): {len(followers)} followers, {max(per_depth)} deep (robots per depth {levels}), '
+             f'at most {max(kids.values())} children per robot']
+    width = max(len(f'{r.parent} -> {r.name}') for r in followers)
+
+    def edge(r) -> str:
+        g = r.geometry
+        return (f"  {f'{r.parent} -> {r.name}':<{width}}  L = {g.separation:.3f} m  "
+                f'psi = {math.degrees(g.bearing) % 360.0:6.2f} deg  depth {depth[r.name]}')
+    if len(followers) <= limit:
+        lines += [edge(r) for r in followers]
+    else:
+        half = limit // 2
+        lines += [edge(r) for r in followers[:half]]
+        lines.append(f'  ... {len(followers) - 2 * half} more')
+        lines += [edge(r) for r in followers[-half:]]
+    return lines
+
+
 def cmd_check(args) -> int:
     scn = _load(args, 'check')
-    robots = ', '.join(r.name if r.parent is None else f'{r.parent}->{r.name}' for r in scn.robots)
-    print(f'{args.scenario}: ok ({scn.task}, {len(scn.robots)} robots: {robots})')
+    if scn.task == 'formation':
+        print(f'{args.scenario}: ok ({scn.task}, {len(scn.robots)} robots, leader {scn.leader.name})')
+        print('\n'.join(graph_lines(scn)))
+    else:
+        print(f'{args.scenario}: ok ({scn.task}, 1 robot: {scn.leader.name})')
     warn_infeasible(scn)
     return 0
 

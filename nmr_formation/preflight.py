@@ -48,6 +48,9 @@ FIELDS = {
     'sigma_bound': 'observer.estimate_bound', 'trajectory_params': '{robot}.trajectory',
     'reference_pose': 'reference.pose', 'steps': 'duration', 'exclude': 'recording.exclude',
 }
+# a generated follower's field -> the `fleet:` key it comes from
+FLEET_FIELDS = {'fleet.pose': 'fleet.perturbation', 'fleet.separation': 'fleet.spacing',
+                'fleet.bearing': 'fleet.spacing'}
 RATE_FIELD = {'formation': 'controller.rate', 'stabilization': 'stabilizer.rate', 'tracking': 'tracker.rate'}
 
 
@@ -58,6 +61,8 @@ def _robot_field(scn: Scenario, robot: str | None) -> str:
         return 'robot'
     if robot == scn.leader.name:
         return 'leader'
+    if scn.fleet is not None:            # generated followers: the `fleet:` section is what the user wrote
+        return 'fleet'
     names = [f.get('name') for f in scn.raw.get('followers') or [] if isinstance(f, dict)]
     return f'followers[{names.index(robot)}]' if robot in names else robot
 
@@ -71,7 +76,8 @@ def _field(scn: Scenario, spec, name: str) -> str:
     template = FIELDS.get(name)
     if template is None:
         return f'(the {spec.executable} parameter {name})'
-    return template.format(robot=_robot_field(scn, spec.robot))
+    field = template.format(robot=_robot_field(scn, spec.robot))
+    return FLEET_FIELDS.get(field, field)
 
 
 def _value(v) -> str:

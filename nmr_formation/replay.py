@@ -122,7 +122,7 @@ def _short(err: Exception) -> str:
 
 
 def _digraph(path: str, info: dict) -> Tuple[List[str], List[Tuple[str, str]]]:
-    """Robots and parent->child edges from /formation/scenario (raw YAML, no validation)."""
+    """Robots and parent->child edges from /formation/scenario (raw YAML, no validation but a `fleet:`'s)."""
     if '/formation/scenario' not in info:
         return [], []
     from rclpy.serialization import deserialize_message
@@ -134,6 +134,10 @@ def _digraph(path: str, info: dict) -> Tuple[List[str], List[Tuple[str, str]]]:
         if last is None:
             return [], []
         raw = yaml.safe_load(json.loads(deserialize_message(last, String).data)['scenario_yaml'])
+        if 'leader' in raw and 'fleet' in raw:      # followers by shape: expanded as the run expanded them
+            from .scenario import parse_scenario
+            scn = parse_scenario(raw)
+            return [r.name for r in scn.robots], [(r.parent, r.name) for r in scn.followers]
         if 'leader' in raw:
             robots = [raw['leader']['name']] + [f['name'] for f in raw.get('followers') or []]
             edges = [(f['parent'], f['name']) for f in raw.get('followers') or []]

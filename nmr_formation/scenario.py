@@ -15,6 +15,7 @@ import yaml
 
 from .core.formation import FormationGains, Geometry
 from .core.graph import FormationGraph, GraphError
+from .core.shapes import SHAPES, ShapeError, generate as generate_fleet
 from .core.kinematics import Limits, steps_per_period
 from .core.stabilization import StabilizerGains
 from .core.tracking import TrackerGains
@@ -41,7 +42,7 @@ class ScenarioError(ValueError):
 # Each section lists its keys with defaults; `None` as a default means "required".  Checkers below turn raw
 # YAML values into typed ones or raise ScenarioError naming the field.
 
-TOP_KEYS = ['task', 'duration', 'feedback', 'leader', 'followers', 'robot', 'reference', 'controller',
+TOP_KEYS = ['task', 'duration', 'feedback', 'leader', 'followers', 'fleet', 'robot', 'reference', 'controller',
             'observer', 'stabilizer', 'tracker', 'limits', 'disturbance', 'noise', 'simulation', 'watchdog',
             'recording']
 TASKS = ('formation', 'stabilization', 'tracking')
@@ -69,6 +70,11 @@ ROBOT_KEYS = ['name', 'pose']
 LEADER_KEYS = ['name', 'pose', 'trajectory']
 FOLLOWER_KEYS = ['name', 'parent', 'separation', 'bearing', 'pose']
 REFERENCE_KEYS = ['pose', 'trajectory']
+# `fleet:` (instead of `followers:`): a formation by its shape (core/shapes.py), expanded into followers
+FLEET_DEFAULTS = {'shape': None, 'count': None, 'spacing': 1.0, 'angle': 45.0, 'branching': 2, 'name': 'f',
+                  'perturbation': None}
+FLEET_ONLY = {'angle': ('V', 'wedge'), 'branching': ('tree',)}       # keys that belong to some shapes only
+PERTURBATION_DEFAULTS = {'position': 0.5, 'heading': 30.0, 'seed': 1}   # m, deg: uniform +-, numpy PCG64 seed
 TRAJECTORY_KEYS = {'paper_sine': ['literal', 'v_amplitude'], 'circle': ['v', 'w'], 'line': ['v'],
                    'figure_eight': ['a', 'period']}
 
@@ -221,6 +227,7 @@ class Scenario:
     graph: FormationGraph | None
     raw: dict = field(repr=False, default_factory=dict)
     clock: str = 'wall'                         # simulation.clock (CLOCKS); `run --clock` overrides it
+    fleet: dict | None = None                   # the `fleet:` shape the followers were generated from, typed
 
     @property
     def leader(self) -> Robot:
@@ -322,7 +329,7 @@ _UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG,
 _UniqueKeyLoader.add_constructor('tag:yaml.org,2002:int', _construct_int)
 
 
-def _expanded_size(root, limit: int) -> int:
+def _expanded_size(root, limit: float) -> int:
     """The number of YAML nodes of the document with every alias expanded, counted without expanding it (a
     node reached twice through an alias counts twice); ScenarioError beyond `limit` or on a recursive alias."""
     sizes: dict[int, int] = {}
@@ -359,6 +366,11 @@ def _expanded_size(root, limit: int) -> int:
         raise ScenarioError('', 'the YAML nests deeper than a scenario can (thousands of levels)') from None
     finally:
         sys.setrecursionlimit(old)
+
+
+# YAML nodes of one follower written out: what a `fleet:` counts against max_yaml_nodes for each it generates
+FOLLOWER_YAML_NODES = _expanded_size(yaml.compose('{name: f1, parent: leader, separation: 1.0, bearing: 0.0, '
+                                                  'pose: [0.0, 0.0, 0.0]}'), math.inf)
 
 
 def _read_bounded(path: str) -> str:
@@ -432,7 +444,7 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
     feedback = _choice(raw.get('feedback', 'state'), FEEDBACKS, 'feedback')
 
     sections = {name: _section(raw, name) for name in SECTION_DEFAULTS}
-    robots, trajectory, reference_pose, graph = _robots(raw, task, sections['controller'])
+    robots, trajectory, reference_pose, graph, fleet = _robots(raw, task, sections['controller'])
 
     c = sections['controller']
     controller_type = _choice(c['type'], CONTROLLERS, 'controller.type')
@@ -508,7 +520,7 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
         cmd_timeout=_number(w['cmd_timeout'], 'watchdog.cmd_timeout', positive=True),
         parent_timeout=_number(w['parent_timeout'], 'watchdog.parent_timeout', positive=True),
         recording={'enabled': _boolean(rec['enabled'], 'recording.enabled'), 'exclude': rec['exclude']},
-        graph=graph, raw=raw,
+        graph=graph, raw=raw, fleet=fleet,
         clock=check_clock(_choice(sim['clock'], CLOCKS, 'simulation.clock'), task,
                           _number(sim['latency'], 'simulation.latency', nonneg=True), 'simulation.clock'))
 
@@ -542,36 +554,133 @@ def _robots(raw, task, controller):
                 raise ScenarioError(f'leader.{key}', 'missing')
         leader = Robot(_name(lead['name'], 'leader.name'), _pose(lead['pose'], 'leader.pose'))
         trajectory = _trajectory(lead['trajectory'], 'leader.trajectory')
-        followers_raw = raw.get('followers')
-        if not isinstance(followers_raw, list) or not followers_raw:
-            raise ScenarioError('followers', 'must be a non-empty list of {name, parent, separation, bearing, '
-                                'pose}')
         offset = _number(controller['offset'], 'controller.offset', positive=True)
-        names = [leader.name]
-        followers = []
-        for i, f in enumerate(followers_raw):
-            where = f'followers[{i}]'
-            _mapping(f, where)
-            _check_keys(f, FOLLOWER_KEYS, where)
-            for key in FOLLOWER_KEYS:
-                if key not in f or (key == 'parent' and f[key] is None):
-                    hint = ('; only the leader has no parent' if key == 'parent' else '')
-                    raise ScenarioError(f'{where}.{key}', f'missing{hint}')
-            name = _name(f['name'], f'{where}.name')
-            if name in names:
-                raise ScenarioError(f'{where}.name', f"duplicate robot name '{name}'; names must be unique")
-            names.append(name)
-            parent = _name(f['parent'], f'{where}.parent')
-            geom = Geometry(_number(f['separation'], f'{where}.separation', positive=True),
-                            math.radians(_number(f['bearing'], f'{where}.bearing')), offset)
-            followers.append(Robot(name, _pose(f['pose'], f'{where}.pose'), parent, geom))
+        fleet = None
+        if 'fleet' in raw:
+            if 'followers' in raw:
+                raise ScenarioError('fleet', 'give the followers either as a list (followers:) or by their shape '
+                                    '(fleet:), not both')
+            fleet, followers_raw = _fleet(raw['fleet'], leader, offset)
+        else:
+            followers_raw = raw.get('followers')
+            if not isinstance(followers_raw, list) or not followers_raw:
+                raise ScenarioError('followers', 'must be a non-empty list of {name, parent, separation, bearing, '
+                                    'pose} (or describe the fleet by its shape: fleet: {shape: V, count: 4})')
         try:
-            graph = FormationGraph(leader.name, {f.name: f.parent for f in followers})
-        except GraphError as exc:
-            raise ScenarioError(exc.field, str(exc)) from None
-        by_name = {f.name: f for f in followers}
-        return [leader] + [by_name[n] for n in graph.order], trajectory, None, graph
-    for key in ('leader', 'followers'):
+            robots, graph = _followers(followers_raw, leader, offset)
+        except ScenarioError as exc:
+            if fleet is None:
+                raise
+            raise ScenarioError('fleet', f'the generated {exc.field}: {exc.message}') from None
+        return robots, trajectory, None, graph, fleet
+    return _robots_single(raw, task)
+
+
+def _followers(followers_raw: list, leader: Robot, offset: float):
+    """(robots, graph) of an explicit list of followers: what a scenario writes, or a `fleet:` expands to."""
+    names = {leader.name}
+    followers = []
+    for i, f in enumerate(followers_raw):
+        where = f'followers[{i}]'
+        _mapping(f, where)
+        _check_keys(f, FOLLOWER_KEYS, where)
+        for key in FOLLOWER_KEYS:
+            if key not in f or (key == 'parent' and f[key] is None):
+                hint = ('; only the leader has no parent' if key == 'parent' else '')
+                raise ScenarioError(f'{where}.{key}', f'missing{hint}')
+        name = _name(f['name'], f'{where}.name')
+        if name in names:
+            raise ScenarioError(f'{where}.name', f"duplicate robot name '{name}'; names must be unique")
+        names.add(name)
+        parent = _name(f['parent'], f'{where}.parent')
+        geom = Geometry(_number(f['separation'], f'{where}.separation', positive=True),
+                        math.radians(_number(f['bearing'], f'{where}.bearing')), offset)
+        followers.append(Robot(name, _pose(f['pose'], f'{where}.pose'), parent, geom))
+    try:
+        graph = FormationGraph(leader.name, {f.name: f.parent for f in followers})
+    except GraphError as exc:
+        raise ScenarioError(exc.field, str(exc)) from None
+    by_name = {f.name: f for f in followers}
+    return [leader] + [by_name[n] for n in graph.order], graph
+
+
+def _fleet(value, leader: Robot, offset: float) -> tuple[dict, list]:
+    """The `fleet:` section, validated, and the explicit `followers:` list it expands to (written as a scenario
+    writes it, in degrees; core/shapes.py generates it): (the typed section, the list)."""
+    _mapping(value, 'fleet')
+    _check_keys(value, list(FLEET_DEFAULTS), 'fleet')
+    if 'shape' not in value:
+        raise ScenarioError('fleet.shape', f"missing; one of {', '.join(SHAPES)}, e.g. fleet: {{shape: V, count: 4}}")
+    shape = _choice(value['shape'], SHAPES, 'fleet.shape')
+    for key, shapes in FLEET_ONLY.items():
+        if key in value and shape not in shapes:
+            raise ScenarioError(f'fleet.{key}', f"belongs to shape {' or '.join(shapes)}; remove it for shape {shape}")
+    if 'count' not in value:
+        raise ScenarioError('fleet.count', 'missing; give the number of followers, e.g. count: 4')
+    f = {**FLEET_DEFAULTS, **value}
+    count = _integer(f['count'], 'fleet.count')
+    if count < 1:
+        raise ScenarioError('fleet.count', f'must be at least 1 follower, got {count}')
+    if count * FOLLOWER_YAML_NODES > bounds.value('max_yaml_nodes'):     # the bound of the list written out
+        raise ScenarioError('fleet.count', bounds.refusal('max_yaml_nodes', count * FOLLOWER_YAML_NODES,
+                                                          f'{count:,} followers written out '
+                                                          f'({FOLLOWER_YAML_NODES} YAML nodes each)'))
+    spacing = _number(f['spacing'], 'fleet.spacing', positive=True)
+    typed = {'shape': shape, 'count': count, 'spacing': spacing}
+    angle = _number(f['angle'], 'fleet.angle')
+    if not 0.0 < angle < 180.0:
+        raise ScenarioError('fleet.angle', f'must be between 0 and 180 degrees from straight back (exclusive; 90 '
+                            f'is abreast), got {short(f["angle"])}')
+    if shape in FLEET_ONLY['angle']:
+        typed['angle'] = angle
+    branching = f['branching']
+    if isinstance(branching, list):
+        if not branching:
+            raise ScenarioError('fleet.branching', 'must be a number of children per robot, or a non-empty list '
+                                'of them per depth, e.g. [2, 1]')
+        branching = [_integer(b, f'fleet.branching[{i}]') for i, b in enumerate(branching)]
+        where = next((f'fleet.branching[{i}]' for i, b in enumerate(branching) if b < 1), None)
+    else:
+        branching = _integer(branching, 'fleet.branching')
+        where = 'fleet.branching' if branching < 1 else None
+    if where is not None:
+        raise ScenarioError(where, f'must be at least 1 child per robot, got {short(f["branching"])}')
+    if shape in FLEET_ONLY['branching']:
+        typed['branching'] = branching
+    prefix = f['name']
+    if not isinstance(prefix, str) or not ROS_NAME.match(f'{prefix}1') or '__' in prefix:
+        raise ScenarioError('fleet.name', f'{short(prefix)} followed by a number is not a valid ROS name: use '
+                            'letters, digits and single underscores, starting with a letter (e.g. f, robot_)')
+    names = [f'{prefix}{k}' for k in range(1, count + 1)]
+    suffix = leader.name[len(prefix):] if leader.name.startswith(prefix) else ''
+    if suffix.isdigit() and suffix[0] != '0' and len(suffix) <= len(str(count)) and int(suffix) <= count:
+        raise ScenarioError('fleet.name', f"names a follower {leader.name!r}, the leader's name; choose another "
+                            'prefix (fleet.name) or leader.name')
+    typed['name'] = prefix
+    given = f['perturbation'] if f['perturbation'] is not None else {}
+    _mapping(given, 'fleet.perturbation')
+    _check_keys(given, list(PERTURBATION_DEFAULTS), 'fleet.perturbation')
+    p = {**PERTURBATION_DEFAULTS, **given}
+    position = _number(p['position'], 'fleet.perturbation.position', nonneg=True)
+    heading = _number(p['heading'], 'fleet.perturbation.heading', nonneg=True)
+    seed = _integer(p['seed'], 'fleet.perturbation.seed')
+    if seed < 0:
+        raise ScenarioError('fleet.perturbation.seed', f'must be >= 0, got {seed}')
+    typed['perturbation'] = {'position': position, 'heading': heading, 'seed': seed}
+    try:
+        members = generate_fleet(shape, count, spacing, leader=leader.name, leader_pose=leader.pose,
+                                 offset=offset, names=names, angle=math.radians(angle), branching=branching,
+                                 position=position, heading=math.radians(heading), seed=seed)
+    except ShapeError as exc:
+        raise ScenarioError(f'fleet.{exc.field}', str(exc)) from None
+    typed['depth'] = max(m.depth for m in members)
+    return typed, [{'name': m.name, 'parent': m.parent, 'separation': m.separation,
+                    'bearing': math.degrees(m.bearing), 'pose': [m.pose[0], m.pose[1], math.degrees(m.pose[2])]}
+                   for m in members]
+
+
+def _robots_single(raw, task):
+    for key in ('leader', 'followers', 'fleet'):
         if key in raw:
             raise ScenarioError(key, f'a {task} scenario drives one robot: use robot: {{name, pose}}')
     if 'robot' not in raw:
@@ -586,7 +695,7 @@ def _robots(raw, task, controller):
         if 'reference' in raw:
             raise ScenarioError('reference', 'a stabilization scenario drives the robot to the origin; '
                                 'reference belongs to task: tracking')
-        return [robot], None, None, None
+        return [robot], None, None, None, None
     ref = _mapping(raw.get('reference'), 'reference') if 'reference' in raw else None
     if ref is None:
         raise ScenarioError('reference', 'missing; tracking needs reference: {pose: [x, y, deg], trajectory: '
@@ -595,7 +704,8 @@ def _robots(raw, task, controller):
     for key in REFERENCE_KEYS:
         if key not in ref:
             raise ScenarioError(f'reference.{key}', 'missing')
-    return [robot], _trajectory(ref['trajectory'], 'reference.trajectory'), _pose(ref['pose'], 'reference.pose'), None
+    return [robot], _trajectory(ref['trajectory'], 'reference.trajectory'), _pose(ref['pose'], 'reference.pose'), \
+        None, None
 
 
 def _disturbed(value, robots, task) -> tuple[str, ...]:

@@ -104,9 +104,13 @@ def _run_cell(cell: Cell, out: Path) -> dict:
 
 
 @pytest.fixture(scope='module')
-def matrix(tmp_path_factory):
+def matrix(request, tmp_path_factory):
+    # only the cells this session runs (`-k tree_fleet` runs that file's cells, not the whole matrix)
+    selected = {item.callspec.params['cell'].id for item in request.session.items
+                if getattr(item, 'originalname', None) == 'test_cell' and hasattr(item, 'callspec')}
     pool = ThreadPoolExecutor(max_workers=CELL_WORKERS)
-    futures = {cell.id: pool.submit(_run_cell, cell, tmp_path_factory.mktemp(cell.id)) for cell in CELLS}
+    futures = {cell.id: pool.submit(_run_cell, cell, tmp_path_factory.mktemp(cell.id)) for cell in CELLS
+               if cell.id in selected}
     yield futures
     pool.shutdown(wait=True, cancel_futures=True)
 
