@@ -24,7 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SHIPPED_DIR = ROOT / 'launch'
 # (scenario stem in config/, feedback): launch/<stem>_<feedback>.launch.xml
 SHIPPED = [('v_formation', 'state'), ('v_formation', 'output'), ('v_formation_paper', 'state'),
-           ('v_formation_paper', 'output'), ('stabilization', 'state'), ('tracking_circle', 'state')]
+           ('v_formation_paper', 'output'), ('stabilization', 'state'), ('tracking_circle', 'state'),
+           ('tree_fleet', 'state'), ('tree_fleet', 'output')]
 
 
 def _scenario(stem, feedback):

@@ -323,3 +323,18 @@ def test_the_count_bound_is_the_yaml_one(tmp_path):
     res = subprocess.run([sys.executable, '-m', 'nmr_formation.cli', 'check', str(path), '--compose', 'fleet'],
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
+
+
+def test_a_recording_of_a_generated_fleet_is_read_back(tmp_path):
+    """analyze and replay read a recording whose /formation/scenario has a `fleet:` instead of a list: both
+    expand it to the same robots and edges as the run did."""
+    import bagfactory
+    from nmr_formation.analysis import load_run
+    from nmr_formation.bag import bag_info
+    from nmr_formation.replay import _digraph
+    made = bagfactory.write_bag(tmp_path / 'tree', scenario=ROOT / 'config' / 'tree_fleet.yaml', duration=1.0)
+    edges = [(r.parent, r.name) for r in made.scenario.followers]
+    robots, got = _digraph(made.path, bag_info(made.path))
+    assert robots == ['leader', 'f1', 'f2', 'f3', 'f4'] and got == edges
+    run = load_run(made.path)
+    assert run.parents == {name: parent for parent, name in edges}

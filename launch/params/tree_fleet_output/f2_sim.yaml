@@ -1,0 +1,14 @@
+/f2/sim:
+  ros__parameters:
+    wait_for_start: false
+    robot: f2
+    initial_pose: [0.9486494471372438, -2.1881685479895143, 1.4905039719174304]
+    plant_dt: 0.001
+    publish_rate: 100.0
+    v_max: 1.5
+    w_max: 3.0
+    disturbance: paper
+    noise_position_std: 0.0
+    noise_heading_std: 0.0
+    noise_seed: 3
+    cmd_timeout: 0.35

@@ -1,0 +1,14 @@
+/leader/sim:
+  ros__parameters:
+    wait_for_start: false
+    robot: leader
+    initial_pose: [0.0, 0.0, 1.5707963267948966]
+    plant_dt: 0.001
+    publish_rate: 100.0
+    v_max: 1.5
+    w_max: 3.0
+    disturbance: none
+    noise_position_std: 0.0
+    noise_heading_std: 0.0
+    noise_seed: 1
+    cmd_timeout: 0.35
