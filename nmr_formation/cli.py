@@ -1,4 +1,4 @@
-"""`nmr-formation`: check, sim, run, analyze and replay scenarios, and plan their launch files.  See README.md."""
+"""`nmr-formation`: check, sim, sweep, run, analyze and replay scenarios, and plan their launch files.  See README.md."""
 from __future__ import annotations
 
 import argparse
@@ -68,6 +68,71 @@ def cmd_sim(args) -> int:
     print(f'{scn.task}, {scn.feedback} feedback, {scn.duration:g} s, controller {scn.controller_type}')
     print(format_table(result.summary))
     print(f'wrote {summary_path} and {csv_path}')
+    return 0
+
+
+def sweep_spec(args, scn):
+    """The scenario's sweep: section with the command line's overrides, validated by scenario.parse_sweep
+    (errors name the option that was given)."""
+    from .scenario import parse_sweep
+    given = {}
+    for key, option, value in (('samples', '--samples', args.samples), ('seed', '--seed', args.seed),
+                               ('grid', '--grid', args.grid), ('steps', '--steps', args.steps),
+                               ('worst', '--worst', args.worst)):
+        if value is not None:
+            given[key] = (option, value)
+    raw = dict(scn.raw.get('sweep') or {}) if isinstance(scn.raw.get('sweep'), dict) else scn.raw.get('sweep')
+    if not given and raw is None:
+        raise ScenarioError('sweep', 'missing; add a sweep: section to the scenario, e.g. sweep: {samples: 100, '
+                            'seed: 1, perturb: {heading_spread: 30, k: [4, 12]}} (README, Sweeps)', scn.path)
+    raw = dict(raw or {})
+    if 'grid' in given:
+        raw.pop('samples', None)          # --grid turns a Monte-Carlo section into a grid ...
+    if 'samples' in given:
+        raw.pop('grid', None)             # ... and --samples a grid into a Monte-Carlo
+        raw.pop('steps', None)
+    for key, (_, value) in given.items():
+        raw[key] = list(value) if isinstance(value, list) else value
+    try:
+        return parse_sweep(raw, scn.task)
+    except ScenarioError as exc:
+        option = next((opt for key, (opt, _) in given.items() if exc.field.startswith(f'sweep.{key}')), None)
+        raise ScenarioError(option or exc.field, exc.message, scn.path) from None
+
+
+def cmd_sweep(args) -> int:
+    import time
+    from . import sweep as sw
+    scn = _load(args, 'sim')
+    spec = sweep_spec(args, scn)
+    if args.workers < 1:
+        raise ScenarioError('--workers', f'must be >= 1, got {args.workers}')
+    if args.chunk is not None and args.chunk < 1:
+        raise ScenarioError('--chunk', f'must be >= 1, got {args.chunk}')
+    cases = sw.make_cases(scn, spec)
+    sw.check_cases(scn, spec, cases)             # every case valid and the whole sweep bounded, up front
+    mode = (f'grid {spec.grid[0]} x {spec.grid[1]} ({spec.steps[0]} x {spec.steps[1]})' if spec.grid
+            else f'Monte-Carlo, seed {spec.seed}')
+    where = 'this process' if args.scheduler is None else (
+        f'a local Dask cluster of {args.workers} workers' if args.scheduler == 'local' else args.scheduler)
+    with out_claim(args, f'out/sweep_{Path(scn.path).stem}', 'sweep', scn.path) as out:
+        print(f'sweep of {scn.path}: {len(cases)} cases ({mode}), {len(scn.followers)} followers, '
+              f'{scn.duration:g} s each, on {where}', flush=True)
+        start = time.monotonic()
+        try:
+            rows = sw.run_cases(scn.path, cases, scheduler=args.scheduler, workers=args.workers,
+                                chunk=args.chunk)
+        except sw.SchedulerError as exc:
+            out.abandon()
+            print(f'error: {one_line(str(exc))}', file=sys.stderr)
+            return EXIT_BAD_INPUT
+        wall = time.monotonic() - start
+        summary = sw.summarize(scn, spec, rows)
+        summary['wall_s'] = round(wall, 3)
+        summary['scheduler'] = args.scheduler or 'in-process'
+        written = sw.write_results(out.path, scn, spec, cases, rows, summary)
+    print(sw.format_table(summary, spec))
+    print(f'{len(cases)} cases in {wall:.1f} s; wrote {", ".join(p.name for p in written)} in {out.path}')
     return 0
 
 
@@ -207,6 +272,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help='wall-clock time, or lockstep simulation time on /clock (default: simulation.clock)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')
     r.set_defaults(func=cmd_run)
+    w = sub.add_parser('sweep', help="Monte-Carlo or grid study on the headless reference (the scenario's sweep: "
+                                     'section)')
+    w.add_argument('scenario')
+    w.add_argument('--samples', type=int, help='Monte-Carlo cases (sweep.samples)')
+    w.add_argument('--seed', type=int, help='seed of the draws (sweep.seed)')
+    w.add_argument('--grid', nargs=2, metavar='NAME', help='grid mode over two perturbations of sweep.perturb')
+    w.add_argument('--steps', type=int, help='values per grid axis (sweep.steps)')
+    w.add_argument('--worst', type=int, help='worst cases written back as scenario files (sweep.worst)')
+    w.add_argument('--feedback', choices=FEEDBACKS)
+    w.add_argument('--observer', choices=OBSERVERS, help="observer type in output feedback (default: the file's)")
+    w.add_argument('--duration', type=float, help='run length of every case [s]')
+    w.add_argument('--scheduler', metavar='local|ADDRESS',
+                   help='run the chunks on Dask: a local cluster (local) or the scheduler at ADDRESS '
+                        '(tcp://host:8786); default: in this process')
+    w.add_argument('--workers', type=int, default=2, help='worker processes of --scheduler local (default 2)')
+    w.add_argument('--chunk', type=int, help='cases per chunk (one vectorised batch each; default: all in '
+                                             'process, 4 chunks per worker on Dask); results do not depend on it')
+    w.add_argument('--out', help='output directory, new or empty (default out/sweep_<scenario-stem>, or the '
+                                 'first free ...-N)')
+    w.set_defaults(func=cmd_sweep)
     pl = sub.add_parser('plan', help='write a ROS 2 launch file (XML) starting the nodes of `run`, for ros2 launch')
     pl.add_argument('scenario')
     pl.add_argument('--feedback', choices=['state', 'output'])

@@ -36,6 +36,12 @@ BOUNDS = {b.name: b for b in (
     # run: processes started (each a DDS participant; 20 robots one process per node, 42, were not ready
     # within 90 s on the 2-core machine: README, Lockstep)
     Bound('max_processes', 64, 'processes'),
+    # sweep: cases (a results.csv row and a scenario document each, all held in memory; 100,000 V formations
+    # are about 300 MB)
+    Bound('max_sweep_cases', 100_000, 'sweep cases'),
+    # sweep: the plant steps of all its cases (sim.sim_budget); vectorised, about 0.5 us each here (README,
+    # Sweeps), so the default is about 15 minutes of one core
+    Bound('max_sweep_plant_steps', 2_000_000_000, 'plant steps (all the cases of a sweep)'),
 )}
 
 
