@@ -145,6 +145,17 @@ def check_size(spec: SweepSpec) -> None:
     bounds.check('max_sweep_cases', spec.cases, 'the sweep')
 
 
+def _culprit(values: dict, field: str) -> str:
+    """The perturbation a case's invalid `field` most likely comes from ('' if none can be told): the one
+    setting that field, else one setting its section, else the only one."""
+    for match in (lambda p: field.startswith(p.field.split('[')[0]),
+                  lambda p: field.split('.')[0].split('[')[0] == p.field.split('.')[0].split('[')[0]):
+        hits = [name for name in values if match(PERTURBATIONS[name])]
+        if hits:
+            return hits[0]
+    return next(iter(values)) if len(values) == 1 else ''
+
+
 def check_cases(scn: Scenario, spec: SweepSpec, cases: list[Case]) -> list[Scenario]:
     """Each case's scenario, validated as `sim` validates a file (ScenarioError naming the sweep field at
     fault), and the sweep's total work within max_sweep_plant_steps (limits.BoundError)."""
@@ -156,9 +167,7 @@ def check_cases(scn: Scenario, spec: SweepSpec, cases: list[Case]) -> list[Scena
             check_budget(case_scn)
         except ScenarioError as exc:
             values = ', '.join(f'{k} = {v:.6g}' for k, v in case.values.items())
-            field = next((f'sweep.perturb.{p.name}' for p in PERTURBATIONS.values()
-                          if p.name in case.values and exc.field.startswith(p.field.split('[')[0])),
-                         'sweep.perturb')
+            field = f'sweep.perturb.{_culprit(case.values, exc.field)}'.rstrip('.')
             raise ScenarioError(field, f'case {case.index} ({values}) is not a valid scenario: '
                                 f'{exc.field}: {exc.message}', scn.path) from None
         except bounds.BoundError as exc:
