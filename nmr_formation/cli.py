@@ -82,17 +82,32 @@ def sweep_spec(args, scn):
         if value is not None:
             given[key] = (option, value)
     raw = dict(scn.raw.get('sweep') or {}) if isinstance(scn.raw.get('sweep'), dict) else scn.raw.get('sweep')
-    if not given and raw is None:
+    if not given and not args.perturb and raw is None:
         raise ScenarioError('sweep', 'missing; add a sweep: section to the scenario, e.g. sweep: {samples: 100, '
                             'seed: 1, perturb: {heading_spread: 30, k: [4, 12]}} (README, Sweeps)', scn.path)
     raw = dict(raw or {})
+    if args.perturb:
+        perturb = dict(raw.get('perturb') or {}) if isinstance(raw.get('perturb'), dict) else {}
+        for item in args.perturb:
+            name, eq, text = item.partition('=')
+            try:
+                value = [float(x) for x in text.split(':')] if eq else []
+            except ValueError:
+                value = []
+            if len(value) not in (1, 2):
+                raise ScenarioError('--perturb', f'{one_line(item)[:60]!r}: write NAME=VALUE or NAME=LO:HI, e.g. '
+                                    'k=4:12 or heading_spread=30', scn.path)
+            perturb[name] = value[0] if len(value) == 1 else value
+            given[f'perturb.{name}'] = (f'--perturb {name}', value)
+        raw['perturb'] = perturb
     if 'grid' in given:
         raw.pop('samples', None)          # --grid turns a Monte-Carlo section into a grid ...
     if 'samples' in given:
         raw.pop('grid', None)             # ... and --samples a grid into a Monte-Carlo
         raw.pop('steps', None)
     for key, (_, value) in given.items():
-        raw[key] = list(value) if isinstance(value, list) else value
+        if not key.startswith('perturb.'):
+            raw[key] = list(value) if isinstance(value, list) else value
     try:
         return parse_sweep(raw, scn.task)
     except ScenarioError as exc:
@@ -277,6 +292,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument('scenario')
     w.add_argument('--samples', type=int, help='Monte-Carlo cases (sweep.samples)')
     w.add_argument('--seed', type=int, help='seed of the draws (sweep.seed)')
+    w.add_argument('--perturb', action='append', metavar='NAME=V|LO:HI',
+                   help='a perturbation (sweep.perturb.NAME): a fixed value or a range; repeatable')
     w.add_argument('--grid', nargs=2, metavar='NAME', help='grid mode over two perturbations of sweep.perturb')
     w.add_argument('--steps', type=int, help='values per grid axis (sweep.steps)')
     w.add_argument('--worst', type=int, help='worst cases written back as scenario files (sweep.worst)')
@@ -288,7 +305,8 @@ def build_parser() -> argparse.ArgumentParser:
                         '(tcp://host:8786); default: in this process')
     w.add_argument('--workers', type=int, default=2, help='worker processes of --scheduler local (default 2)')
     w.add_argument('--chunk', type=int, help='cases per chunk (one vectorised batch each; default: all in '
-                                             'process, 4 chunks per worker on Dask); results do not depend on it')
+                                             'process, on Dask an equal share per worker within one vectorised run each); '
+                                             'results do not depend on it')
     w.add_argument('--out', help='output directory, new or empty (default out/sweep_<scenario-stem>, or the '
                                  'first free ...-N)')
     w.set_defaults(func=cmd_sweep)

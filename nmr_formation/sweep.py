@@ -38,7 +38,6 @@ from .scenario import PERTURBATIONS, SECTION_DEFAULTS, Scenario, ScenarioError, 
 
 PERCENTILES = (50, 90, 99)
 DEFAULT_WORKERS = 2          # the local Dask cluster's worker processes (this machine has 2 cores)
-CHUNKS_PER_WORKER = 4        # chunks a Dask sweep is cut into, per worker (load balance vs per-task cost)
 
 
 @dataclass
@@ -219,6 +218,14 @@ def run_chunk(path: str, chunk: list) -> list[dict]:
     return rows
 
 
+def cases_per_run(cases: list[Case]) -> int:
+    """How many cases like the first fit one vectorised run within max_sim_samples (the memory of a run):
+    the vectorised cost per sample is nearly fixed, so the fewer runs the better."""
+    from .sim import sim_budget
+    samples = sim_budget(parse_scenario(cases[0].raw))[0]
+    return max(1, bounds.value('max_sim_samples') // max(1, samples))
+
+
 def chunks_of(cases: list[Case], size: int) -> list[list]:
     items = [(c.index, c.values, c.noise_seed, c.raw) for c in cases]
     return [items[i:i + size] for i in range(0, len(items), size)]
@@ -260,7 +267,7 @@ def run_cases(path: str, cases: list[Case], scheduler: str | None = None, worker
     client, cluster = _client(scheduler, workers)
     try:
         n_workers = max(1, len(client.scheduler_info().get('workers', {})) or workers)
-        size = chunk or max(1, math.ceil(len(cases) / (CHUNKS_PER_WORKER * n_workers)))
+        size = chunk or max(1, min(math.ceil(len(cases) / n_workers), cases_per_run(cases)))
         parts = chunks_of(cases, size)
         from distributed import as_completed
         futures = {client.submit(run_chunk, path, part, pure=False): k for k, part in enumerate(parts)}

@@ -137,6 +137,9 @@ BAD = [
     ({'samples': 3, 'perturb': {'latency': [0.0, 0.01]}}, (), 'sweep.perturb.latency: case 0',
      {'simulation': {'plant_dt': 0.001, 'publish_rate': 100.0, 'clock': 'lockstep'}}),
     (None, (), 'sweep: missing; add a sweep: section'),
+    (None, ('--perturb', 'k=abc'), "--perturb: 'k=abc': write NAME=VALUE or NAME=LO:HI"),
+    (None, ('--perturb', 'kk=4:12'), "--perturb kk: unknown key 'kk'; did you mean 'k'"),
+    (None, ('--perturb', 'k=4:12', '--steps', '3'), '--steps: belongs to grid mode'),
     ('all', (), 'sweep: must be a mapping'),
 ]
 
@@ -168,3 +171,15 @@ def test_a_sweep_on_a_local_dask_cluster_equals_the_in_process_one(tmp_path, cap
     for k in (1, 2):
         assert (tmp_path / 'here' / f'worst_{k}.yaml').read_text() == (tmp_path / 'dask' / f'worst_{k}.yaml').read_text()
     assert 'local Dask cluster of 2 workers' in capsys.readouterr().out
+
+
+def test_options_alone_make_a_sweep(tmp_path, capsys):
+    """Without a sweep: section, --perturb (and --samples, --grid, ...) say everything; they override a
+    section's entries one by one."""
+    path = scenario(tmp_path, None, duration=2.0)
+    assert sweep(path, tmp_path / 'o', '--samples', 3, '--perturb', 'k=4:12', '--perturb', 'heading_spread=20') == 0
+    got = rows(tmp_path / 'o')
+    assert len(got) == 3 and all(r['heading_spread'] == '20.0' and 4 <= float(r['k']) <= 12 for r in got)
+    path = scenario(tmp_path, MC, duration=2.0, name='mc.yaml')
+    assert sweep(path, tmp_path / 'g', '--grid', 'k', 'heading_spread', '--steps', 2) == 0
+    assert len(rows(tmp_path / 'g')) == 4 and (tmp_path / 'g' / 'region_of_attraction.png').exists()
