@@ -76,14 +76,42 @@ def cmd_run(args) -> int:
         return args.out or f'out/{Path(scn.path).stem}_{scn.feedback}'
     scn = _load(args, 'run', out=default_out)   # a bad scenario exits 2 before anything starts
     warn_infeasible(scn)
-    from .orchestrator import SAFE_DOMAIN_IDS, SAFE_DOMAIN_TEXT, run
+    from .orchestrator import READY_TIMEOUT, SAFE_DOMAIN_IDS, SAFE_DOMAIN_TEXT, run
     if args.domain_id is not None and args.domain_id not in SAFE_DOMAIN_IDS:
         raise ScenarioError('--domain-id', f'must be in {SAFE_DOMAIN_TEXT} (0 is the shared default, 102..214 '
                             f'collide with ephemeral ports), got {args.domain_id}')
 
+    transport = _transport(args, scn)
     out = out_claim(args, f'out/{Path(scn.path).stem}_{scn.feedback}', 'run', scn.path)
     return run(scn, out.path, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress,
-               compose=args.compose, claim=out)
+               compose=args.compose, claim=out, host=args.host, transport=transport,
+               start_discovery_server=args.start_discovery_server,
+               ready_timeout=READY_TIMEOUT if args.ready_timeout is None else args.ready_timeout)
+
+
+def _transport(args, scn):
+    """`run --host / --discovery-server / --start-discovery-server` checked against the scenario (exit 2)."""
+    from .network import NetworkError, Transport, parse_server
+    if args.host is not None:
+        if not scn.hosts:
+            raise ScenarioError('--host', f'{scn.path} has no hosts: section; add one mapping hosts to robots '
+                                '(docs/deployment.md)')
+        if args.host not in scn.hosts:
+            raise ScenarioError('--host', f'unknown host {args.host!r} (hosts: {", ".join(scn.hosts)})')
+        if scn.clock == 'lockstep':
+            raise ScenarioError('--host', 'a lockstep run runs on one host; use --clock wall across hosts')
+    if args.start_discovery_server and not args.discovery_server:
+        raise ScenarioError('--start-discovery-server', 'needs --discovery-server IP:PORT (where it listens)')
+    if args.ready_timeout is not None and not args.ready_timeout > 0:
+        raise ScenarioError('--ready-timeout', f'must be > 0 s, got {args.ready_timeout:g}')
+    server = None
+    if args.discovery_server:
+        try:
+            ip, port = parse_server(args.discovery_server)
+        except NetworkError as exc:
+            raise ScenarioError('--discovery-server', str(exc).split(': ', 1)[1]) from None
+        server = f'{ip}:{port}'
+    return Transport(lan=args.host is not None or server is not None, discovery_server=server)
 
 
 def cmd_plan(args) -> int:
@@ -206,6 +234,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--clock', choices=['wall', 'lockstep'],
                    help='wall-clock time, or lockstep simulation time on /clock (default: simulation.clock)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')
+    r.add_argument('--host', metavar='NAME', help="across hosts: start only this host's nodes (the scenario's "
+                   "hosts: section); the recorder's host publishes the start and records (docs/deployment.md)")
+    r.add_argument('--discovery-server', metavar='IP[:PORT]',
+                   help='discover through this Fast DDS discovery server (ROS_DISCOVERY_SERVER) instead of '
+                        'multicast; port default 11811')
+    r.add_argument('--start-discovery-server', action='store_true',
+                   help='also run that discovery server here, listening on IP:PORT, for the length of the run')
+    r.add_argument('--ready-timeout', type=float, metavar='S',
+                   help='seconds to wait for every node (every host) to be up and matched (default 90)')
     r.set_defaults(func=cmd_run)
     pl = sub.add_parser('plan', help='write a ROS 2 launch file (XML) starting the nodes of `run`, for ros2 launch')
     pl.add_argument('scenario')

@@ -139,12 +139,13 @@ def use_fleet_transport(env) -> None:
         env['FASTRTPS_DEFAULT_PROFILES_FILE'] = FASTDDS_PROFILE
 
 
-def child_env(domain_id: int, base: dict | None = None) -> dict:
+def child_env(domain_id: int, base: dict | None = None, transport=None) -> dict:
+    """A child's environment: its domain, and discovery on this machine only unless `transport`
+    (network.Transport) says across hosts."""
+    from .network import Transport
     env = dict(os.environ if base is None else base)
-    use_fleet_transport(env)
-    env.update(ROS_DOMAIN_ID=str(domain_id), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1',
-               RCUTILS_COLORIZED_OUTPUT='0')
-    env.pop('ROS_LOCALHOST_ONLY', None)
+    (transport or Transport()).apply(env)
+    env.update(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
     paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
     if PACKAGE_ROOT not in paths:
         env['PYTHONPATH'] = os.pathsep.join([PACKAGE_ROOT] + paths)
@@ -269,7 +270,8 @@ class Stack:
 
     def __init__(self, scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
                  max_respawns: int = MAX_RESPAWNS, log=None, shutdown_timeout: float = SHUTDOWN_TIMEOUT,
-                 compose: str = 'node'):
+                 compose: str = 'node', host: str | None = None, transport=None):
+        from .network import Transport
         self.scenario = scenario
         self.out_dir = Path(out_dir).resolve()         # children get absolute paths only
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -277,14 +279,24 @@ class Stack:
         self.specs = plan(scenario, self.out_dir)
         self.pairs = expected_pairs(self.specs)
         self.domain_id = check_domain_id(int(domain_id)) if domain_id else pick_domain_id()
-        self.env = child_env(self.domain_id)
+        # across hosts (`--host`): this host starts only its own nodes, but waits for every host's (self.specs)
+        self.host = host
+        self.transport = transport or Transport(lan=host is not None)
+        self.coordinator = host is None or host == scenario.coordinator   # publishes the start, records
+        self.host_of = {s.fqn: (scenario.host_of('recorder') if s.executable == 'recorder' else scenario.host_of(s.robot))
+                        for s in self.specs} if host is not None else {}
+        self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
+        self.hosts_lost: dict[str, float] = {}    # host -> scenario time its nodes left the graph
+        self.env = child_env(self.domain_id, transport=self.transport)
         self.respawn, self.max_respawns = respawn, max_respawns
         self.restart_log: list[str] = []
         self.shutdown_timeout = shutdown_timeout
         self.log = log or (lambda line: print(line, flush=True))
         self.compose = compose
-        self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log') for s in processes(self.specs, compose)]
-        self.bag = bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) else None
+        self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log')
+                         for s in processes(self.local_specs, compose)]
+        self.bag = (bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) and self.coordinator
+                    else None)
         self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
                        f'-{os.getpid()}-{secrets.token_hex(2)}')
         self.start_ns = None
@@ -399,16 +411,23 @@ class Stack:
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Header, String
-        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-        os.environ.pop('ROS_LOCALHOST_ONLY', None)
-        use_fleet_transport(os.environ)
+        self.transport.apply(os.environ, orchestrator=True)
+        if not self.coordinator:
+            node_name = f'{node_name}_{self.host}'       # the start comes from the coordinator's /orchestrator
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(node_name, context=self.context)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        self._scenario_pub = self.node.create_publisher(String, SCENARIO_TOPIC, latched)
-        self._start_pub = self.node.create_publisher(Header, START_TOPIC, latched)
+        if self.coordinator:
+            self._scenario_pub = self.node.create_publisher(String, SCENARIO_TOPIC, latched)
+            self._start_pub = self.node.create_publisher(Header, START_TOPIC, latched)
+        else:
+            self.start_msg = None
+
+            def on_start(msg):
+                self.start_msg = self.start_msg or msg
+            self.node.create_subscription(Header, START_TOPIC, on_start, latched)
         from diagnostic_msgs.msg import DiagnosticArray
 
         from nmr_formation.nodes.common import DIAGNOSTICS_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY
@@ -427,7 +446,8 @@ class Stack:
         if self.scenario.clock == 'lockstep':
             self.lockstep = LockstepWatch(self)
         from .guard_watch import GuardWatch
-        self.guards = GuardWatch(self)
+        self.guards = GuardWatch(self, planned=[s.fqn for s in self.specs]
+                                 + [f'{ORCHESTRATOR}_{h}' for h in (self.scenario.hosts or {})])
 
     def ros_close(self) -> None:
         import rclpy
@@ -489,12 +509,72 @@ class Stack:
             what.append(f'nodes without a matched publisher for every subscription: {", ".join(waiting)}')
         if silent:
             what.append(f'nodes that never reported on /diagnostics: {", ".join(silent)}')
+        absent = self.hosts_absent(missing_nodes)
+        if absent:
+            what.append(f'hosts that never joined: {", ".join(absent)} (is `nmr-formation run --host NAME` running '
+                        'there, on the same domain and discovery?)')
         if missing_nodes:
             what.append(f'nodes not in the graph: {", ".join(missing_nodes)}')
         if missing:
             shown = ', '.join(f'{p.topic} {p.publisher}->{p.subscriber}' for p in missing[:6])
             what.append(f'{len(missing)} pairs unmatched: {shown}' + (' ...' if len(missing) > 6 else ''))
         raise StackError(f'graph not ready after {timeout:g} s: ' + '; '.join(what))
+
+    def hosts_absent(self, missing_nodes) -> list[str]:
+        """The other hosts none of whose nodes are in `missing_nodes`' complement, i.e. all of theirs missing."""
+        if self.host is None:
+            return []
+        missing = set(missing_nodes)
+        return [h for h in self.scenario.hosts if h != self.host
+                and all(fqn in missing for fqn, on in self.host_of.items() if on == h)]
+
+    def watch_hosts(self, log) -> None:
+        """Across hosts, while running: name each other host whose nodes all left the graph (crashed, off
+        the network: their participants' leases expired) once; the run goes on with the rest."""
+        if self.host is None:
+            return
+        now = time.monotonic()
+        if now - getattr(self, '_hosts_checked', 0.0) < 1.0:
+            return
+        self._hosts_checked = now
+        nodes = {ns.rstrip('/') + '/' + n for n, ns in self.node.get_node_names_and_namespaces()}
+        for h in self.scenario.hosts:
+            if h == self.host or h in self.hosts_lost:
+                continue
+            theirs = [fqn for fqn, on in self.host_of.items() if on == h]
+            gone = [fqn for fqn in theirs if fqn not in nodes]
+            if theirs and len(gone) == len(theirs):
+                self.hosts_lost[h] = round(self.elapsed(), 2)
+                line = f'host {h} left the run at t = {self.elapsed():.2f} s: its nodes {", ".join(gone)} are gone'
+                self.failures.append(line)
+                log(f'error: {line}')
+
+    def await_start(self, timeout: float, should_stop, poll) -> int:
+        """A host other than the coordinator: wait for the coordinator's /formation/start; the start ns."""
+        t0 = time.monotonic()
+        while self.start_msg is None:
+            self.check_children()
+            if self.any_dead():
+                raise StackError(self.failures[-1])
+            if should_stop():
+                raise StackError('stopped before the start')
+            if time.monotonic() - t0 > timeout:
+                raise StackError(f'no /formation/start from the coordinator (host {self.scenario.coordinator}) '
+                                 f'within {timeout:g} s of the graph being ready')
+            poll(0.05)
+        stamp = self.start_msg.stamp
+        self.run_id = self.start_msg.frame_id
+        self.start_ns = stamp.sec * 1_000_000_000 + stamp.nanosec
+        self.wall_start = time.monotonic()
+        return self.start_ns
+
+    def others_running(self) -> list[str]:
+        """Nodes of other hosts still in the graph (the coordinator waits for them before it stops the
+        recorder, so that the bag holds their last messages)."""
+        if self.host is None or self.node is None:
+            return []
+        nodes = {ns.rstrip('/') + '/' + n for n, ns in self.node.get_node_names_and_namespaces()}
+        return [fqn for fqn, on in self.host_of.items() if on != self.host and fqn in nodes]
 
     def scenario_json(self, start_ns: int) -> str:
         try:
@@ -541,12 +621,21 @@ class Stack:
             nodes = [c for c in self.children if c.spec.executable != 'recorder']
             recorder = [c for c in self.children if c.spec.executable == 'recorder']
             for group in (nodes, recorder):
+                if group is recorder and recorder:
+                    self._await_others()
                 stop_processes(group, self.shutdown_timeout, hurry=lambda: self.hurry, log=self.log)
             for c in self.children:
                 if c.popen is not None:
                     c.returncode = c.popen.returncode
                 c.close_log()
         return self.exit_codes()
+
+    def _await_others(self) -> None:
+        """Across hosts: before the recorder stops, the other hosts' nodes stop (they end at the same instant),
+        up to 2 * shutdown_timeout + 1 s (a lost host's nodes have left the graph already)."""
+        deadline = time.monotonic() + 2 * self.shutdown_timeout + 1.0
+        while self.others_running() and time.monotonic() < deadline and not self.hurry:
+            time.sleep(0.1)
 
     def exit_codes(self) -> dict:
         return {c.name: c.returncode for c in self.children}
@@ -772,7 +861,8 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
 
 def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
         progress: bool = True, ready_timeout: float = READY_TIMEOUT, max_respawns: int = MAX_RESPAWNS,
-        compose: str = 'node', claim=None) -> int:
+        compose: str = 'node', claim=None, host: str | None = None, transport=None,
+        start_discovery_server: bool = False) -> int:
     """Run the scenario as ROS processes; exit code per the module docstring.
 
     `out_dir` is claimed first (nmr_formation.outdir: new or empty, locked for the run; OutDirError, before
@@ -783,7 +873,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     with held:
         try:
             code = _run(scenario, Path(out_dir), domain_id, respawn, progress, ready_timeout, max_respawns,
-                        compose, age0)
+                        compose, age0, host, transport, start_discovery_server)
         except OSError as err:              # e.g. the disk filled up: one line, the run failed
             print(f'error: {out_dir}: {err.strerror or err}' + (f' ({err.filename})' if err.filename else ''),
                   flush=True)
@@ -792,15 +882,37 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     return code
 
 
+def _discovery_server(transport, out_dir: Path, log):
+    """`--start-discovery-server`: Fast DDS's discovery server on this host, as a child of the run."""
+    import subprocess
+    from .network import server_command
+    cmd, env = server_command(transport.discovery_server)
+    fh = open(out_dir / 'logs' / 'discovery_server.log', 'wb', buffering=0)
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=fh, stderr=subprocess.STDOUT, env=env,
+                            preexec_fn=_preexec(os.getpid()), close_fds=True)
+    log(f'discovery server on {transport.discovery_server} (pid {proc.pid}, log {fh.name})')
+    return proc, fh
+
+
 def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_timeout, max_respawns,
-         compose, age0) -> int:
+         compose, age0, host=None, transport=None, start_discovery_server=False) -> int:
     t0 = time.monotonic()
 
     def log(line):
         print(line, flush=True)
 
-    stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log, compose=compose)
+    stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log, compose=compose, host=host,
+                  transport=transport)
+    server = None
+    if start_discovery_server:
+        server = _discovery_server(stack.transport, out_dir, log)
     log(f'ROS_DOMAIN_ID={stack.domain_id}')
+    if host is not None:
+        t = stack.transport
+        log(f'host {host}: {len(stack.local_specs)} of {len(stack.specs)} nodes here; '
+            + ('coordinator (publishes the start' + (', records)' if stack.bag else ')') if stack.coordinator
+               else f'waits for the start from host {scenario.coordinator}')
+            + '; discovery ' + (f'server {t.discovery_server}' if t.discovery_server else 'multicast (SUBNET)'))
     log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s, clock {scenario.clock}: '
         f'{len(stack.specs)} nodes in {len(stack.children)} processes, logs in {out_dir / "logs"}')
     lockstep = scenario.clock == 'lockstep'
@@ -821,12 +933,21 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
             log(f'ready: {len(stack.specs)} nodes up and connected, {len(stack.pairs)} endpoint pairs matched in {ready_s:.2f} s'
                 + (f' ({since_cmd:.2f} s since the command)' if since_cmd is not None else ''))
             prog = _Progress(stack, progress and not lockstep)   # lockstep: the clock's reports instead
-            stack.start()
+            if stack.coordinator:
+                stack.start()
+            else:
+                stack.await_start(ready_timeout, should_stop=lambda: sig.reason is not None,
+                                  poll=lambda s: executor.spin_once(timeout_sec=s))
+                log(f'start of run {stack.run_id} received from host {scenario.coordinator}')
             end = scenario.duration + END_MARGIN
             while True:
                 executor.spin_once(timeout_sec=POLL)
                 prog.update()
                 stack.guards.poll(log)
+                stack.watch_hosts(log)
+                if not stack.coordinator and scenario.coordinator in stack.hosts_lost:
+                    stop_reason = f'coordinator {scenario.coordinator} left'
+                    break
                 if lockstep and progress:
                     stack.lockstep.progress(log)
                 stack.check_children()
@@ -876,6 +997,9 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
                 log(f'error: {exc}')
         finally:
             codes = stack.shutdown()
+            if server is not None:
+                stop_processes([_ServerChild(server[0])], SHUTDOWN_TIMEOUT)
+                server[1].close()
             if stack.guards is not None:
                 stack.guards.drain()          # the nodes' last diagnostics, sent as they stopped
             stack.ros_close()
@@ -900,6 +1024,9 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
     extra = {'clock': scenario.clock, 'compose': compose, 'duration': scenario.duration}
+    if host is not None:
+        extra.update(host=host, coordinator=scenario.coordinator, hosts_lost=stack.hosts_lost,
+                     discovery_server=stack.transport.discovery_server)
     if stack.guards is not None:
         for line in stack.guards.lines():
             log(line)
@@ -912,10 +1039,25 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     _write_run_json(stack, out_dir, ready_s, since_cmd, stop_reason, codes, ok, lost, extra)
     if stack.start_ns is not None and ran_s is not None and ran_s <= 0.0:
         log('stopped before the start instant: the bag holds no motion, so there is no summary or analysis')
-    elif stack.start_ns is not None:
+    elif stack.start_ns is not None and stack.coordinator:
         ok = _finalize(stack, out_dir, log) and ok
     log(f'run {"completed" if ok else "FAILED"} in {time.monotonic() - t0:.1f} s; bag: {stack.bag}')
     return 0 if ok else 1
+
+
+class _ServerChild:
+    """The discovery server's Popen as stop_processes sees a Child."""
+
+    def __init__(self, popen):
+        self.popen, self.name = popen, 'discovery_server'
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def signal(self, sig) -> None:
+        if self.alive():
+            with contextlib.suppress(ProcessLookupError):
+                self.popen.send_signal(sig)
 
 
 def recorder_lost(stack: Stack) -> str | None:

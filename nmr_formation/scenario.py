@@ -43,7 +43,7 @@ class ScenarioError(ValueError):
 
 TOP_KEYS = ['task', 'duration', 'feedback', 'leader', 'followers', 'robot', 'reference', 'controller',
             'observer', 'stabilizer', 'tracker', 'limits', 'disturbance', 'noise', 'simulation', 'watchdog',
-            'recording']
+            'recording', 'hosts']
 TASKS = ('formation', 'stabilization', 'tracking')
 FEEDBACKS = ('state', 'output')
 CONTROLLERS = ('ism', 'ism_world', 'desai')
@@ -221,6 +221,21 @@ class Scenario:
     graph: FormationGraph | None
     raw: dict = field(repr=False, default_factory=dict)
     clock: str = 'wall'                         # simulation.clock (CLOCKS); `run --clock` overrides it
+    hosts: dict | None = None                   # `hosts:` host -> (members: robot names, RECORDER); None = one host
+
+    def host_of(self, member: str) -> str | None:
+        """The host a robot (or RECORDER) runs on; None without a `hosts:` section."""
+        for host, members in (self.hosts or {}).items():
+            if member in members:
+                return host
+        return None
+
+    @property
+    def coordinator(self) -> str | None:
+        """The host whose `run` publishes the start and records: the recorder's (the leader's without one)."""
+        if not self.hosts:
+            return None
+        return self.host_of(RECORDER) if self.recording.get('enabled', True) else self.host_of(self.robots[0].name)
 
     @property
     def leader(self) -> Robot:
@@ -508,7 +523,7 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
         cmd_timeout=_number(w['cmd_timeout'], 'watchdog.cmd_timeout', positive=True),
         parent_timeout=_number(w['parent_timeout'], 'watchdog.parent_timeout', positive=True),
         recording={'enabled': _boolean(rec['enabled'], 'recording.enabled'), 'exclude': rec['exclude']},
-        graph=graph, raw=raw,
+        graph=graph, raw=raw, hosts=check_hosts(raw.get('hosts'), robots, rec['enabled'] is not False),
         clock=check_clock(_choice(sim['clock'], CLOCKS, 'simulation.clock'), task,
                           _number(sim['latency'], 'simulation.latency', nonneg=True), 'simulation.clock'))
 
@@ -521,6 +536,50 @@ def check_clock(clock: str, task: str, latency: float, where: str) -> str:
         raise ScenarioError(where, f'simulation.latency {latency:g} s is the headless model of a wall-clock '
                             'delay; a lockstep run has none: set latency: 0.0 or clock: wall')
     return clock
+
+
+# -- hosts ---------------------------------------------------------------------------------------------------
+# `hosts:` maps each host (a machine of the fleet, `run --host NAME`) to the robots it runs, and one of them
+# to the recorder: {base: [leader], branch1: [f1, f3], branch2: [f2, f4], station: [recorder]}.  A robot's
+# nodes (sim, reference/controller/observer) run on its host.  See docs/deployment.md.
+
+RECORDER = 'recorder'                    # the recorder's entry in `hosts:`
+
+
+def check_hosts(value, robots, recording: bool) -> dict | None:
+    """The `hosts:` section as {host: (members, ...)}, every robot (and the recorder) on exactly one host."""
+    if value is None:
+        return None
+    if not isinstance(value, dict) or not value:
+        raise ScenarioError('hosts', f'must map host names to lists of robots, e.g. hosts: {{base: [leader], '
+                            f'station: [recorder]}}, got {short(value)}')
+    names = [r.name for r in robots]
+    allowed = names + ([RECORDER] if recording else [])
+    where: dict[str, str] = {}
+    out = {}
+    for host, members in value.items():
+        if not isinstance(host, str) or not ROS_NAME.match(host):
+            raise ScenarioError('hosts', f'host name {short(host)}: use letters, digits and _, starting with a letter')
+        if isinstance(members, str):
+            members = [members]
+        if not isinstance(members, list) or not members:
+            raise ScenarioError(f'hosts.{host}', f'must be a non-empty list of robots (or recorder), got '
+                                f'{short(members)}')
+        for m in members:
+            if m == RECORDER and not recording:
+                raise ScenarioError(f'hosts.{host}', 'lists the recorder, but recording.enabled is false; remove it')
+            if m not in allowed:
+                raise ScenarioError(f'hosts.{host}', f'unknown member {short(m)} (robots: {", ".join(sorted(names))}'
+                                    + ('; and recorder)' if recording else ')'))
+            if m in where:
+                raise ScenarioError(f'hosts.{host}', f'{m} is on host {where[m]} already; give it one host')
+            where[m] = host
+        out[host] = tuple(members)
+    for m in allowed:
+        if m not in where:
+            raise ScenarioError('hosts', f'{m} has no host; add it to one of {", ".join(out)}'
+                                + (' (the recorder\'s host publishes the start and records)' if m == RECORDER else ''))
+    return out
 
 
 def _robots(raw, task, controller):

@@ -1,0 +1,283 @@
+"""Across hosts: the `hosts:` section, `run --host`, discovery (multicast, Fast DDS discovery server), tested
+with network namespaces as hosts.
+
+The namespace tests build one namespace per host plus one holding a bridge (veth pairs, addresses in
+10.77.0.0/24, no default route: all traffic stays inside them) and run the V formation with the leader, the
+F1 branch (f1, f3), the F2 branch (f2, f4) and the recorder on four hosts.  Every namespace, and every
+process in it, is removed in a fixture's finally, failures included; names are unique per test run.
+They skip (with the reason) when not root or `ip netns` cannot create a namespace.
+"""
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from nmr_formation.cli import main
+from nmr_formation.network import LAN_PROFILE, Transport, parse_server, NetworkError
+from nmr_formation.orchestrator import FASTDDS_PROFILE, pick_domain_id
+from nmr_formation.scenario import ScenarioError, parse_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+V_FORMATION = ROOT / 'config' / 'v_formation.yaml'
+HOSTS = {'base': ['leader'], 'branch1': ['f1', 'f3'], 'branch2': ['f2', 'f4'], 'station': ['recorder']}
+SUBNET = '10.77.0'                 # host i gets SUBNET.(i + 1)/24
+SERVER_PORT = 11811
+
+
+def v_raw(**extra) -> dict:
+    raw = yaml.safe_load(V_FORMATION.read_text())
+    raw.update(extra)
+    return raw
+
+
+# -- the hosts section and the options (no ROS) ----------------------------------------------------------------
+
+@pytest.mark.parametrize('hosts, message', [
+    ({'base': ['leader'], 'b': ['f1', 'f2', 'f3', 'f4']}, 'hosts: recorder has no host'),
+    ({'base': ['leader', 'f9', 'recorder'], 'b': ['f1', 'f2', 'f3', 'f4']}, "hosts.base: unknown member 'f9'"),
+    ({'base': ['leader', 'f1', 'recorder'], 'b': ['f1', 'f2', 'f3', 'f4']}, 'hosts.b: f1 is on host base already'),
+    ({'base': ['leader', 'recorder'], 'b': ['f1', 'f2', 'f3']}, 'hosts: f4 has no host'),
+    (['base'], 'hosts: must map host names'),
+    ({'9x': ['leader']}, "hosts: host name '9x'"),
+    ({'a': []}, 'hosts.a: must be a non-empty list'),
+])
+def test_bad_hosts_refused_in_one_line(hosts, message):
+    with pytest.raises(ScenarioError) as err:
+        parse_scenario(v_raw(hosts=hosts), 'x.yaml')
+    assert err.value.line().startswith(message), err.value.line()
+    assert '\n' not in err.value.line()
+
+
+def test_hosts_and_coordinator():
+    scn = parse_scenario(v_raw(hosts=HOSTS), 'x.yaml')
+    assert scn.host_of('f3') == 'branch1' and scn.host_of('recorder') == 'station'
+    assert scn.coordinator == 'station'
+    raw = v_raw(hosts={'base': ['leader'], 'rest': ['f1', 'f2', 'f3', 'f4']}, recording={'enabled': False})
+    assert parse_scenario(raw, 'x.yaml').coordinator == 'base'      # no recorder: the leader's host
+    assert parse_scenario(v_raw(), 'x.yaml').hosts is None
+
+
+def test_run_options_refused_before_anything_starts(tmp_path, capsys):
+    scn = tmp_path / 'mh.yaml'
+    scn.write_text(yaml.safe_dump(v_raw(hosts=HOSTS)))
+    cases = [([str(V_FORMATION), '--host', 'base'], '--host: '),
+             ([str(scn), '--host', 'nope'], "--host: unknown host 'nope'"),
+             ([str(scn), '--host', 'base', '--clock', 'lockstep'], '--host: a lockstep run runs on one host'),
+             ([str(scn), '--host', 'base', '--discovery-server', 'srv'], '--discovery-server: give the IPv4'),
+             ([str(scn), '--host', 'base', '--start-discovery-server'], '--start-discovery-server: needs')]
+    for args, message in cases:
+        out = tmp_path / f'out{len(list(tmp_path.iterdir()))}'
+        assert main(['run', *args, '--out', str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1, err
+        assert not out.exists()
+
+
+def test_transport_env():
+    assert parse_server('10.0.0.1') == ('10.0.0.1', 11811)
+    assert parse_server('10.0.0.1:12000') == ('10.0.0.1', 12000)
+    with pytest.raises(NetworkError):
+        parse_server('10.0.0.1:0')
+    local = Transport().apply({})
+    assert local['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    assert local['FASTRTPS_DEFAULT_PROFILES_FILE'] == FASTDDS_PROFILE
+    lan = Transport(lan=True).apply({'FASTRTPS_DEFAULT_PROFILES_FILE': FASTDDS_PROFILE, 'ROS_DISCOVERY_SERVER': 'x'})
+    assert lan['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET' and lan['FASTRTPS_DEFAULT_PROFILES_FILE'] == LAN_PROFILE
+    assert 'ROS_DISCOVERY_SERVER' not in lan
+    ds = Transport(lan=True, discovery_server='10.0.0.1:11811')
+    assert ds.apply({})['ROS_DISCOVERY_SERVER'] == '10.0.0.1:11811' and 'ROS_SUPER_CLIENT' not in ds.apply({})
+    assert ds.apply({}, orchestrator=True)['ROS_SUPER_CLIENT'] == 'TRUE'
+    assert Transport(lan=True).apply({'FASTRTPS_DEFAULT_PROFILES_FILE': '/my.xml'})[
+        'FASTRTPS_DEFAULT_PROFILES_FILE'] == '/my.xml'                                  # a user's profile wins
+
+
+# -- namespaces --------------------------------------------------------------------------------------------------
+
+def _ip(*args, check=True):
+    return subprocess.run(['ip', *args], capture_output=True, text=True, timeout=30, check=check)
+
+
+def _kill_netns_pids(ns: str, sig=signal.SIGKILL) -> list[int]:
+    pids = [int(p) for p in _ip('netns', 'pids', ns, check=False).stdout.split()]
+    for pid in pids:
+        try:
+            os.kill(pid, sig)
+        except ProcessLookupError:
+            pass
+    return pids
+
+
+class Fleet:
+    """Namespaces `<prefix>-<host>` on a bridge in `<prefix>-br`; `addr[host]` its IPv4 address."""
+
+    def __init__(self, hosts):
+        self.prefix = f'nmr{secrets.token_hex(3)}'
+        self.bridge = f'{self.prefix}-br'
+        self.hosts = list(hosts)
+        self.ns = {h: f'{self.prefix}-{h}' for h in self.hosts}
+        self.addr = {h: f'{SUBNET}.{i + 1}' for i, h in enumerate(self.hosts)}
+        self.created: list[str] = []
+
+    def up(self) -> None:
+        _ip('netns', 'add', self.bridge)
+        self.created.append(self.bridge)
+        _ip('-n', self.bridge, 'link', 'add', 'br0', 'type', 'bridge')
+        _ip('-n', self.bridge, 'link', 'set', 'br0', 'up')
+        for i, h in enumerate(self.hosts):
+            ns = self.ns[h]
+            _ip('netns', 'add', ns)
+            self.created.append(ns)
+            _ip('link', 'add', 'eth0', 'netns', ns, 'type', 'veth', 'peer', 'name', f'p{i}', 'netns', self.bridge)
+            _ip('-n', self.bridge, 'link', 'set', f'p{i}', 'master', 'br0', 'up')
+            _ip('-n', ns, 'addr', 'add', f'{self.addr[h]}/24', 'dev', 'eth0')
+            _ip('-n', ns, 'link', 'set', 'eth0', 'up')
+            _ip('-n', ns, 'link', 'set', 'lo', 'up')
+            _ip('-n', ns, 'route', 'add', '224.0.0.0/4', 'dev', 'eth0')     # DDS multicast discovery; no default
+
+    def tx_bytes(self, host: str) -> int:
+        """Bytes the host sent onto the bridge (its eth0's tx counter)."""
+        info = json.loads(_ip('-n', self.ns[host], '-s', '-j', 'link', 'show', 'eth0').stdout)
+        return int(info[0]['stats64']['tx']['bytes'])
+
+    def down(self) -> None:
+        for ns in reversed(self.created):
+            _kill_netns_pids(ns)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(_ip('netns', 'pids', ns, check=False).stdout.split()
+                                                 for ns in self.created):
+            time.sleep(0.1)
+        for ns in reversed(self.created):
+            _ip('netns', 'del', ns, check=False)
+        self.created.clear()
+
+
+def _netns_reason() -> str | None:
+    if os.geteuid() != 0:
+        return 'needs root to create network namespaces (ip netns add)'
+    if shutil.which('ip') is None:
+        return 'the ip command (iproute2) is not installed'
+    probe = f'nmrprobe{secrets.token_hex(3)}'
+    res = _ip('netns', 'add', probe, check=False)
+    if res.returncode != 0:
+        return f'ip netns add fails here: {res.stderr.strip()}'
+    _ip('netns', 'del', probe, check=False)
+    return None
+
+
+@pytest.fixture
+def fleet():
+    reason = _netns_reason()
+    if reason:
+        pytest.skip(reason)
+    f = Fleet(HOSTS)
+    try:
+        f.up()
+        yield f
+    finally:
+        f.down()
+        leftover = [ns for ns in _ip('netns', 'list', check=False).stdout.split() if ns.startswith(f.prefix)]
+        assert not leftover, leftover
+
+
+def _start_hosts(fleet: Fleet, scenario: Path, out: Path, extra=(), server_on: str | None = None) -> dict:
+    domain = str(pick_domain_id())
+    procs = {}
+    env = dict(os.environ, PYTHONUNBUFFERED='1')
+    for h in fleet.hosts:
+        args = ['ip', 'netns', 'exec', fleet.ns[h], sys.executable, '-m', 'nmr_formation.cli', 'run', str(scenario),
+                '--host', h, '--out', str(out / h), '--domain-id', domain, '--no-progress', *extra]
+        if server_on == h:
+            args.append('--start-discovery-server')
+        log = open(out / f'{h}.out', 'w')
+        procs[h] = (subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT)), log)
+    return procs
+
+
+def _wait(procs, timeout: float) -> dict:
+    deadline = time.monotonic() + timeout
+    codes = {}
+    for h, (p, log) in procs.items():
+        try:
+            codes[h] = p.wait(timeout=max(1.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes[h] = p.wait()
+        log.close()
+    return codes
+
+
+def _text(out: Path, host: str) -> str:
+    return (out / f'{host}.out').read_text(errors='replace')
+
+
+def _scenario(tmp_path: Path, duration: float) -> Path:
+    path = tmp_path / 'v_formation_hosts.yaml'
+    path.write_text(yaml.safe_dump(v_raw(hosts=HOSTS, duration=duration, feedback='state'), sort_keys=False))
+    return path
+
+
+def test_v_formation_across_hosts_discovery_server(fleet, tmp_path):
+    """Four hosts through a Fast DDS discovery server on the station: the run converges like the headless
+    reference (settle times within 20 %), the recording loses nothing, every host exits 0."""
+    from nmr_formation.analysis import summary_from_bag
+    from nmr_formation.scenario import load_scenario
+    from nmr_formation.sim import simulate
+    scenario = _scenario(tmp_path, 10.0)
+    out = tmp_path / 'out'
+    out.mkdir()
+    server = f"{fleet.addr['station']}:{SERVER_PORT}"
+    before = {h: fleet.tx_bytes(h) for h in fleet.hosts}
+    procs = _start_hosts(fleet, scenario, out, ['--discovery-server', server], server_on='station')
+    codes = _wait(procs, 240)
+    after = {h: fleet.tx_bytes(h) for h in fleet.hosts}
+    logs = {h: _text(out, h) for h in fleet.hosts}
+    assert codes == {h: 0 for h in fleet.hosts}, logs
+    assert 'coordinator' in logs['station'] and 'received from host station' in logs['base']
+    run = json.loads((out / 'station' / 'run.json').read_text())
+    assert run['recording_lost'] == 'none', run
+    summary = summary_from_bag(run['bag'])
+    ref = simulate(load_scenario(scenario)).summary
+    for name, f in summary['followers'].items():
+        want = ref['followers'][name]['settle_1cm_s']
+        assert f['settle_1cm_s'] is not None and abs(f['settle_1cm_s'] - want) <= 0.2 * want, (name, f, want)
+    sent = {h: after[h] - before[h] for h in fleet.hosts}
+    (tmp_path / 'bandwidth.json').write_text(json.dumps(sent))
+    print('bytes sent onto the bridge per host:', sent)
+
+
+def test_host_lost_other_branch_keeps_formation(fleet, tmp_path):
+    """Multicast discovery.  The F1 branch's host dies (SIGKILL to every process in it) at t ~ 6 s: the
+    coordinator names the host and goes on, the F2 branch keeps formation to the end, the bag loses nothing
+    of what was sent, and the other hosts stop at the end."""
+    from nmr_formation.analysis import summary_from_bag
+    scenario = _scenario(tmp_path, 14.0)
+    out = tmp_path / 'out'
+    out.mkdir()
+    procs = _start_hosts(fleet, scenario, out)
+    deadline = time.monotonic() + 180
+    while 'start of run' not in _text(out, 'branch1') and time.monotonic() < deadline:
+        assert all(p.poll() is None for p, _ in procs.values()), {h: _text(out, h) for h in fleet.hosts}
+        time.sleep(0.2)
+    time.sleep(7.0)                             # settled (headless: all by 5.6 s)
+    killed = _kill_netns_pids(fleet.ns['branch1'])
+    assert killed
+    codes = _wait(procs, 120)
+    logs = {h: _text(out, h) for h in fleet.hosts}
+    assert 'host branch1 left the run' in logs['station'], logs['station']
+    assert codes['station'] == 1 and codes['base'] == 0 and codes['branch2'] == 0, (codes, logs)
+    run = json.loads((out / 'station' / 'run.json').read_text())
+    assert run['recording_lost'] == 'none', run
+    assert 'branch1' in run['hosts_lost']
+    summary = summary_from_bag(run['bag'])
+    for name in ('f2', 'f4'):
+        assert summary['followers'][name]['final_error_m'] < 0.01, summary['followers'][name]
