@@ -8,6 +8,7 @@ from pathlib import Path
 
 from .outdir import OutDirError, analysis_policy, check_path, claim, claim_fresh
 from .limits import BoundError, one_line
+from .live import DEFAULT_PORT, HOST, INSTALL_HINT
 from .scenario import FEEDBACKS, OBSERVERS, ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
@@ -81,9 +82,23 @@ def cmd_run(args) -> int:
         raise ScenarioError('--domain-id', f'must be in {SAFE_DOMAIN_TEXT} (0 is the shared default, 102..214 '
                             f'collide with ephemeral ports), got {args.domain_id}')
 
+    if args.foxglove is not None and not _foxglove_ok(args.foxglove):
+        return EXIT_BAD_INPUT
     out = out_claim(args, f'out/{Path(scn.path).stem}_{scn.feedback}', 'run', scn.path)
     return run(scn, out.path, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress,
-               compose=args.compose, claim=out)
+               compose=args.compose, claim=out, foxglove=args.foxglove)
+
+
+def _foxglove_ok(port: int) -> bool:
+    """--foxglove PORT can be served (the SDK is installed, the port is free); else one line on stderr."""
+    from .live import LiveError, check_port, require_sdk
+    try:
+        require_sdk()
+        check_port(port)
+    except LiveError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return False
+    return True
 
 
 def cmd_plan(args) -> int:
@@ -158,12 +173,14 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_replay(args) -> int:
+    if args.foxglove is not None and not _foxglove_ok(args.foxglove):
+        return EXIT_BAD_INPUT
     try:
         from .analysis import AnalysisError
         from .replay import replay
         return replay(args.bag, rate=args.rate, topics=args.topics or None, clock_hz=args.clock, loop=args.loop,
                       start_offset=args.start_offset, markers=args.markers, domain_id=args.domain_id,
-                      delay=args.delay, verbose=True)
+                      delay=args.delay, verbose=True, foxglove=args.foxglove)
     except AnalysisError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -206,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--clock', choices=['wall', 'lockstep'],
                    help='wall-clock time, or lockstep simulation time on /clock (default: simulation.clock)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')
+    r.add_argument('--foxglove', type=int, nargs='?', const=DEFAULT_PORT, metavar='PORT',
+                   help=f'serve the run live to Foxglove on ws://{HOST}:PORT (default {DEFAULT_PORT}; '
+                        f'needs {INSTALL_HINT})')
     r.set_defaults(func=cmd_run)
     pl = sub.add_parser('plan', help='write a ROS 2 launch file (XML) starting the nodes of `run`, for ros2 launch')
     pl.add_argument('scenario')
@@ -239,6 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID to publish on (default: the environment)')
     y.add_argument('--delay', type=float, default=0.5, metavar='S',
                    help='wait S seconds for discovery before the first message (default 0.5)')
+    y.add_argument('--foxglove', type=int, nargs='?', const=DEFAULT_PORT, metavar='PORT',
+                   help=f'also serve the replay to Foxglove on ws://{HOST}:PORT (default {DEFAULT_PORT}; '
+                        f'needs {INSTALL_HINT})')
     y.set_defaults(func=cmd_replay)
     return p
 

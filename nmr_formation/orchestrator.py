@@ -269,7 +269,7 @@ class Stack:
 
     def __init__(self, scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
                  max_respawns: int = MAX_RESPAWNS, log=None, shutdown_timeout: float = SHUTDOWN_TIMEOUT,
-                 compose: str = 'node'):
+                 compose: str = 'node', foxglove: int | None = None):
         self.scenario = scenario
         self.out_dir = Path(out_dir).resolve()         # children get absolute paths only
         self.out_dir.mkdir(parents=True, exist_ok=True)
@@ -284,6 +284,11 @@ class Stack:
         self.log = log or (lambda line: print(line, flush=True))
         self.compose = compose
         self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log') for s in processes(self.specs, compose)]
+        if foxglove is not None:            # the live view (nmr_formation.live): a subscriber outside the plan
+            live = NodeSpec('live_view', 'live_view', '/', None, {}, cmd=[
+                sys.executable, '-m', 'nmr_formation.live', '--port', str(int(foxglove)),
+                '--ros-args', '-r', '__node:=live_view'])
+            self.children.append(Child(live, self.out_dir / 'logs' / 'live_view.log'))
         self.bag = bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) else None
         self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
                        f'-{os.getpid()}-{secrets.token_hex(2)}')
@@ -772,7 +777,7 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
 
 def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
         progress: bool = True, ready_timeout: float = READY_TIMEOUT, max_respawns: int = MAX_RESPAWNS,
-        compose: str = 'node', claim=None) -> int:
+        compose: str = 'node', claim=None, foxglove: int | None = None) -> int:
     """Run the scenario as ROS processes; exit code per the module docstring.
 
     `out_dir` is claimed first (nmr_formation.outdir: new or empty, locked for the run; OutDirError, before
@@ -783,7 +788,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     with held:
         try:
             code = _run(scenario, Path(out_dir), domain_id, respawn, progress, ready_timeout, max_respawns,
-                        compose, age0)
+                        compose, age0, foxglove)
         except OSError as err:              # e.g. the disk filled up: one line, the run failed
             print(f'error: {out_dir}: {err.strerror or err}' + (f' ({err.filename})' if err.filename else ''),
                   flush=True)
@@ -793,14 +798,17 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
 
 
 def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_timeout, max_respawns,
-         compose, age0) -> int:
+         compose, age0, foxglove=None) -> int:
     t0 = time.monotonic()
 
     def log(line):
         print(line, flush=True)
 
-    stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log, compose=compose)
+    stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log, compose=compose, foxglove=foxglove)
     log(f'ROS_DOMAIN_ID={stack.domain_id}')
+    if foxglove is not None:
+        from .live import HOST
+        log(f'live view: Foxglove WebSocket ws://{HOST}:{foxglove} (Foxglove: Open connection > Foxglove WebSocket)')
     log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s, clock {scenario.clock}: '
         f'{len(stack.specs)} nodes in {len(stack.children)} processes, logs in {out_dir / "logs"}')
     lockstep = scenario.clock == 'lockstep'

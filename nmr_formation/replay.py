@@ -43,9 +43,7 @@ from .bag import BagError, load_message_class, open_bag, read_bag
 DEFAULT_DELAY = 0.5          # s before the first message (discovery)
 DEFAULT_CLOCK_HZ = 100.0
 MARKER_HZ = 10.0
-TRAIL_PERIOD_NS = 100_000_000   # one trail point per 0.1 s of recorded time
-TRAIL_MAX_POINTS = 5000
-MARKERS_TOPIC = '/formation/markers'
+from .view import FRAMES_TOPIC, MARKERS_TOPIC, T_MARKERS, TRAIL_MAX_POINTS, TRAIL_PERIOD_NS  # noqa: E402
 CLOCK_TOPIC = '/clock'
 ACK_TIMEOUT_S = 1.0
 LATENESS_WINDOW = 65536      # messages whose lateness is kept for the median and p95 (512 KB)
@@ -348,10 +346,21 @@ class _Stop(Exception):
     pass
 
 
+def _serve(sink, topic: str, data: bytes) -> None:
+    """One replayed message to the live server (and a recorded frame as FrameTransforms too)."""
+    sink.write(topic, data, time.time_ns())
+    if topic == FRAMES_TOPIC:
+        from geometry_msgs.msg import TransformStamped
+        from rclpy.serialization import deserialize_message
+        sink.frames([deserialize_message(data, TransformStamped)])
+
+
 def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, clock_hz: Optional[float] = None,
            loop: bool = False, start_offset: float = 0.0, markers: bool = False, domain_id: Optional[int] = None,
-           delay: float = DEFAULT_DELAY, verbose: bool = False) -> int:
-    """Play a recording back onto the ROS graph; returns 0 when done or stopped (raises AnalysisError)."""
+           delay: float = DEFAULT_DELAY, verbose: bool = False, foxglove: Optional[int] = None) -> int:
+    """Play a recording back onto the ROS graph; returns 0 when done or stopped (raises AnalysisError).
+    `foxglove`: also serve every published message on a Foxglove WebSocket server on that port
+    (nmr_formation.live)."""
     if not (isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0):
         raise AnalysisError(f'--rate must be a positive number, got {rate!r}')
     if clock_hz is not None and not (math.isfinite(clock_hz) and clock_hz > 0):
@@ -364,7 +373,9 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         raise AnalysisError(f'--domain-id must be in 0..232, got {domain_id}')
     # A lockstep recording holds its own /clock (simulation time, log times alike): replayed as it is by
     # default; with --clock the generated /clock replaces it (two publishers of one clock would jump).
-    plan = load_plan(bag_path, topics, start_offset, markers, drop=(CLOCK_TOPIC,) if clock_hz else ())
+    # Likewise the recorded /formation/markers give way to the ones --markers builds.
+    drop = ((CLOCK_TOPIC,) if clock_hz else ()) + ((MARKERS_TOPIC,) if markers else ())
+    plan = load_plan(bag_path, topics, start_offset, markers, drop=drop)
     if verbose:
         for line in plan.heading():
             print(f'replay: {line}', file=sys.stderr, flush=True)
@@ -384,7 +395,7 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         def on_term(signum, frame):
             raise KeyboardInterrupt
         previous_term = signal.signal(signal.SIGTERM, on_term)
-    node = None
+    node = sink = None
     published = 0
     lateness = LatenessStats()                   # s, publish() return time - scheduled time; bounded
     try:
@@ -393,6 +404,14 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         publishers = {}
         for topic, (type_name, qos_text) in plan.topics.items():
             publishers[topic] = node.create_publisher(load_message_class(type_name), topic, qos_from_yaml(qos_text))
+        if foxglove is not None:
+            from .live import HOST, FoxgloveSink
+            sink = FoxgloveSink(foxglove)
+            for topic, (type_name, _) in plan.topics.items():
+                sink.add_topic(topic, type_name)
+            if markers:
+                sink.add_topic(MARKERS_TOPIC, T_MARKERS)
+            log(f'Foxglove WebSocket server on ws://{HOST}:{sink.port}')
         clock_pub = marker_pub = builder = clock_type = None
         if clock_hz:
             from rclpy.qos import QoSProfile
@@ -413,6 +432,8 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
             time.sleep(min(0.05, max(0.0, end - time.monotonic())))
         for _, topic, data in plan.latched:
             publishers[topic].publish(data)
+            if sink is not None:
+                _serve(sink, topic, data)
             published += 1
         clock_period = 1.0 / clock_hz if clock_hz else math.inf
         marker_period = 1.0 / MARKER_HZ
@@ -437,7 +458,11 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
                         next_clock = max(next_clock + clock_period, now)
                     if next_marker <= now:
                         stamp = _time_msg(rec_ns) if clock_pub else node.get_clock().now().to_msg()
-                        marker_pub.publish(builder.build(rec_ns, stamp))
+                        marker_msg = builder.build(rec_ns, stamp)
+                        marker_pub.publish(marker_msg)
+                        if sink is not None:
+                            from rclpy.serialization import serialize_message
+                            sink.write(MARKERS_TOPIC, serialize_message(marker_msg), time.time_ns())
                         next_marker = max(next_marker + marker_period, now)
                     continue
                 _sleep_until(target)
@@ -445,6 +470,8 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
                     raise _Stop
                 publishers[topic].publish(data)
                 lateness.add(time.monotonic() - target)
+                if sink is not None:
+                    _serve(sink, topic, data)
                 published += 1
                 i += 1
             if not loop:
@@ -468,6 +495,8 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         log(f'stopped ({type(err).__name__}): {published} messages published')
     finally:
         gc.unfreeze()
+        if sink is not None:
+            sink.close()
         if previous_term is not None:
             signal.signal(signal.SIGTERM, previous_term)
         try:

@@ -63,13 +63,28 @@ def check_gains(gains: FormationGains) -> None:
         raise ValueError(f'gains k = {list(gains.k)}, desai_k = {list(gains.desai_k)}: must be > 0')
 
 
+def desired_offset_point(pose_i, geom: Geometry) -> tuple[float, float]:
+    """P_j^d = p_i + L h(th_i + psi): the slot of a follower whose parent is at pose_i."""
+    xi, yi, thi = pose_i
+    a = thi + geom.bearing
+    return xi + geom.separation * math.cos(a), yi + geom.separation * math.sin(a)
+
+
+def desired_pose(pose_i, geom: Geometry, heading: float | None = None) -> tuple[float, float, float]:
+    """The follower pose with heading `heading` (default the parent's, th_j^d) whose offset point is on the
+    slot: with the follower's own heading, the pose at which (ex, ey) = 0."""
+    px, py = desired_offset_point(pose_i, geom)
+    th = pose_i[2] if heading is None else heading
+    return px - geom.offset * math.cos(th), py - geom.offset * math.sin(th), th
+
+
 def offset_point_error(pose_j, pose_i, geom: Geometry) -> tuple[float, float, float]:
     """(ex, ey, eth) of follower pose_j w.r.t. parent pose_i; |(ex, ey)| = |P_j^d - P_j|."""
     xj, yj, thj = pose_j
-    xi, yi, thi = pose_i
-    a = thi + geom.bearing
-    rx = xi + geom.separation * math.cos(a) - xj - geom.offset * math.cos(thj)
-    ry = yi + geom.separation * math.sin(a) - yj - geom.offset * math.sin(thj)
+    thi = pose_i[2]
+    sx, sy = desired_offset_point(pose_i, geom)
+    rx = sx - xj - geom.offset * math.cos(thj)
+    ry = sy - yj - geom.offset * math.sin(thj)
     c, s = math.cos(thj), math.sin(thj)
     return c * rx + s * ry, -s * rx + c * ry, wrap(thi - thj)
 

@@ -16,6 +16,12 @@ Parameters:
   ``nmr_formation.bag.DEFAULT_EXCLUDE`` (``^/rosout$``); set it to '' to record everything.
 * ``include_hidden`` (bool, false): also record hidden topics (a name part starting with _).
 
+From the odometry and ``/formation/scenario`` it records, the recorder also writes what a viewer needs to
+show the fleet without configuration (``nmr_formation.view``): ``/formation/markers`` (MarkerArray) and
+``/formation/frames`` (``world`` -> ``<robot>/base_link`` TransformStamped), 10 times a second of recorded
+time, under the same filters as a recorded topic (``exclude`` can leave them out).  They are built here, not
+published: no extra DDS traffic in the run.
+
 Messages that DDS reports lost to a subscription (a reliable writer that had to drop a sample before this
 reader acknowledged it; a best-effort gap) are counted per topic (``lost``), logged as a warning as they
 happen and totalled in the final log line, so that a recording with a hole says so.
@@ -41,6 +47,7 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from nmr_formation.bag import (BagError, BagWriter, load_message_class, qos_profiles_yaml,
                                storage_path)
 from nmr_formation.nodes.common import declare_parameters, steady_clock, subscribe_with_info
+from nmr_formation.view import FRAMES_TOPIC, MARKERS_TOPIC, ViewWriter
 
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
@@ -102,6 +109,8 @@ class Recorder(Node):
         self._skipped = set()  # topics that cannot be recorded
         self._bag = self._open_bag(self.output)
         self._closed = False
+        self._view = ViewWriter(self._bag, self._selected)
+        self._view_failed = False
         # With use_sim_time (a lockstep run) a message's log time is the node clock at its reception, i.e.
         # simulation time, as rosbag2 records; the timers stay on the steady clock (/clock starts only
         # after the start, which waits for this node's subscriptions).
@@ -182,6 +191,13 @@ class Recorder(Node):
         publish_ns = info.get('source_timestamp') or log_ns
         self._bag.write(topic, data, log_ns, publish_ns)
         self.counts[topic] += 1
+        if not self._view_failed:
+            try:
+                self._view.on_message(topic, data, log_ns)
+            except Exception as err:  # noqa: BLE001 - the view never costs the recording a message
+                self._view_failed = True
+                self.get_logger().warning(f'not writing {MARKERS_TOPIC} and {FRAMES_TOPIC} any more: '
+                                          f'{type(err).__name__}: {err}')
         if self._progress_pub is not None and topic == '/clock':
             self._clocks += 1
             if self._clocks % PROGRESS_EVERY == 0:

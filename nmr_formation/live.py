@@ -1,0 +1,192 @@
+"""Live view of a run in Foxglove: `run --foxglove [PORT]` and `replay --foxglove [PORT]` serve it over the
+Foxglove WebSocket protocol on localhost (the `foxglove-sdk` package: `pip install 'nmr_formation[live]'`).
+
+What goes out: every ROS topic of the run as it is, as ``ros2msg``/``cdr`` channels (the schema is the
+type's full ``ros2msg`` text, as in the recording; the bytes are the CDR the stack published), plus the
+fleet view of `nmr_formation.view` on the same topics the recording has (``/formation/markers``,
+``/formation/frames``) and Foxglove's own ``FrameTransforms`` on ``/formation/tf`` (the transform tree of
+Foxglove's 3D panel).  Carrying the ROS messages unchanged rather than translating them to Foxglove's scene
+schemas means one set of topic names and message paths for the live view, a replay and the MCAP file,
+so the one shipped layout (`foxglove/nmr_formation_layout.json`, `layout()`) serves all three, and the
+live path does no per-message conversion in Python.
+
+In a run the server lives in a process of its own, the node `live_view`: a `Recorder` whose sink is the
+server instead of a bag (the same discovery, raw subscriptions and view messages), started by the
+orchestrator beside the run's nodes; it is in no control path and no node waits for it.  The SDK's server
+runs on its own threads: `Channel.log` only queues a message per connected client (dropping the oldest
+beyond `message_backlog_size`), so nothing blocks when no client is connected or a client is slow.
+`replay --foxglove` logs each message it publishes to the same kind of server in its own process.
+
+`python -m nmr_formation.live --layout SCENARIO` prints the layout for a scenario's fleet.
+"""
+from __future__ import annotations
+
+import socket
+import sys
+from typing import Optional
+
+from .view import FRAMES_TOPIC, WORLD_FRAME
+
+DEFAULT_PORT = 8765                 # Foxglove's default for a WebSocket connection
+HOST = '127.0.0.1'                  # localhost only
+TF_TOPIC = '/formation/tf'          # foxglove.FrameTransforms, live only
+SERVER_NAME = 'nmr_formation'
+INSTALL_HINT = "pip install 'nmr_formation[live]' (or: pip install foxglove-sdk)"
+LAYOUT_FILE = 'nmr_formation_layout.json'
+
+
+class LiveError(Exception):
+    """A --foxglove request that cannot be served (one line for the user)."""
+
+
+def require_sdk():
+    """The foxglove module, or LiveError saying how to install it."""
+    try:
+        import foxglove
+    except ImportError:
+        raise LiveError(f'--foxglove needs the foxglove-sdk package: {INSTALL_HINT}') from None
+    return foxglove
+
+
+def check_port(port: int) -> int:
+    """`port` when it can be served on localhost now (LiveError otherwise); checked before a run starts."""
+    if not (isinstance(port, int) and 1 <= port <= 65535):
+        raise LiveError(f'--foxglove {port}: a port must be in 1..65535, e.g. --foxglove {DEFAULT_PORT}')
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((HOST, port))
+        except OSError as err:
+            raise LiveError(f'--foxglove {port}: cannot listen on {HOST}:{port} ({err.strerror}); choose another '
+                            f'port, e.g. --foxglove {port + 1 if port < 65535 else DEFAULT_PORT}') from None
+    return port
+
+
+class FoxgloveSink:
+    """A Foxglove WebSocket server with the BagWriter interface (add_topic, write, flush, close), so that
+    what would be recorded is served instead."""
+
+    def __init__(self, port: int = DEFAULT_PORT, host: str = HOST):
+        foxglove = require_sdk()
+        from foxglove.channels import FrameTransformsChannel
+        self._fg = foxglove
+        self.context = foxglove.Context()       # its own: channels of another sink in the process stay apart
+        self.server = foxglove.start_server(name=SERVER_NAME, host=host, port=port, context=self.context)
+        self.port = self.server.port
+        self.channels = {}
+        self._tf = FrameTransformsChannel(TF_TOPIC, context=self.context)
+
+    def add_topic(self, topic: str, type_name: str, offered_qos_profiles: str = '', type_hash: str = '',
+                  definition: Optional[str] = None) -> None:
+        if topic in self.channels:
+            return
+        if definition is None:
+            from .bag import message_definition
+            definition = message_definition(type_name)
+        schema = self._fg.Schema(name=type_name, encoding='ros2msg', data=definition.encode('utf-8'))
+        self.channels[topic] = self._fg.Channel(topic, message_encoding='cdr', schema=schema,
+                                                context=self.context)
+
+    def write(self, topic: str, data: bytes, log_time_ns: int, publish_time_ns: int = 0) -> None:
+        channel = self.channels.get(topic)
+        if channel is not None:
+            channel.log(bytes(data), log_time=int(log_time_ns))
+
+    def frames(self, transforms) -> None:
+        """world -> <robot>/base_link (geometry_msgs/TransformStamped messages) as foxglove FrameTransforms."""
+        from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
+        out = []
+        for t in transforms:
+            tr, q = t.transform.translation, t.transform.rotation
+            out.append(FrameTransform(timestamp=Timestamp(sec=t.header.stamp.sec, nsec=t.header.stamp.nanosec),
+                                      parent_frame_id=t.header.frame_id, child_frame_id=t.child_frame_id,
+                                      translation=Vector3(x=tr.x, y=tr.y, z=tr.z),
+                                      rotation=Quaternion(x=q.x, y=q.y, z=q.z, w=q.w)))
+        if out:
+            self._tf.log(FrameTransforms(transforms=out))
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+
+def _live_view_class():
+    from .nodes.recorder import Recorder
+
+    class LiveView(Recorder):
+        """The recorder's discovery and raw subscriptions, feeding a Foxglove server instead of a bag."""
+
+        DEFAULT_NAME = 'live_view'
+
+        def __init__(self, node_name: str = 'live_view', port: int = DEFAULT_PORT, **kwargs):
+            self._port = port
+            super().__init__(node_name, **kwargs)
+            self.get_logger().info(f'Foxglove WebSocket server on ws://{HOST}:{self._bag.port}')
+
+        def _open_bag(self, path):
+            return FoxgloveSink(self._port)
+
+    return LiveView
+
+
+def layout(robots, followers, markers_topic: str = '/formation/markers') -> str:
+    """The Foxglove layout (JSON, `foxglove.layouts`) for a fleet: the 3D panel's top view of the fleet
+    (markers in `world`), one plot of the formation errors per follower, the commands of every robot and
+    the diagnostics.  `followers`: [(name, parent)]."""
+    import foxglove.layouts as fl
+    three_d = fl.ThreeDeePanel(title='fleet (top view)', config=fl.ThreeDeeConfig(
+        follow_tf=WORLD_FRAME, fixed_frame=WORLD_FRAME, follow_mode='follow-none',
+        camera_state=fl.ThreeDeeCameraState(perspective=False, distance=25.0, phi=0.0, theta_offset=0.0,
+                                            target_offset=(6.0, 0.0, 0.0)),
+        topics={markers_topic: fl.BaseRendererRosMarkerTopicSettings(visible=True)}))
+    errors = [fl.SplitItem(content=fl.PlotPanel(title=f'{f} error (parent {p})', config=fl.PlotConfig(paths=[
+        fl.PlotSeries(value=f'/{f}/formation/error.vector.{axis}', label=f'{f} e_{name}')
+        for axis, name in (('x', 'x [m]'), ('y', 'y [m]'), ('z', 'theta [rad]'))], show_legend=True)))
+        for f, p in followers]
+    commands = [fl.SplitItem(content=fl.PlotPanel(title=title, config=fl.PlotConfig(paths=[
+        fl.PlotSeries(value=f'/{r}/cmd_vel.{path}', label=r) for r in robots], show_legend=True)))
+        for title, path in (('v [m/s] commanded', 'linear.x'), ('omega [rad/s] commanded', 'angular.z'))]
+    diagnostics = fl.DiagnosticsSummaryPanel(title='diagnostics', config=fl.DiagnosticsSummaryConfig(
+        topic_to_render='/diagnostics', sort_by_level=True))
+    content = fl.SplitContainer(direction='row', items=[
+        fl.SplitItem(proportion=1.3, content=fl.SplitContainer(direction='column', items=[
+            fl.SplitItem(proportion=2.5, content=three_d), fl.SplitItem(proportion=1, content=diagnostics)])),
+        fl.SplitItem(proportion=1, content=fl.TabContainer(tabs=[
+            fl.TabItem(title='errors', content=fl.SplitContainer(direction='column', items=errors)),
+            fl.TabItem(title='commands', content=fl.SplitContainer(direction='column', items=commands))]))])
+    return fl.Layout(content=content).to_json()
+
+
+def layout_for(scenario) -> str:
+    return layout([r.name for r in scenario.robots], [(r.name, r.parent) for r in scenario.followers])
+
+
+def main(argv=None) -> int:
+    """`python -m nmr_formation.live [--port N] [--ros-args ...]`: the live_view node (what `run --foxglove`
+    starts); `--layout SCENARIO`: print the layout for that scenario's fleet."""
+    argv = list(sys.argv if argv is None else argv)
+    if '--layout' in argv:
+        import json
+        from .scenario import load_scenario
+        text = layout_for(load_scenario(argv[argv.index('--layout') + 1]))
+        print(json.dumps(json.loads(text), indent=1))
+        return 0
+    port = DEFAULT_PORT
+    if '--port' in argv:
+        i = argv.index('--port')
+        port = int(argv[i + 1])
+        del argv[i:i + 2]
+    from .nodes.process import run_node
+    run_node(_live_view_class(), argv, port=port)
+    return 0
+
+
+__all__ = ['FoxgloveSink', 'LiveError', 'check_port', 'require_sdk', 'layout', 'layout_for', 'DEFAULT_PORT',
+           'TF_TOPIC', 'FRAMES_TOPIC']
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,211 @@
+"""Live view (nmr_formation.live, nmr_formation.view): the Foxglove WebSocket server of `replay --foxglove`
+and `run --foxglove`, the view messages the recorder writes, and the shipped layout."""
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import struct
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import bagfactory
+from nmr_formation import live, view
+from nmr_formation.bag import BagWriter, read_bag
+
+pytest.importorskip('foxglove')
+websockets = pytest.importorskip('websockets.sync.client')
+from websockets.exceptions import ConnectionClosed  # noqa: E402
+websockets.ConnectionClosed = ConnectionClosed
+
+REPO = Path(__file__).resolve().parents[1]
+FLEET = REPO / 'config' / 'v_formation.yaml'
+SUBPROTOCOL = 'foxglove.sdk.v1'         # foxglove-sdk 0.30's name of the protocol (v1 was foxglove.websocket.v1)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind((live.HOST, 0))
+        return s.getsockname()[1]
+
+
+def env(domain: int) -> dict:
+    e = dict(os.environ)
+    e['ROS_DOMAIN_ID'] = str(domain)
+    e['PYTHONPATH'] = os.pathsep.join([str(REPO), e.get('PYTHONPATH', '')])
+    return e
+
+
+class Client:
+    """A Foxglove WebSocket client (protocol v1: advertise, subscribe, binary message data)."""
+
+    def __init__(self, port: int, timeout: float = 30.0):
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.ws = websockets.connect(f'ws://{live.HOST}:{port}', subprotocols=[SUBPROTOCOL],
+                                             open_timeout=5, max_size=None)
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        self.channels = {}          # topic -> channel dict
+        self.subscribed = {}        # subscription id -> topic
+        self.received = {}          # topic -> [(wall time, log time ns, payload)]
+
+    def pump(self, seconds: float, want=()) -> None:
+        """Read for `seconds`, subscribing to each topic of `want` as soon as it is advertised."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                msg = self.ws.recv(timeout=0.2)
+            except TimeoutError:
+                continue
+            except websockets.ConnectionClosed:        # the server ended (the replay is over)
+                return
+            if isinstance(msg, str):
+                op = json.loads(msg)
+                if op.get('op') == 'advertise':
+                    new = []
+                    for ch in op['channels']:
+                        self.channels[ch['topic']] = ch
+                        if ch['topic'] in want and ch['topic'] not in self.subscribed.values():
+                            sid = len(self.subscribed) + 1
+                            self.subscribed[sid] = ch['topic']
+                            new.append({'id': sid, 'channelId': ch['id']})
+                    if new:
+                        self.ws.send(json.dumps({'op': 'subscribe', 'subscriptions': new}))
+            elif msg[0] == 1:                  # message data: opcode, subscription id, log time, payload
+                sid, log_ns = struct.unpack_from('<IQ', msg, 1)
+                self.received.setdefault(self.subscribed[sid], []).append((time.monotonic(), log_ns, msg[13:]))
+
+    def close(self):
+        self.ws.close()
+
+
+def test_layout_is_the_generated_one_and_names_recorded_topics(tmp_path):
+    """The shipped layout is valid JSON, is what live.layout_for makes for the fleet file, and every topic
+    it plots or draws exists in a recording of that fleet (the view topics: written by the recorder)."""
+    from nmr_formation.scenario import load_scenario
+    shipped = json.loads((REPO / 'foxglove' / live.LAYOUT_FILE).read_text())
+    assert shipped == json.loads(live.layout_for(load_scenario(FLEET)))
+    refs = set()
+
+    def walk(node):
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if k == 'value' and isinstance(v, str) and v.startswith('/'):
+                    refs.add(v.split('.', 1)[0])
+                elif k in ('topics',) and isinstance(v, dict):
+                    refs.update(v)
+                elif k == 'topicToRender':
+                    refs.add(v)
+                walk(v)
+        elif isinstance(node, list):
+            for v in node:
+                walk(v)
+    walk(shipped)
+    made = bagfactory.write_bag(tmp_path / 'bag', scenario=FLEET, duration=1.0)
+    recorded = {m.topic for m in read_bag(made.path, raw=True)} | {view.MARKERS_TOPIC, view.FRAMES_TOPIC}
+    assert refs and refs <= recorded, sorted(refs - recorded)
+    assert any('/formation/error' in r for r in refs) and any(r.endswith('/cmd_vel') for r in refs)
+
+
+def test_view_writer_draws_every_robot_its_slot_and_frames(tmp_path):
+    """The recorder's view messages from a recording's stream: 10 Hz, a triangle per robot, a slot outline
+    per follower that the follower reaches as the formation settles, world -> <robot>/base_link frames."""
+    from geometry_msgs.msg import TransformStamped
+    from rclpy.serialization import deserialize_message
+    from visualization_msgs.msg import Marker, MarkerArray
+    made = bagfactory.write_bag(tmp_path / 'src', scenario=FLEET, duration=8.0, keep_records=True)
+    robots = [r.name for r in made.scenario.robots]
+    with BagWriter(str(tmp_path / 'out')) as out:
+        writer = view.ViewWriter(out)
+        for log_ns, topic, data, _ in made.records:
+            writer.on_message(topic, data, log_ns)
+    markers = [deserialize_message(m.msg, MarkerArray) for m in read_bag(tmp_path / 'out', raw=True)
+               if m.topic == view.MARKERS_TOPIC]
+    frames = [deserialize_message(m.msg, TransformStamped) for m in read_bag(tmp_path / 'out', raw=True)
+              if m.topic == view.FRAMES_TOPIC]
+    assert 75 <= len(markers) <= 85                      # 8 s at 10 Hz
+    last = markers[-1].markers
+    bodies = [m for m in last if m.ns == 'robots']
+    assert len(bodies) == len(robots) and all(m.type == Marker.TRIANGLE_LIST and len(m.points) == 3
+                                              for m in bodies)
+    slots = {m.id: m for m in last if m.ns == 'slots'}
+    assert len(slots) == len(robots) - 1
+    for i, r in enumerate(robots[1:], start=1):          # settled (< 1 cm by 5.6 s): the slot is the robot
+        body = next(m for m in bodies if m.id == i)
+        for p, q in zip(body.points, slots[i].points):
+            assert math.hypot(p.x - q.x, p.y - q.y) < 0.02, r
+    edges = next(m for m in last if m.ns == 'edges')
+    assert len(edges.points) == 2 * (len(robots) - 1)
+    assert {f.child_frame_id for f in frames} == {view.base_frame(r) for r in robots}
+    assert all(f.header.frame_id == view.WORLD_FRAME for f in frames)
+
+
+def test_replay_foxglove_serves_every_robot_at_the_recorded_rate(tmp_path):
+    """A client connected to `replay --foxglove` receives every robot's odometry at the recorded rate."""
+    from nmr_formation.orchestrator import pick_domain_id
+    made = bagfactory.write_bag(tmp_path / 'bag', scenario=FLEET, duration=4.0)
+    robots = [r.name for r in made.scenario.robots]
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'replay', made.path, '--foxglove',
+                             str(port), '--delay', '3'], env=env(pick_domain_id()), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        client = Client(port)
+        client.pump(12.0, want={f'/{r}/odom' for r in robots} | {view.FRAMES_TOPIC})
+        client.close()
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    assert client.channels[f'/{robots[0]}/odom']['encoding'] == 'cdr'
+    assert client.channels[f'/{robots[0]}/odom']['schemaName'] == 'nav_msgs/msg/Odometry'
+    for r in robots:
+        got = client.received.get(f'/{r}/odom', [])
+        recorded = made.counts[f'/{r}/odom']
+        assert len(got) >= 0.9 * recorded, (r, len(got), recorded)
+        span = got[-1][0] - got[0][0]
+        rate = (len(got) - 1) / span
+        assert abs(rate - made.scenario.publish_rate) <= 0.1 * made.scenario.publish_rate, (r, rate)
+
+
+def test_run_foxglove_without_client_completes_and_records_the_view(tmp_path):
+    """A short `run --foxglove` with no client connected ends normally, and its bag holds the fleet view."""
+    from nmr_formation.orchestrator import pick_domain_id
+    port = free_port()
+    out_dir = tmp_path / 'run'
+    proc = subprocess.run([sys.executable, '-m', 'nmr_formation.cli', 'run', str(FLEET), '--duration', '2',
+                           '--foxglove', str(port), '--out', str(out_dir), '--no-progress'],
+                          env=env(pick_domain_id()), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert f'ws://{live.HOST}:{port}' in proc.stdout
+    counts = {}
+    for m in read_bag(out_dir / 'v_formation', raw=True):
+        counts[m.topic] = counts.get(m.topic, 0) + 1
+    assert counts.get(view.MARKERS_TOPIC, 0) >= 15, counts
+    assert counts.get(view.FRAMES_TOPIC, 0) >= 15 * 5
+    assert 'Foxglove WebSocket server' in (out_dir / 'logs' / 'live_view.log').read_text()
+
+
+def test_foxglove_port_in_use_is_refused_before_anything_starts(tmp_path):
+    with socket.socket() as s:
+        s.bind((live.HOST, 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = subprocess.run([sys.executable, '-m', 'nmr_formation.cli', 'run', str(FLEET), '--foxglove',
+                               str(port), '--out', str(tmp_path / 'r')], capture_output=True, text=True,
+                              timeout=60, env=env(0))
+    assert proc.returncode == 2
+    assert proc.stderr.count('\n') == 1 and f'--foxglove {port}' in proc.stderr
+    assert not (tmp_path / 'r').exists()
