@@ -73,6 +73,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', sorted(glob('config/*.yaml'))),
+        ('share/' + PACKAGE + '/foxglove', sorted(glob('foxglove/*.json'))),   # the Foxglove layout
         *tree_data_files('launch', 'share/' + PACKAGE),
     ],
     cmdclass={'install_data': InstallDataWithLaunchers},

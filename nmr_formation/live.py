@@ -114,6 +114,19 @@ class FoxgloveSink:
             self.server = None
 
 
+def live_topics(scenario) -> list:
+    """What the live view of a run subscribes to: what the layout shows (odometry, commands, formation
+    errors, diagnostics) and the scenario; each further topic would cost the run one more DDS delivery per
+    message (a second recorder's worth of CPU for all of them: bench/bench_live.py)."""
+    from .view import SCENARIO_TOPIC
+    topics = [SCENARIO_TOPIC, '/diagnostics']
+    for r in scenario.robots:
+        topics += [f'/{r.name}/odom', f'/{r.name}/cmd_vel']
+        if r.parent is not None:
+            topics.append(f'/{r.name}/formation/error')
+    return topics
+
+
 def _live_view_class():
     from .nodes.recorder import Recorder
 

@@ -285,9 +285,10 @@ class Stack:
         self.compose = compose
         self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log') for s in processes(self.specs, compose)]
         if foxglove is not None:            # the live view (nmr_formation.live): a subscriber outside the plan
+            from .live import live_topics
             live = NodeSpec('live_view', 'live_view', '/', None, {}, cmd=[
                 sys.executable, '-m', 'nmr_formation.live', '--port', str(int(foxglove)),
-                '--ros-args', '-r', '__node:=live_view'])
+                '--ros-args', '-r', '__node:=live_view', '-p', f'topics:={json.dumps(live_topics(scenario))}'])
             self.children.append(Child(live, self.out_dir / 'logs' / 'live_view.log'))
         self.bag = bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) else None
         self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'

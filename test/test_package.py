@@ -36,6 +36,7 @@ def check_layout(prefix: Path, src: Path = ROOT):
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'nmr_formation').is_file()
     assert (prefix / 'share' / 'nmr_formation' / 'package.xml').is_file()
     assert (prefix / 'share' / 'nmr_formation' / 'config' / 'v_formation.yaml').is_file()
+    assert (prefix / 'share' / 'nmr_formation' / 'foxglove' / 'nmr_formation_layout.json').is_file()
     for path in (src / 'launch').rglob('*'):        # every launch file, sub-directories kept
         if path.is_file():
             assert (prefix / 'share' / 'nmr_formation' / path.relative_to(src)).is_file(), path
