@@ -9,6 +9,7 @@ from pathlib import Path
 
 from .outdir import OutDirError, analysis_policy, check_path, claim, claim_fresh
 from .limits import BoundError, one_line
+from .live import DEFAULT_PORT, HOST, INSTALL_HINT
 from .scenario import FEEDBACKS, OBSERVERS, ScenarioError, load_scenario
 
 EXIT_BAD_INPUT = 2
@@ -208,11 +209,14 @@ def cmd_run(args) -> int:
                             f'collide with ephemeral ports), got {args.domain_id}')
 
     transport = _transport(args, scn)
+    if args.foxglove is not None and not _foxglove_ok(args.foxglove):
+        return EXIT_BAD_INPUT
     out = out_claim(args, f'out/{Path(scn.path).stem}_{scn.feedback}', 'run', scn.path)
     return run(scn, out.path, domain_id=args.domain_id, respawn=args.respawn, progress=not args.no_progress,
                compose=args.compose, claim=out, host=args.host, transport=transport,
                start_discovery_server=args.start_discovery_server,
-               ready_timeout=READY_TIMEOUT if args.ready_timeout is None else args.ready_timeout)
+               ready_timeout=READY_TIMEOUT if args.ready_timeout is None else args.ready_timeout,
+               foxglove=args.foxglove)
 
 
 def _transport(args, scn):
@@ -238,6 +242,18 @@ def _transport(args, scn):
             raise ScenarioError('--discovery-server', str(exc).split(': ', 1)[1]) from None
         server = f'{ip}:{port}'
     return Transport(lan=args.host is not None or server is not None, discovery_server=server)
+
+
+def _foxglove_ok(port: int) -> bool:
+    """--foxglove PORT can be served (the SDK is installed, the port is free); else one line on stderr."""
+    from .live import LiveError, check_port, require_sdk
+    try:
+        require_sdk()
+        check_port(port)
+    except LiveError as exc:
+        print(f'error: {exc}', file=sys.stderr)
+        return False
+    return True
 
 
 def cmd_plan(args) -> int:
@@ -312,12 +328,14 @@ def cmd_analyze(args) -> int:
 
 
 def cmd_replay(args) -> int:
+    if args.foxglove is not None and not _foxglove_ok(args.foxglove):
+        return EXIT_BAD_INPUT
     try:
         from .analysis import AnalysisError
         from .replay import replay
         return replay(args.bag, rate=args.rate, topics=args.topics or None, clock_hz=args.clock, loop=args.loop,
                       start_offset=args.start_offset, markers=args.markers, domain_id=args.domain_id,
-                      delay=args.delay, verbose=True)
+                      delay=args.delay, verbose=True, foxglove=args.foxglove)
     except AnalysisError as exc:
         print(f'error: {exc}', file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -369,6 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='also run that discovery server here, listening on IP:PORT, for the length of the run')
     r.add_argument('--ready-timeout', type=float, metavar='S',
                    help='seconds to wait for every node (every host) to be up and matched (default 90)')
+    r.add_argument('--foxglove', type=int, nargs='?', const=DEFAULT_PORT, metavar='PORT',
+                   help=f'serve the run live to Foxglove on ws://{HOST}:PORT (default {DEFAULT_PORT}; '
+                        f'needs {INSTALL_HINT})')
     r.set_defaults(func=cmd_run)
     w = sub.add_parser('sweep', help="Monte-Carlo or grid study on the headless reference (the scenario's sweep: "
                                      'section)')
@@ -425,6 +446,9 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID to publish on (default: the environment)')
     y.add_argument('--delay', type=float, default=0.5, metavar='S',
                    help='wait S seconds for discovery before the first message (default 0.5)')
+    y.add_argument('--foxglove', type=int, nargs='?', const=DEFAULT_PORT, metavar='PORT',
+                   help=f'also serve the replay to Foxglove on ws://{HOST}:PORT (default {DEFAULT_PORT}; '
+                        f'needs {INSTALL_HINT})')
     y.set_defaults(func=cmd_replay)
     return p
 

@@ -270,7 +270,8 @@ class Stack:
 
     def __init__(self, scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
                  max_respawns: int = MAX_RESPAWNS, log=None, shutdown_timeout: float = SHUTDOWN_TIMEOUT,
-                 compose: str = 'node', host: str | None = None, transport=None):
+                 compose: str = 'node', host: str | None = None, transport=None,
+                 foxglove: int | None = None):
         from .network import Transport
         self.scenario = scenario
         self.out_dir = Path(out_dir).resolve()         # children get absolute paths only
@@ -295,6 +296,12 @@ class Stack:
         self.compose = compose
         self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log')
                          for s in processes(self.local_specs, compose)]
+        if foxglove is not None:            # the live view (nmr_formation.live): a subscriber outside the plan
+            from .live import live_topics
+            live = NodeSpec('live_view', 'live_view', '/', None, {}, cmd=[
+                sys.executable, '-m', 'nmr_formation.live', '--port', str(int(foxglove)),
+                '--ros-args', '-r', '__node:=live_view', '-p', f'topics:={json.dumps(live_topics(scenario))}'])
+            self.children.append(Child(live, self.out_dir / 'logs' / 'live_view.log'))
         self.bag = (bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) and self.coordinator
                     else None)
         self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
@@ -862,7 +869,7 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
 def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool = False,
         progress: bool = True, ready_timeout: float = READY_TIMEOUT, max_respawns: int = MAX_RESPAWNS,
         compose: str = 'node', claim=None, host: str | None = None, transport=None,
-        start_discovery_server: bool = False) -> int:
+        start_discovery_server: bool = False, foxglove: int | None = None) -> int:
     """Run the scenario as ROS processes; exit code per the module docstring.
 
     `out_dir` is claimed first (nmr_formation.outdir: new or empty, locked for the run; OutDirError, before
@@ -873,7 +880,7 @@ def run(scenario: Scenario, out_dir, domain_id: int | None = None, respawn: bool
     with held:
         try:
             code = _run(scenario, Path(out_dir), domain_id, respawn, progress, ready_timeout, max_respawns,
-                        compose, age0, host, transport, start_discovery_server)
+                        compose, age0, host, transport, start_discovery_server, foxglove)
         except OSError as err:              # e.g. the disk filled up: one line, the run failed
             print(f'error: {out_dir}: {err.strerror or err}' + (f' ({err.filename})' if err.filename else ''),
                   flush=True)
@@ -895,14 +902,14 @@ def _discovery_server(transport, out_dir: Path, log):
 
 
 def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_timeout, max_respawns,
-         compose, age0, host=None, transport=None, start_discovery_server=False) -> int:
+         compose, age0, host=None, transport=None, start_discovery_server=False, foxglove=None) -> int:
     t0 = time.monotonic()
 
     def log(line):
         print(line, flush=True)
 
     stack = Stack(scenario, out_dir, domain_id, respawn, max_respawns, log, compose=compose, host=host,
-                  transport=transport)
+                  transport=transport, foxglove=foxglove)
     server = None
     if start_discovery_server:
         server = _discovery_server(stack.transport, out_dir, log)
@@ -913,6 +920,9 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
             + ('coordinator (publishes the start' + (', records)' if stack.bag else ')') if stack.coordinator
                else f'waits for the start from host {scenario.coordinator}')
             + '; discovery ' + (f'server {t.discovery_server}' if t.discovery_server else 'multicast (SUBNET)'))
+    if foxglove is not None:
+        from .live import HOST
+        log(f'live view: Foxglove WebSocket ws://{HOST}:{foxglove} (Foxglove: Open connection > Foxglove WebSocket)')
     log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s, clock {scenario.clock}: '
         f'{len(stack.specs)} nodes in {len(stack.children)} processes, logs in {out_dir / "logs"}')
     lockstep = scenario.clock == 'lockstep'

@@ -891,7 +891,7 @@ def parse_sweep(value, task: str = 'formation') -> SweepSpec | None:
             raise ScenarioError(where, f'{name} is not in sweep.perturb; give it a range there, e.g. '
                                 f'{name}: [lo, hi]')
         if perturb[name][0] == perturb[name][1]:
-            raise ScenarioError(f'sweep.perturb.{name}', f'is a grid axis: give a range [lo, hi], not one value')
+            raise ScenarioError(f'sweep.perturb.{name}', 'is a grid axis: give a range [lo, hi], not one value')
     steps = s['steps']
     steps = tuple(steps) if isinstance(steps, (list, tuple)) else (steps, steps)
     if len(steps) != 2:

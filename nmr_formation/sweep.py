@@ -26,7 +26,6 @@ import copy
 import csv
 import json
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
