@@ -533,7 +533,7 @@ def bag_extent(bag, notes: Optional[List[str]] = None) -> dict:
     if start_ns is None:
         until, step = 0.0, 0.0
     else:
-        until = (common_end([b for _, b in stamps.values()]) - start_ns) / 1e9
+        until = common_end([(b - start_ns) / 1e9 for _, b in stamps.values()])   # s: common_end's unit
         counts = [(info[t]['count'], info[t]['last_ns'] - info[t]['first_ns']) for t in stamps]
         step = min((span / 1e9 / (n - 1) for n, span in counts if n > 1), default=0.0)
     if expected is not None:

@@ -402,3 +402,14 @@ def test_replay_loop_keeps_a_bounded_window(tmp_path):
     published = int(re.search(r'stopped: (\d+) messages published', stopped).group(1))
     assert published > 2 * LATENESS_WINDOW
     assert f'of the last {LATENESS_WINDOW}' in stopped and 'Traceback' not in err
+
+
+@pytest.mark.parametrize('offset_ns', [16_859_212, 26_859_212, 123_456_789])
+def test_replay_plan_of_a_complete_bag_at_any_start_instant(tmp_path, offset_ns):
+    """The extent of a complete bag whatever its epoch-scale stamps: 1.797e18 ns - 1.0 rounds *above* the
+    last stamp as a float, which once left common_end nothing to take the minimum of (a ValueError in
+    `replay` and `test_node_cli`, depending on the run's start instant)."""
+    from bagfactory import START_NS, write_bag
+    made = write_bag(tmp_path / 'v', duration=1.0, start_ns=START_NS + 97_453_874 * 10**9 + offset_ns)
+    plan = load_plan(made.path)
+    assert plan.heading() == [] and plan.recording['truncated'] is False
