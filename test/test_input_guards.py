@@ -56,14 +56,32 @@ def test_slack_follows_noise_and_slip():
 
 
 def test_a_forged_stamp_does_not_widen_the_bound():
-    """A forger sets the stamp (odom) 100 s ahead: the interval counts only up to arrival + margin."""
-    assert allowed_dt(100.0, 0.005, 0.35) == pytest.approx(0.355)
-    assert allowed_dt(-3.0, 0.01, 0.35) == 0.0                  # a stamp in the past: no time at all
-    assert allowed_dt(0.01, 0.0001, 0.35, period=0.01) == pytest.approx(0.02)   # a burst after a hiccup
+    """A forger sets the stamp (odom) 100 s ahead: the interval counts only up to the sample's arrival."""
+    assert allowed_dt(110.0, 10.0, arrival=10.005) == pytest.approx(0.005)
+    assert allowed_dt(7.0, 10.0, arrival=10.01) == 0.0           # a stamp in the past: no time at all
+    assert allowed_dt(10.01, 10.0, arrival=10.0101, period=0.01) == pytest.approx(0.02)   # a burst
     guard = JumpGuard(FLEET, 0.35)
     assert guard.check((0.0, 0.0, 0.0), 10.0, 10.0) == ACCEPT
     assert guard.check((100.0, 0.0, 0.0), 110.0, 10.005) == REJECT
     assert '100.000 m' in guard.reason
+
+
+def test_a_sample_late_at_a_preempted_receiver_does_not_get_the_next_refused():
+    """Samples measured 0.5 s apart (the receiver preempted: the first reached it late, the next on time)
+    arrive almost together: the robot could move 0.5 s worth between them, so the next is accepted.  (The
+    earlier rule, arrival interval + timeout, refused it and every one after: a follower stopped in CI.)"""
+    guard = JumpGuard(FLEET, 0.35, period=0.01)
+    assert guard.check((0.0, 0.0, 0.0), 10.0, 10.5) == ACCEPT       # measured at 10.0, arrived 0.5 s late
+    assert guard.check((0.7, 0.0, 0.0), 10.5, 10.5001) == ACCEPT    # 1.4 m/s for 0.5 s, on time
+    assert guard.check((100.0, 0.0, 0.0), 10.51, 10.51) == REJECT   # a forger is still refused
+
+
+def test_lockstep_guard_never_takes_a_new_place():
+    """reinit_samples=None (lockstep): however many agreeing samples from elsewhere, however late."""
+    guard = JumpGuard(FLEET, 0.35, period=0.01, reinit_samples=None)
+    assert guard.check((0.0, 0.0, 0.0), 0.0) == ACCEPT
+    assert all(guard.check((100.0, 0.0, 0.0), 5.0 + 0.01 * k) == REJECT for k in range(50))
+    assert guard.check((0.01, 0.0, 0.0), 0.01) == ACCEPT
 
 
 def test_slow_drift_within_the_limits_is_accepted():

@@ -11,11 +11,14 @@ two noisy positions is Rayleigh with scale sqrt(2) sigma, so a genuine pair exce
 exp(-16) ~ 1e-7.  Headings likewise (HEADING_FLOOR 0.02 rad + 8 x the heading noise std).  An unlimited
 robot (v_max = inf) has no bound: the check is off for it (`JumpBounds.active`).
 
-The interval dt: min(max(measured dt, 0), arrival dt + margin) + period.  The measured instants (header
-stamps, a Pose2D's publication time) are the tight figure for genuine samples; a forger controls them,
-but not when its samples arrive, so the measured interval counts only up to the arrival interval plus
-`margin` (the input's timeout: an accepted sample is never older than that, so two genuine samples' delays
-differ by less).  `period` (one sample period) covers a sample dated a period off.
+The interval dt: max(min(t, arrival) - t_last, 0) + period, with t the sample's measured instant (header
+stamp, a Pose2D's publication time), t_last the last accepted sample's and `period` one sample period (a
+sample dated a period off).  The measured instants are the tight figure for genuine samples; a forger
+controls them, but a sample cannot have been measured after it arrived, so t counts only up to its arrival:
+the real robot cannot be farther than speed * (arrival - t_last) from its last accepted place, whatever
+the stamps say.  (An earlier rule bounded dt by the *arrival* interval plus the input's timeout: a genuine
+sample that reached a preempted receiver late, then the next one on time, arrived almost together although
+measured far apart, and the second was refused; seen in CI at load 20, a follower stopped for good.)
 
 Re-initialisation (`JumpGuard`): a robot that is really somewhere else (a sim restarted at another pose,
 a robot carried away) would be refused for ever.  Refused samples that agree with each other form a
@@ -63,12 +66,12 @@ def jump_bounds(v_max: float, w_max: float, slip: float = 0.0, position_std: flo
                       HEADING_FLOOR + NOISE_SIGMAS * float(heading_std))
 
 
-def allowed_dt(measured_dt: float, arrival_dt: Optional[float], margin: float, period: float = 0.0) -> float:
-    """The interval a jump is judged over (see the module doc)."""
-    dt = max(measured_dt, 0.0)
-    if arrival_dt is not None:
-        dt = min(dt, max(arrival_dt, 0.0) + margin)
-    return dt + period
+def allowed_dt(t: float, t_last: float, arrival: Optional[float] = None, period: float = 0.0) -> float:
+    """The interval a jump is judged over (see the module doc): from the last accepted sample's instant
+    `t_last` to this sample's `t`, counted only up to its `arrival` (None: judge by t alone), plus `period`."""
+    if arrival is not None:
+        t = min(t, arrival)
+    return max(t - t_last, 0.0) + period
 
 
 def jump(previous, pose, dt: float, bounds: JumpBounds) -> Optional[str]:
@@ -89,16 +92,16 @@ def jump(previous, pose, dt: float, bounds: JumpBounds) -> Optional[str]:
 class JumpGuard:
     """The accepted track of one measured robot: `check(pose, t, arrival)` -> ACCEPT, REJECT or REINIT.
 
-    t: the sample's measured instant [s], arrival: when it arrived [s] (None: judge by t alone); `margin`
-    and `period` as in `allowed_dt`; `stale_after` [s] and `reinit_samples` as in the module doc.  After a
-    REJECT, `reason` says why.  With inactive bounds every sample is accepted.
+    t: the sample's measured instant [s], arrival: when it arrived [s] (None: judge by t alone); `period` as
+    in `allowed_dt`; `stale_after` [s] and `reinit_samples` as in the module doc (reinit_samples=None: never
+    take a new place, as in lockstep, where a genuine sample is never late).  After a REJECT, `reason`
+    says why.  With inactive bounds every sample is accepted.
     """
 
-    def __init__(self, bounds: JumpBounds, stale_after: float, margin: Optional[float] = None,
-                 period: float = 0.0, reinit_samples: int = REINIT_SAMPLES):
+    def __init__(self, bounds: JumpBounds, stale_after: float, period: float = 0.0,
+                 reinit_samples: Optional[int] = REINIT_SAMPLES):
         self.bounds = bounds
         self.stale_after = stale_after
-        self.margin = stale_after if margin is None else margin
         self.period = period
         self.reinit_samples = reinit_samples
         self.track = None                 # (pose, t, arrival) of the last accepted sample
@@ -107,14 +110,15 @@ class JumpGuard:
         self.reason = ''
 
     def _why(self, ref, pose, t, arrival) -> Optional[str]:
-        arrival_dt = None if arrival is None or ref[2] is None else arrival - ref[2]
-        return jump(ref[0], pose, allowed_dt(t - ref[1], arrival_dt, self.margin, self.period), self.bounds)
+        return jump(ref[0], pose, allowed_dt(t, ref[1], arrival, self.period), self.bounds)
 
     def reset(self) -> None:
         self.track = self.candidate = None
         self.candidate_n = 0
 
     def check(self, pose, t: float, arrival: Optional[float] = None) -> str:
+        if arrival is not None:
+            t = min(t, arrival)                 # not measured after it arrived (module doc)
         sample = (tuple(pose), t, arrival)
         if self.track is None or not self.bounds.active:
             self.track = sample
@@ -129,7 +133,8 @@ class JumpGuard:
             self.candidate_n = 1
         self.candidate = sample
         now, last = (t, self.track[1]) if arrival is None or self.track[2] is None else (arrival, self.track[2])
-        if self.candidate_n >= self.reinit_samples and now - last > self.stale_after:
+        if (self.reinit_samples is not None and self.candidate_n >= self.reinit_samples
+                and now - last > self.stale_after):
             self.track, self.candidate, self.candidate_n = sample, None, 0
             self.reason = 'accepted a new place: ' + why
             return REINIT

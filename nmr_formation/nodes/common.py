@@ -54,7 +54,7 @@ from rclpy.time import Duration, Time
 from std_msgs.msg import Header
 
 from nmr_formation.core.kinematics import Limits, integrate_held
-from nmr_formation.core.plausibility import JumpBounds, JumpGuard, REINIT, REJECT
+from nmr_formation.core.plausibility import REINIT, REINIT_SAMPLES, REJECT, JumpBounds, JumpGuard
 # the parameter specs are ROS-free (nmr-formation check validates a run's parameters against them)
 from nmr_formation.node_params import COMMON_PARAMS, SINGLE_ROBOT_EXTRA, Param
 
@@ -792,9 +792,12 @@ class ShellNode(Node):
         if not self.jump_bounds.active:
             return True
         if inp.guard is None:
-            inp.guard = JumpGuard(self.jump_bounds, timeout, period=(self.pose_period_ns or 0) * 1e-9)
+            # lockstep: a genuine sample is never late, so a place far from the accepted one is never the
+            # robot's (a forger whose numbering ran ahead of a slow step was taken once, and stalled the run)
+            inp.guard = JumpGuard(self.jump_bounds, timeout, period=(self.pose_period_ns or 0) * 1e-9,
+                                  reinit_samples=None if self.p.lockstep else REINIT_SAMPLES)
         guard = inp.guard
-        guard.stale_after = guard.margin = timeout
+        guard.stale_after = timeout
         verdict = guard.check(pose, measured.nanoseconds * 1e-9, None if now is None else now.nanoseconds * 1e-9)
         if verdict == REJECT:
             self._check_publishers()
