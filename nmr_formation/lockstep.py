@@ -143,6 +143,14 @@ class SeqCounter:
         self.last_k, self.last_seq = k, seq
         return k
 
+    def state(self) -> tuple:
+        return self.last_k, self.last_seq
+
+    def restore(self, state: tuple) -> None:
+        """Undo the last `step`: a refused sample (a forger's, `ShellNode.plausible`) is not the topic's
+        writer, and its sequence number must not move the count of the genuine one."""
+        self.last_k, self.last_seq = state
+
 
 # -- respawn: the snapshots and the resume file (docs/interfaces.md, "Respawn in lockstep") ------------------
 

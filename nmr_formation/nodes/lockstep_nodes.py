@@ -22,7 +22,7 @@ A non-finite input is counted (`rejected_nonfinite`) and replaced by that input'
 stamped input off the sample grid, or of a sample already computed, is counted (`rejected_misdated`) and
 dropped: neither stalls the step.  A pose that jumps farther than the robot can move in the samples since
 the last accepted one (`ShellNode.plausible`, judged by sample numbers) is counted (`rejected_jump`) and
-never replaces a value of its sample (a forger's Pose2D is numbered by its own publication sequence).
+dropped without moving the topic's sample count (`SeqCounter.restore`): the genuine sample still comes.
 
 Respawn (docs/interfaces.md, "Respawn in lockstep"): with `lockstep_snapshots: true` every node publishes
 its state on /formation/lockstep/snapshot once per step, *before* the outputs it describes (so whatever a
@@ -360,7 +360,9 @@ class _Stepper(_Resume):
         self._lockstep_put(None, self.ls_next, None)  # compute what the buffer holds (inputs of the wait)
 
     def _lockstep_pose(self, name: str, msg, info) -> None:
-        k = self.ls_seq.setdefault(name, SeqCounter(self.ls_first_pose)).step(info)
+        counter = self.ls_seq.setdefault(name, SeqCounter(self.ls_first_pose))
+        before = counter.state()
+        k = counter.step(info)
         if not is_finite_pose(msg):
             self.health.reject('rejected_nonfinite', f'ignored a non-finite {name} pose: its last valid one '
                                'stands in')
@@ -372,10 +374,10 @@ class _Stepper(_Resume):
                 topic = self.resolve_topic_name('pose' if name == 'own' else 'parent/pose')
                 inp = self.ls_inputs[name] = Input(f'{name} pose', topic)
             if not self.plausible(inp, value, sim_time(stamp_ns(k, self.ls_period)), None, self.timeout):
-                # a jump (a forged sample): never in place of a value of that sample; as a placeholder its
-                # last valid one stands in, unless the sample's own value comes after it
-                if name not in self.ls_buffer.samples.get(k, {}):
-                    self._lockstep_put(name, k, None)
+                # a jump (a forged sample, a second writer on the topic): dropped, and its sequence number
+                # does not move the genuine writer's count, so the genuine sample of that step still comes
+                # (a placeholder here let a forger whose numbering met the current step stand in for it)
+                counter.restore(before)
                 return
         self._lockstep_put(name, k, value)
 
