@@ -344,6 +344,7 @@ def cmd_replay(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .launch_plan import COMPOSE_HELP
     p = argparse.ArgumentParser(prog='nmr-formation', description=__doc__)
     sub = p.add_subparsers(dest='command', required=True)
     c = sub.add_parser('check', help='validate a scenario file and exit')
@@ -352,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument('--feedback', choices=FEEDBACKS, help='check for this feedback (as sim/run --feedback)')
     c.add_argument('--observer', choices=OBSERVERS, help='check for this observer (as sim/run --observer)')
     c.add_argument('--clock', choices=['wall', 'lockstep'], help='check for this clock (as run --clock)')
-    c.add_argument('--compose', choices=['node', 'robot', 'fleet'], default='node',
+    c.add_argument('--compose', default='node', metavar='node|robot|fleet|fleet:K',
                    help='check the process count for this layout (as run --compose)')
     c.set_defaults(func=cmd_check)
     s = sub.add_parser('sim', help='headless lockstep simulation (the reference)')
@@ -372,9 +373,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  'first free ...-N)')
     r.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID for the run (default: a free one in 1..101 or 215..232)')
     r.add_argument('--respawn', action='store_true', help='restart a node that dies (up to 3 times)')
-    r.add_argument('--compose', choices=['node', 'robot', 'fleet'], default='node',
-                   help='processes: one per node (default), one per robot, or one for all robot nodes '
-                   '(the recorder and the lockstep clock keep their own)')
+    r.add_argument('--compose', default='node', metavar='node|robot|fleet|fleet:K', help=COMPOSE_HELP)
     r.add_argument('--clock', choices=['wall', 'lockstep'],
                    help='wall-clock time, or lockstep simulation time on /clock (default: simulation.clock)')
     r.add_argument('--no-progress', action='store_true', help='no progress line')

@@ -254,31 +254,106 @@ def lockstep(scn: Scenario, specs) -> NodeSpec:
     return clock
 
 
-COMPOSE_MODES = ('node', 'robot', 'fleet')
+COMPOSE_MODES = ('node', 'robot', 'fleet')        # and 'fleet:K' (`parse_compose`)
+COMPOSE_HELP = ('processes: node = one per node (default), robot = one per robot, fleet = one for all robot nodes, '
+                'fleet:K = the robots packed into K processes, subtrees of the formation kept together '
+                '(the recorder and the lockstep clock keep their own)')
+
+
+class ComposeError(ValueError):
+    """A --compose value that names no layout, or a K out of range; str() is one line."""
+
+
+def parse_compose(compose: str) -> tuple[str, int | None]:
+    """'node' | 'robot' | 'fleet' | 'fleet:K' -> (mode, K); K is None but for fleet:K ('fleet' is fleet:1).
+    ComposeError for anything else (K not checked against the robots: `check_compose`)."""
+    text = str(compose).strip()
+    if text in COMPOSE_MODES:
+        return text, (1 if text == 'fleet' else None)
+    mode, sep, k = text.partition(':')
+    if mode == 'fleet' and sep:
+        try:
+            n = int(k)
+        except ValueError:
+            n = None
+        if n is not None and str(n) == k.strip() and n >= 1:
+            return 'fleet', n
+        raise ComposeError(f'--compose {text!r}: K of fleet:K must be a whole number >= 1 (fleet:2)')
+    raise ComposeError(f"--compose {text!r}: must be node, robot, fleet or fleet:K (K processes)")
+
+
+def check_compose(compose: str, robots: int) -> tuple[str, int | None]:
+    """`parse_compose`, and K no larger than the number of robots (each process holds at least one)."""
+    mode, k = parse_compose(compose)
+    if mode == 'fleet' and k > robots:
+        raise ComposeError(f'--compose {compose}: {k} processes for {robots} robot{"s" if robots != 1 else ""}; '
+                           f'K must be 1..{robots} (each process holds at least one robot)')
+    return mode, k
+
+
+def robot_groups(specs, k: int) -> list[list[str]]:
+    """The robots of `specs` in k groups for `--compose fleet:k`, subtrees of the formation kept together
+    where the sizes allow: the robots in depth-first (pre-)order of the digraph (each follower's parent from
+    its controller's `parent` parameter; children in plan order), cut into k contiguous runs whose lengths
+    differ by at most one.  A depth-first run is a few whole subtrees plus at most one partial one at each
+    end, so a dead process takes a whole branch with it rather than every k-th robot of the fleet, and few
+    parent-child edges cross processes."""
+    robots = list(dict.fromkeys(s.robot for s in specs if s.robot is not None))
+    parent = {s.robot: s.parameters.get('parent') for s in specs if s.executable == 'formation_controller'}
+    children: dict = {}
+    for r in robots:
+        children.setdefault(parent.get(r) if parent.get(r) in robots else None, []).append(r)
+    order, stack = [], list(reversed(children.get(None, [])))
+    while stack:                                   # iterative: a 1000-deep column has no recursion limit
+        r = stack.pop()
+        order.append(r)
+        stack.extend(reversed(children.get(r, [])))
+    base, extra = divmod(len(order), k)
+    groups, i = [], 0
+    for g in range(k):
+        n = base + (1 if g < extra else 0)
+        groups.append(order[i:i + n])
+        i += n
+    return [g for g in groups if g]
 
 
 def processes(specs, compose: str = 'node', python: str | None = None) -> list[NodeSpec]:
     """The processes that run the nodes `specs`: one per node ('node', the default), one per robot holding its
-    sim, reference, controller and observer ('robot'), or one for all the robots' nodes ('fleet'); the
-    recorder and the lockstep clock keep a process each.  A composed process is a NodeSpec with executable
-    'compose' and its nodes as `members` (nodes/compose.py); `python` defaults to the members'."""
-    if compose == 'node':
+    sim, reference, controller and observer ('robot'), one for all the robots' nodes ('fleet'), or the robots
+    in K processes ('fleet:K', `robot_groups`: subtrees together; 'fleet:1' is 'fleet'); the recorder and the
+    lockstep clock keep a process each.  A composed process is a NodeSpec with executable 'compose' and its
+    nodes as `members` (nodes/compose.py; `composed_robots` names its robots); `python` defaults to the
+    members'."""
+    mode, k = parse_compose(compose)
+    if mode == 'node':
         return list(specs)
-    if compose not in COMPOSE_MODES:
-        raise ValueError(f"compose must be one of {', '.join(COMPOSE_MODES)}, got {compose!r}")
-    out, groups = [], {}
+    if mode == 'robot':
+        key_of = {s.robot: s.robot for s in specs}
+    elif k == 1:
+        key_of = {s.robot: 'fleet' for s in specs}
+    else:
+        key_of = {r: f'fleet{g + 1}' for g, group in enumerate(robot_groups(specs, k)) for r in group}
+    out, groups = [], {key: [] for key in dict.fromkeys(key_of.values())}    # groups in their order
     for s in specs:
         if s.robot is None:
             out.append(s)
         else:
-            groups.setdefault(s.robot if compose == 'robot' else 'fleet', []).append(s)
+            groups.setdefault(key_of[s.robot], []).append(s)
     for key, members in groups.items():
+        if not members:
+            continue
         py = python or members[0].cmd[0]
-        spec = NodeSpec('compose', f'{key}_nodes', '/', key if compose == 'robot' else None, {}, members=members)
+        spec = NodeSpec('compose', f'{key}_nodes', '/', key if mode == 'robot' else None, {}, members=members)
         spec.cmd = [py, '-m', 'nmr_formation.nodes.compose',
                     json.dumps([{'module': m.module, 'args': m.cmd[3:]} for m in members])]
         out.append(spec)
     return out
+
+
+def composed_robots(spec: NodeSpec) -> list[str]:
+    """The robots whose nodes a (composed) process runs, in plan order; [] for the recorder and the clock."""
+    return list(dict.fromkeys(m.robot for m in spec.members if m.robot is not None)) if spec.members else \
+        ([spec.robot] if spec.robot else [])
 
 
 def bag_path(scenario: Scenario, out_dir) -> Path:

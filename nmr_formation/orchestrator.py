@@ -50,8 +50,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .launch_plan import (ORCHESTRATOR, SCENARIO_TOPIC, START_TOPIC, NodeSpec, bag_path, error_topics,
-                          expected_pairs, plan, processes)
+from .launch_plan import (ORCHESTRATOR, SCENARIO_TOPIC, START_TOPIC, NodeSpec, bag_path, composed_robots,
+                          error_topics, expected_pairs, plan, processes)
 from .bag import storage_path
 from .scenario import Scenario
 
@@ -201,6 +201,15 @@ class Child:
                                       preexec_fn=_preexec(os.getpid()), close_fds=True)
         self.all_pids.append(self.popen.pid)
         self.returncode = None
+
+    def describe(self) -> str:
+        """'node /f1/sim', or a composed process with its robots: 'worker /fleet1_nodes (robots leader,
+        f1, f3: 6 nodes)'."""
+        if not self.spec.members:
+            return f'node {self.name}'
+        robots = composed_robots(self.spec)
+        return (f'worker {self.name} (robot{"s" if len(robots) != 1 else ""} {", ".join(robots)}: '
+                f'{len(self.spec.members)} nodes)')
 
     @property
     def pid(self) -> int | None:
@@ -362,7 +371,7 @@ class Stack:
                 self.log(line)
                 c.start(self.env)
             else:
-                line = f'node {c.name} died with exit code {rc} (log: {c.log_path})'
+                line = f'{c.describe()} died with exit code {rc} (log: {c.log_path})'
                 self.failures.append(line)
                 self.log(f'error: {line}')
                 c.returncode, c.popen = rc, None

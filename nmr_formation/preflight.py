@@ -179,6 +179,11 @@ def preflight(scn: Scenario, command: str = 'check', compose: str = 'node', out=
 
 
 def _preflight(scn: Scenario, command: str, compose: str, out) -> None:
+    from .launch_plan import ComposeError, check_compose
+    try:
+        check_compose(compose, len(scn.robots))
+    except ComposeError as exc:
+        raise ScenarioError('', str(exc)) from None
     specs, procs = plan_specs(scn, out, compose)
     check_node_parameters(scn, specs)
     check_names(scn, specs, procs, out)
