@@ -214,13 +214,13 @@ def node_processes_of(parent_pid: int) -> list[int]:
 
 @contextlib.contextmanager
 def launched(scenario, out_dir, feedback=None, duration=None, domain_id=None, start=True,
-             ready_timeout: float = 90.0, respawn=False):
+             ready_timeout: float = 90.0, respawn=False, compose: str = 'node'):
     """Start the stack of a scenario and yield a StackHandle; launch-order shutdown on exit (see module doc)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     scn = as_scenario(scenario, out_dir, feedback, duration)
     lines = []
-    stack = Stack(scn, out_dir, domain_id=domain_id, respawn=respawn, log=lines.append)
+    stack = Stack(scn, out_dir, domain_id=domain_id, respawn=respawn, log=lines.append, compose=compose)
     handle = StackHandle(stack)
     handle.log_lines = lines
     stop = threading.Event()

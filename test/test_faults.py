@@ -417,7 +417,7 @@ def _domain_stalled(rec, ev) -> bool:
     return False
 
 
-def _faulted(tmp_path_factory, name: str, feedback: str, script, attempts: int = 2):
+def _faulted(tmp_path_factory, name: str, feedback: str, script, attempts: int = 2, compose: str = 'node'):
     """Run the harness stack, call script(handle, events) while it runs; the recording and the rest after.
 
     The experiment is run once more (and the first attempt reported) when the domain-wide stall of
@@ -425,7 +425,8 @@ def _faulted(tmp_path_factory, name: str, feedback: str, script, attempts: int =
     for attempt in range(1, attempts + 1):
         out = tmp_path_factory.mktemp(name)
         ev = {}
-        with launched({'name': 'v_formation', **v_formation()}, out, feedback=feedback, duration=30.0) as h:
+        with launched({'name': 'v_formation', **v_formation()}, out, feedback=feedback, duration=30.0,
+                      compose=compose) as h:
             script(h, ev)
             ev.setdefault('end', time.time_ns())
         (out / 'events.json').write_text(json.dumps(ev, indent=1))     # wall-clock ns, for a look afterwards
@@ -644,6 +645,40 @@ def test_dead_parent_sim_stops_children(state_faults):
 
 def test_state_faults_exit_codes_and_no_process_left(state_faults):
     _exit_codes_ok(state_faults, killed={'/f4/controller', '/f1/sim'})
+
+
+def _worker_script(h, ev):
+    """--compose fleet:2: SIGKILL the worker of leader, f1, f3 at FAULT_AT; the other (f2, f4) runs on."""
+    _sleep_until(h, FAULT_AT)
+    ev['kill_worker'] = _signal_node(h, WORKER, signal.SIGKILL)
+    _sleep_until(h, FAULT_AT + 2.5)
+    h.stack.check_children()            # the orchestrator's look: the death line, as `run` prints it
+
+
+WORKER = '/fleet1_nodes'     # --compose fleet:2 of the V: leader, f1, f3 (depth first), and f2, f4
+
+
+@pytest.fixture(scope='module')
+def worker_fault(tmp_path_factory):
+    """State feedback, the V in two composed workers (4 processes): SIGKILL the one holding the leader."""
+    return _faulted(tmp_path_factory, 'faults_worker', 'state', _worker_script, compose='fleet:2')
+
+
+def test_dead_worker_stops_dependants_in_the_other(worker_fault):
+    """SIGKILL of the worker holding leader, f1 and f3: the run names the worker and its robots; f2, in the
+    other worker, sees its parent's (the leader's) odometry go stale, commands v = w = 0 and stops (ERROR
+    diagnostics naming /leader/odom); the surviving worker exits 0 at the shutdown."""
+    s = worker_fault
+    procs = {c.name: [m.fqn for m in c.spec.members] for c in s.handle.stack.children}
+    assert set(procs) == {'/recorder', WORKER, '/fleet2_nodes'}, procs
+    assert {m.split('/')[1] for m in procs['/fleet2_nodes']} == {'f2', 'f4'}, procs
+    died = [ln for ln in s.handle.log_lines if 'died' in ln]
+    assert died and WORKER in died[0] and 'robots leader, f1, f3' in died[0], s.handle.log_lines
+    kill = s.ev['kill_worker']
+    diag = _stopped_by_controller(s, 'f2', kill)
+    assert any(st.level[0] == ERROR and v['state'] == 'stopped' and 'stale' in st.message
+               and '/leader/odom' in st.message for st, v in diag), [(st.message, v) for st, v in diag][-3:]
+    _exit_codes_ok(s, killed={WORKER})
 
 
 def _observer_script(h, ev):

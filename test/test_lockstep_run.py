@@ -89,9 +89,10 @@ def test_two_lockstep_runs_record_identical_message_data(tmp_path):
     assert da == db
 
 
-@pytest.mark.parametrize('compose', ['robot', 'fleet'])
+@pytest.mark.parametrize('compose', ['robot', 'fleet', 'fleet:2'])
 def test_composed_lockstep_run_equals_reference(tmp_path, compose):
-    """--compose robot|fleet (several nodes per process, one TimeSource) changes no number."""
+    """--compose robot|fleet|fleet:2 (several nodes per process, one TimeSource each; fleet:2 with parent and
+    child in different processes) changes no number."""
     path = ROOT / 'config/v_formation_paper.yaml'
     proc = _cli('run', str(path), '--clock', 'lockstep', '--feedback', 'output', '--duration', '2',
                 '--compose', compose, '--out', str(tmp_path), '--no-progress')
