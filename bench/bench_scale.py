@@ -1,0 +1,156 @@
+"""Scale of the distributed run on this machine, per process layout (`--compose`).
+
+    PYTHONPATH=. .venv/bin/python bench/bench_scale.py [--compose robot fleet fleet:2] [--robots 5 10 20 30]
+        [--duration 20] [--lockstep 10 20] [--out DIR]
+
+Wall time: for each layout, generated binary trees (`fleet: {shape: tree, count: N - 1, branching: 2}` under
+config/v_formation.yaml's leader, limits and gains; state feedback, 100 Hz) of growing size, run with
+`nmr-formation run --compose MODE`; a size passes when the run completes (exit 0), every follower is within
+1 cm for the rest of the run (summary.json `settle_1cm_s`) and no controller or sim stopped its robot on a
+watchdog (/diagnostics state `stopped` / `cmd_timeout` after the start).  The first failing size ends the
+layout: the largest passing one is its figure.  Each row also gives the worst settle time against the
+headless reference's (`nmr-formation sim`), the time to ready and the load average.
+
+Lockstep: the real-time factor (run.json) of `--clock lockstep --compose fleet` for each `--lockstep` size.
+
+Wall-clock figures depend on the load: the load average (1 min) is printed before and after every run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from nmr_formation.outdir import claim_fresh  # noqa: E402
+
+BASE = ROOT / 'config' / 'v_formation.yaml'
+SETTLE = 0.01          # m
+RUN_TIMEOUT = 900.0    # s of wall time for one run
+
+
+def loadavg() -> float:
+    return float(open('/proc/loadavg').read().split()[0])
+
+
+def tree_scenario(directory: Path, robots: int) -> Path:
+    raw = yaml.safe_load(BASE.read_text())
+    raw.pop('followers', None)
+    raw['fleet'] = {'shape': 'tree', 'count': robots - 1, 'branching': 2}
+    path = directory / f'tree{robots}.yaml'
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def cli(*args) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)
+    return subprocess.run([sys.executable, '-m', 'nmr_formation.cli', *map(str, args)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=RUN_TIMEOUT)
+
+
+def watchdog_stops(bag: Path, start_ns: int) -> list[str]:
+    """Nodes that reported a watchdog stop (state stopped / cmd_timeout) after the start."""
+    from nmr_formation.bag import read_bag
+    bad = set()
+    for m in read_bag(bag, topics=['/diagnostics']):
+        stamp = m.msg.header.stamp.sec * 1_000_000_000 + m.msg.header.stamp.nanosec
+        if stamp < start_ns:
+            continue
+        for st in m.msg.status:
+            state = {kv.key: kv.value for kv in st.values}.get('state')
+            if state in ('stopped', 'cmd_timeout'):
+                bad.add(st.name)
+    return sorted(bad)
+
+
+def worst_settle(summary: dict) -> tuple:
+    vals = {n: r['settle_1cm_s'] for n, r in summary['followers'].items()}
+    if any(v is None for v in vals.values()):
+        return None, next(n for n, v in vals.items() if v is None)
+    n = max(vals, key=vals.get)
+    return vals[n], n
+
+
+def headless(scn: Path, out: Path, duration: float) -> dict:
+    proc = cli('sim', scn, '--feedback', 'state', '--duration', duration, '--out', out)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads((out / 'summary.json').read_text())
+
+
+def wall_row(scn: Path, out: Path, compose: str, duration: float, ref: dict) -> dict:
+    load0, t0 = loadavg(), time.monotonic()
+    proc = cli('run', scn, '--feedback', 'state', '--duration', duration, '--compose', compose, '--out', out,
+               '--no-progress')
+    row = {'compose': compose, 'rc': proc.returncode, 'wall_s': round(time.monotonic() - t0, 1),
+           'load': (load0, loadavg())}
+    info = json.loads((out / 'run.json').read_text()) if (out / 'run.json').exists() else {}
+    row.update(ready_s=info.get('ready_s'), processes=len(info.get('exit_codes', {})),
+               lost=info.get('recording_lost'), failures=info.get('failures'))
+    if (out / 'summary.json').exists():
+        summary = json.loads((out / 'summary.json').read_text())
+        row['settle'], row['worst'] = worst_settle(summary)
+        row['settle_ref'] = max(r['settle_1cm_s'] for r in ref['followers'].values())
+        row['final_max_m'] = max(r['final_error_m'] for r in summary['followers'].values())
+        row['watchdog'] = watchdog_stops(Path(info['bag']), info['start_ns'])
+    row['pass'] = (proc.returncode == 0 and row.get('settle') is not None and not row.get('watchdog')
+                   and row.get('final_max_m', 1.0) < SETTLE)
+    if row['rc'] not in (0, 1):
+        row['stderr'] = proc.stderr[-500:]
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--compose', nargs='+', default=['robot', 'fleet', 'fleet:2'])
+    ap.add_argument('--robots', nargs='+', type=int, default=[5, 10, 20, 30])
+    ap.add_argument('--duration', type=float, default=20.0)
+    ap.add_argument('--lockstep', nargs='*', type=int, default=[10, 20])
+    ap.add_argument('--lockstep-duration', type=float, default=10.0)
+    ap.add_argument('--out', default=None, help='a new directory (default out/bench_scale, or the first free -N)')
+    args = ap.parse_args(argv)
+    fresh = claim_fresh(args.out or ROOT / 'out' / 'bench_scale', 'bench', 'bench_scale.py')  # earlier ones stay
+    fresh.finish()
+    out = fresh.path
+    print(f'runs in {out}', flush=True)
+    rows = []
+    largest = {}
+    for compose in args.compose:
+        for n in sorted(args.robots):
+            d = out / f'wall_{compose.replace(":", "")}_{n}'
+            d.mkdir()
+            scn = tree_scenario(d, n)
+            ref = headless(scn, d / 'sim', args.duration)
+            row = {'robots': n, **wall_row(scn, d / 'run', compose, args.duration, ref)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            if not row['pass']:
+                break
+            largest[compose] = n
+    for n in args.lockstep:
+        d = out / f'lockstep_{n}'
+        d.mkdir()
+        scn = tree_scenario(d, n)
+        load0, t0 = loadavg(), time.monotonic()
+        proc = cli('run', scn, '--feedback', 'state', '--clock', 'lockstep', '--compose', 'fleet',
+                   '--duration', args.lockstep_duration, '--out', d / 'run', '--no-progress')
+        info = json.loads((d / 'run' / 'run.json').read_text()) if (d / 'run' / 'run.json').exists() else {}
+        row = {'lockstep_robots': n, 'rc': proc.returncode, 'rtf': info.get('real_time_factor'),
+               'ready_s': info.get('ready_s'), 'wall_s': round(time.monotonic() - t0, 1), 'load': (load0, loadavg())}
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    print('largest passing fleet (robots) per layout:', json.dumps({c: largest.get(c) for c in args.compose}))
+    (out / 'bench_scale.json').write_text(json.dumps({'rows': rows, 'largest': largest}, indent=1) + '\n')
+    print(f'wrote {out / "bench_scale.json"}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
