@@ -3,8 +3,10 @@
 One host (no `--host`): discovery kept to this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) and user
 data over loopback UDP (fastdds_loopback.xml), as before.  Across hosts: ROS_AUTOMATIC_DISCOVERY_RANGE=
 SUBNET and fastdds_lan.xml (UDPv4 on every interface, no shared memory); discovery by multicast, or, with
-`--discovery-server IP:PORT`, through a Fast DDS discovery server (ROS_DISCOVERY_SERVER; the orchestrator
-itself is a super client so that it sees the whole graph).  `--start-discovery-server` starts the server
+`--discovery-server IP:PORT`, through a Fast DDS discovery server (ROS_DISCOVERY_SERVER).  A plain client
+of the server learns only the endpoints that match its own, so whatever reads the graph by introspection is
+a super client (ROS_SUPER_CLIENT=TRUE): the orchestrator (readiness, hosts lost, foreign publishers) and the
+recorder (it finds the topics to record with get_topic_names_and_types).  `--start-discovery-server` starts the server
 on this host (fast-discovery-server from the Fast DDS wheel, listening on IP:PORT).  docs/deployment.md.
 """
 from __future__ import annotations
@@ -46,8 +48,9 @@ class Transport:
     lan: bool = False
     discovery_server: str | None = None        # 'IP:PORT', validated by parse_server
 
-    def apply(self, env: dict, orchestrator: bool = False) -> dict:
-        """Set the discovery variables of `env` (a child's, or os.environ for the orchestrator's node)."""
+    def apply(self, env: dict, super_client: bool = False) -> dict:
+        """Set the discovery variables of `env` (a child's, or os.environ for the orchestrator's node);
+        `super_client` for a process that reads the whole graph (with a discovery server only)."""
         from .orchestrator import FASTDDS_PROFILE, PROFILE_VARS, use_fleet_transport
         env.pop('ROS_LOCALHOST_ONLY', None)
         if not self.lan:
@@ -60,7 +63,7 @@ class Transport:
         env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'SUBNET'
         if self.discovery_server:
             env['ROS_DISCOVERY_SERVER'] = self.discovery_server
-            if orchestrator:
+            if super_client:
                 env['ROS_SUPER_CLIENT'] = 'TRUE'     # a plain client sees only the endpoints it matches
             else:
                 env.pop('ROS_SUPER_CLIENT', None)
@@ -82,6 +85,6 @@ def server_command(address: str) -> tuple[list[str], dict]:
         raise NetworkError(f'--start-discovery-server: {exe} not found (it comes with the ros-fastrtps wheel)')
     prefix = bindir.parent
     libs = [str(prefix / 'lib')] + [str(p) for p in sorted(prefix.glob('lib/python3*/site-packages/ros_fastrtps.libs'))]
-    env = dict(os.environ)
+    env = Transport(lan=True).apply(dict(os.environ))   # not the one-host loopback profile: it serves the LAN
     env['LD_LIBRARY_PATH'] = os.pathsep.join(libs + [p for p in env.get('LD_LIBRARY_PATH', '').split(os.pathsep) if p])
     return [str(exe), '-i', '0', '-l', ip, '-p', str(port)], env

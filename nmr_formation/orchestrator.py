@@ -139,12 +139,12 @@ def use_fleet_transport(env) -> None:
         env['FASTRTPS_DEFAULT_PROFILES_FILE'] = FASTDDS_PROFILE
 
 
-def child_env(domain_id: int, base: dict | None = None, transport=None) -> dict:
+def child_env(domain_id: int, base: dict | None = None, transport=None, super_client: bool = False) -> dict:
     """A child's environment: its domain, and discovery on this machine only unless `transport`
-    (network.Transport) says across hosts."""
+    (network.Transport) says across hosts; `super_client`: the process reads the whole graph."""
     from .network import Transport
     env = dict(os.environ if base is None else base)
-    (transport or Transport()).apply(env)
+    (transport or Transport()).apply(env, super_client=super_client)
     env.update(ROS_DOMAIN_ID=str(domain_id), PYTHONUNBUFFERED='1', RCUTILS_COLORIZED_OUTPUT='0')
     paths = [p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p]
     if PACKAGE_ROOT not in paths:
@@ -289,6 +289,8 @@ class Stack:
         self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
         self.hosts_lost: dict[str, float] = {}    # host -> scenario time its nodes left the graph
         self.env = child_env(self.domain_id, transport=self.transport)
+        # the recorder finds its topics in the graph: a super client of a discovery server (network.py)
+        self.recorder_env = child_env(self.domain_id, transport=self.transport, super_client=True)
         self.respawn, self.max_respawns = respawn, max_respawns
         self.restart_log: list[str] = []
         self.shutdown_timeout = shutdown_timeout
@@ -335,7 +337,10 @@ class Stack:
         """Start every child; the recorder first: it has the most endpoints to discover and is the slowest
         to come up, so starting it first shortens the wait for the whole graph (measured: `bench_stack`)."""
         for c in sorted(self.children, key=lambda c: c.spec.executable != "recorder"):
-            c.start(self.env)
+            c.start(self.env_of(c))
+
+    def env_of(self, c: Child) -> dict:
+        return self.recorder_env if c.spec.executable == 'recorder' else self.env
 
     def child(self, fqn: str) -> Child:
         return next(c for c in self.children if c.name == fqn)
@@ -360,7 +365,7 @@ class Stack:
                 line = f'node {c.name} died with exit code {rc}; respawning ({c.restarts}/{self.max_respawns})'
                 self.restart_log.append(line)
                 self.log(line)
-                c.start(self.env)
+                c.start(self.env_of(c))
             else:
                 line = f'node {c.name} died with exit code {rc} (log: {c.log_path})'
                 self.failures.append(line)
@@ -409,7 +414,7 @@ class Stack:
                     f'snapshot of step {snapshots[c.name].get("step")} ({path.name})')
             self.restart_log.append(line)
             self.log(line)
-            c.start(self.env, ['-p', f'lockstep_resume:={path}'])
+            c.start(self.env_of(c), ['-p', f'lockstep_resume:={path}'])
             self.resume_started = time.monotonic()
 
     # ROS side
@@ -418,7 +423,7 @@ class Stack:
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Header, String
-        self.transport.apply(os.environ, orchestrator=True)
+        self.transport.apply(os.environ, super_client=True)
         if not self.coordinator:
             node_name = f'{node_name}_{self.host}'       # the start comes from the coordinator's /orchestrator
         self.context = rclpy.Context()

@@ -96,7 +96,7 @@ def test_transport_env():
     assert 'ROS_DISCOVERY_SERVER' not in lan
     ds = Transport(lan=True, discovery_server='10.0.0.1:11811')
     assert ds.apply({})['ROS_DISCOVERY_SERVER'] == '10.0.0.1:11811' and 'ROS_SUPER_CLIENT' not in ds.apply({})
-    assert ds.apply({}, orchestrator=True)['ROS_SUPER_CLIENT'] == 'TRUE'
+    assert ds.apply({}, super_client=True)['ROS_SUPER_CLIENT'] == 'TRUE'
     assert Transport(lan=True).apply({'FASTRTPS_DEFAULT_PROFILES_FILE': '/my.xml'})[
         'FASTRTPS_DEFAULT_PROFILES_FILE'] == '/my.xml'                                  # a user's profile wins
 
@@ -227,23 +227,54 @@ def _scenario(tmp_path: Path, duration: float) -> Path:
     return path
 
 
-def test_v_formation_across_hosts(fleet, tmp_path):
-    """Four hosts, multicast discovery: the run converges like the headless reference (settle times within
-    20 %), the recording loses nothing, every host exits 0.  (Through the discovery server the graph does not
-    complete here yet: docs/deployment.md.)"""
+def _until_ready(fleet: Fleet, procs, out: Path, before: dict, timeout: float) -> dict:
+    """Bytes each host sent onto the bridge from the start until every host logged `ready:` (start-up and
+    discovery: no sample flows before the start), polled every 0.1 s; {} if a host exited first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        sent = {h: fleet.tx_bytes(h) - before[h] for h in fleet.hosts}
+        if all('ready:' in _text(out, h) for h in fleet.hosts):
+            return sent
+        if any(p.poll() is not None for p, _ in procs.values()):
+            return {}
+        time.sleep(0.1)
+    return {}
+
+
+def _ready_s(log: str) -> float:
+    line = next(ln for ln in log.splitlines() if ln.startswith('ready:'))
+    return float(line.split(' in ')[-1].split()[0])
+
+
+# the discovery server runs on the station host (SUBNET.4), started by its `run --start-discovery-server`
+DISCOVERY = {'multicast': ((), None),
+             'server': (('--discovery-server', f'{SUBNET}.4:{SERVER_PORT}'), 'station')}
+
+
+@pytest.mark.parametrize('discovery', list(DISCOVERY))
+def test_v_formation_across_hosts(fleet, tmp_path, discovery):
+    """Four hosts, multicast discovery or a Fast DDS discovery server: the run converges like the headless
+    reference (settle times within 20 %), the recording loses nothing, every host exits 0.  Prints (and writes
+    to measured.json) each host's readiness time and the bytes sent onto the bridge until every host was ready
+    (discovery) and over the whole run: docs/deployment.md quotes them."""
     from nmr_formation.analysis import summary_from_bag
     from nmr_formation.scenario import load_scenario
     from nmr_formation.sim import simulate
     scenario = _scenario(tmp_path, 10.0)
     out = tmp_path / 'out'
     out.mkdir()
+    extra, server_on = DISCOVERY[discovery]
     before = {h: fleet.tx_bytes(h) for h in fleet.hosts}
-    procs = _start_hosts(fleet, scenario, out)
+    procs = _start_hosts(fleet, scenario, out, extra, server_on)
+    discovery_sent = _until_ready(fleet, procs, out, before, 150)
     codes = _wait(procs, 240)
     after = {h: fleet.tx_bytes(h) for h in fleet.hosts}
     logs = {h: _text(out, h) for h in fleet.hosts}
     assert codes == {h: 0 for h in fleet.hosts}, logs
+    assert discovery_sent, logs
     assert 'coordinator' in logs['station'] and 'received from host station' in logs['base']
+    if server_on:
+        assert f'discovery server on {SUBNET}.4:{SERVER_PORT}' in logs['station'], logs['station']
     run = json.loads((out / 'station' / 'run.json').read_text())
     assert run['recording_lost'] == 'none', run
     summary = summary_from_bag(run['bag'])
@@ -251,9 +282,11 @@ def test_v_formation_across_hosts(fleet, tmp_path):
     for name, f in summary['followers'].items():
         want = ref['followers'][name]['settle_1cm_s']
         assert f['settle_1cm_s'] is not None and abs(f['settle_1cm_s'] - want) <= 0.2 * want, (name, f, want)
-    sent = {h: after[h] - before[h] for h in fleet.hosts}
-    (tmp_path / 'bandwidth.json').write_text(json.dumps(sent))
-    print('bytes sent onto the bridge per host:', sent)
+    measured = {'discovery': discovery, 'ready_s': {h: _ready_s(logs[h]) for h in fleet.hosts},
+                'sent_until_ready': discovery_sent, 'sent_whole_run': {h: after[h] - before[h] for h in fleet.hosts},
+                'settle_1cm_s': {n: f['settle_1cm_s'] for n, f in summary['followers'].items()}}
+    (tmp_path / 'measured.json').write_text(json.dumps(measured))
+    print('measured:', json.dumps(measured))
 
 
 def test_host_lost_other_branch_keeps_formation(fleet, tmp_path):
