@@ -23,8 +23,8 @@ import pytest
 import yaml
 
 from nmr_formation.cli import main
-from nmr_formation.network import LAN_PROFILE, Transport, parse_server, NetworkError
-from nmr_formation.orchestrator import FASTDDS_PROFILE, pick_domain_id
+from nmr_formation.network import LAN_PROFILE, NetworkError, Transport, parse_server, server_command
+from nmr_formation.orchestrator import FASTDDS_PROFILE, child_env, pick_domain_id
 from nmr_formation.scenario import ScenarioError, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,8 +97,24 @@ def test_transport_env():
     ds = Transport(lan=True, discovery_server='10.0.0.1:11811')
     assert ds.apply({})['ROS_DISCOVERY_SERVER'] == '10.0.0.1:11811' and 'ROS_SUPER_CLIENT' not in ds.apply({})
     assert ds.apply({}, super_client=True)['ROS_SUPER_CLIENT'] == 'TRUE'
+    # the recorder reads the graph (get_topic_names_and_types): a super client, like the orchestrator
+    assert child_env(7, {}, transport=ds, super_client=True)['ROS_SUPER_CLIENT'] == 'TRUE'
+    assert 'ROS_SUPER_CLIENT' not in child_env(7, {'ROS_SUPER_CLIENT': 'TRUE'}, transport=ds)
+    assert 'ROS_SUPER_CLIENT' not in child_env(7, {}, transport=Transport(lan=True), super_client=True)
     assert Transport(lan=True).apply({'FASTRTPS_DEFAULT_PROFILES_FILE': '/my.xml'})[
         'FASTRTPS_DEFAULT_PROFILES_FILE'] == '/my.xml'                                  # a user's profile wins
+
+
+def test_server_runs_with_the_lan_profile(monkeypatch):
+    """The discovery server serves other hosts: not the one-host loopback profile and range of this process."""
+    monkeypatch.setenv('FASTRTPS_DEFAULT_PROFILES_FILE', FASTDDS_PROFILE)
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    try:
+        cmd, env = server_command('10.0.0.1:12000')
+    except NetworkError as err:
+        pytest.skip(str(err))
+    assert cmd[1:] == ['-i', '0', '-l', '10.0.0.1', '-p', '12000']
+    assert env['FASTRTPS_DEFAULT_PROFILES_FILE'] == LAN_PROFILE and env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET'
 
 
 # -- namespaces --------------------------------------------------------------------------------------------------
