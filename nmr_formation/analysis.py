@@ -1264,7 +1264,8 @@ def _render_html(blocks, title: str) -> str:
                        + '</table>')
         elif kind == 'img':
             data = base64.b64encode(b[1].read_bytes()).decode('ascii')
-            out.append(f'<figure><img alt="{e(b[2])}" src="data:image/png;base64,{data}">'
+            mime = 'image/gif' if b[1].suffix == '.gif' else 'image/png'
+            out.append(f'<figure><img alt="{e(b[2])}" src="data:{mime};base64,{data}">'
                        f'<figcaption>{e(b[2])}</figcaption></figure>')
     out.append('</body></html>')
     return '\n'.join(out) + '\n'
@@ -1319,7 +1320,9 @@ def analyze(bag_path, out_dir=None, compare: Sequence = ()) -> dict:
 
     title = f'nmr_formation run report: {run.name}'
     truncation = [f'{r.name}: {describe_extent(r.recording)}' for r, _ in runs if r.recording.get('truncated')]
-    blocks: list = [('h1', title)]
+    from .animation import report_head            # the animation and the one-screen summary come first
+    head, head_files = report_head(run, summary, claims, out)
+    blocks: list = [('h1', title)] + head
     if truncation:
         blocks += [('h2', 'Truncated recording'), ('ul', truncation),
                    ('p', 'Settle times, final and rms errors below are those of the data that exist; a claim whose '
@@ -1351,7 +1354,7 @@ def analyze(bag_path, out_dir=None, compare: Sequence = ()) -> dict:
     html_path.write_text(_render_html(blocks, title))
     return {'summary': summary, 'claims': claims, 'figures': {k: str(v) for k, v in figures.items()},
             'summary_json': str(summary_path), 'timeseries_csv': str(csv_path), 'report_md': str(md_path),
-            'report_html': str(html_path),
+            'report_html': str(html_path), 'report_files': {k: str(v) for k, v in head_files.items()},
             'runs': [{'path': r.path, 'feedback': r.feedback, 'summary': s, 'notes': list(r.notes),
                       'recording': dict(r.recording), 'truncation': describe_extent(r.recording)}
                      for r, s in runs]}

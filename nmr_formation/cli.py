@@ -309,7 +309,7 @@ def cmd_analyze(args) -> int:
             print(f'error: {exc}', file=sys.stderr)
             return EXIT_BAD_INPUT
         written = [result['summary_json'], result['timeseries_csv'], result['report_md'], result['report_html'],
-                   *result['figures'].values()]
+                   *result['figures'].values(), *result['report_files'].values()]
         removed = out.remove_stale(written)
         out.update(compare=[os.path.abspath(c) for c in args.compare], files=sorted(Path(w).name for w in written))
     for run in result['runs']:

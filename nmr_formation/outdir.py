@@ -46,7 +46,7 @@ from typing import Callable, Optional
 MANIFEST = '.nmr_formation.json'
 RESERVE = 1024               # bytes of path kept free below an output directory for the files written in it
 MAX_NUMBERED = 999           # DIR-2 .. DIR-999 are tried for a free default name
-ANALYSIS_FILES = ('summary.json', 'timeseries.csv', 'report.md', 'report.html', '*.png')   # what analyze writes
+ANALYSIS_FILES = ('summary.json', 'timeseries.csv', 'report.md', 'report.html', '*.png', '*.gif')   # what analyze writes
 
 
 class OutDirError(Exception):
