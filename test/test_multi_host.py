@@ -270,9 +270,10 @@ DISCOVERY = {'multicast': ((), None),
 @pytest.mark.parametrize('discovery', list(DISCOVERY))
 def test_v_formation_across_hosts(fleet, tmp_path, discovery):
     """Four hosts, multicast discovery or a Fast DDS discovery server: the run converges like the headless
-    reference (5 % settle times within 20 %, final errors under 5 cm), the recording loses nothing, every host exits 0.  Prints (and writes
-    to measured.json) each host's readiness time and the bytes sent onto the bridge until every host was ready
-    (discovery) and over the whole run: docs/deployment.md quotes them."""
+    reference (5 % settle times within 20 %, final errors under 5 cm), the recording loses nothing, every
+    host exits 0.  Prints (and writes to measured.json) each host's readiness time and the bytes sent onto
+    the bridge until every host was ready (discovery) and over the whole run: docs/deployment.md quotes
+    them."""
     from nmr_formation.analysis import summary_from_bag
     from nmr_formation.scenario import load_scenario
     from nmr_formation.sim import simulate
