@@ -8,7 +8,10 @@ compared wrapped (odom carries a quaternion: that round trip costs ~1e-16 rad, t
 
 `message_digests(bag)` hashes each topic's message bytes in order: two lockstep runs of one scenario give the
 same digests on every topic but the run-specific ones (`/formation/start` and `/formation/scenario` carry the
-run id, `/diagnostics` and `/rosout` wall-clock-dependent states).
+run id, `/diagnostics` and `/rosout` wall-clock-dependent states) and the recorder's view topics
+(`nmr_formation.view`: written once every robot's odom of an instant is in, so there are as many in both
+runs, but each robot's latest pose and trail are taken as its samples arrived, and a robot's next sample
+can arrive before another's current one).
 """
 from __future__ import annotations
 
@@ -19,8 +22,10 @@ import numpy as np
 
 from .bag import read_bag
 from .lockstep import period_ns, step_of
+from .view import VIEW_TOPICS
 
-RUN_SPECIFIC = ('/formation/start', '/formation/scenario', '/diagnostics', '/rosout', '/parameter_events')
+RUN_SPECIFIC = ('/formation/start', '/formation/scenario', '/diagnostics', '/rosout', '/parameter_events',
+                *VIEW_TOPICS)
 
 
 def _yaw(q) -> float:

@@ -28,6 +28,7 @@ from typing import Dict, List, Optional, Tuple
 
 MARKERS_TOPIC = '/formation/markers'
 FRAMES_TOPIC = '/formation/frames'
+VIEW_TOPICS = (MARKERS_TOPIC, FRAMES_TOPIC)     # what the recorder derives for viewers
 SCENARIO_TOPIC = '/formation/scenario'
 WORLD_FRAME = 'world'
 T_MARKERS = 'visualization_msgs/msg/MarkerArray'
@@ -215,6 +216,8 @@ class ViewWriter:
         self._markers = wanted(MARKERS_TOPIC)
         self._frames = wanted(FRAMES_TOPIC)
         self._registered = False
+        self._last: Dict[str, int] = {}       # robot -> stamp of its last odom
+        self._pending: Optional[int] = None   # a due instant waiting for every robot's odom of it
 
     def on_message(self, topic: str, data: bytes, log_ns: int) -> None:
         if topic == SCENARIO_TOPIC:
@@ -235,10 +238,20 @@ class ViewWriter:
             return
         stamp_ns, (x, y, th) = odom_pose(data)
         self.view.update(robot, stamp_ns, x, y, th)
+        self._last[robot] = stamp_ns
         if robot == self.view.robots[0] and self.view.due(stamp_ns):
-            self.write_view(log_ns)
+            if self._pending is not None:     # a robot never reached the previous one (stopped): as it is
+                self.write_view(self._pending)
+            self._pending = stamp_ns
+        # written once every robot's odom of the due instant is in, stamped and logged at that instant:
+        # the same messages whatever order the robots' samples arrived in (two lockstep runs record the
+        # same bytes), and in wall time a view of one instant of the whole fleet
+        if self._pending is not None and all(self._last.get(r, -1) >= self._pending for r in self.view.robots):
+            pending, self._pending = self._pending, None
+            self.write_view(pending)
 
-    def write_view(self, log_ns: int) -> None:
+    def write_view(self, stamp: int) -> None:
+        """The view of instant `stamp` [ns] (its stamp and its log time)."""
         from rclpy.serialization import serialize_message
         if not self._registered:
             if self._markers:
@@ -246,13 +259,12 @@ class ViewWriter:
             if self._frames:
                 self.sink.add_topic(FRAMES_TOPIC, T_TRANSFORM)
             self._registered = True
-        stamp = self.view.stamp_ns
         if self._markers:
-            self.sink.write(MARKERS_TOPIC, serialize_message(marker_array(self.view, stamp)), log_ns, log_ns)
+            self.sink.write(MARKERS_TOPIC, serialize_message(marker_array(self.view, stamp)), stamp, stamp)
         if self._frames:
             transforms = frame_transforms(self.view, stamp)
             for t in transforms:
-                self.sink.write(FRAMES_TOPIC, serialize_message(t), log_ns, log_ns)
+                self.sink.write(FRAMES_TOPIC, serialize_message(t), stamp, stamp)
             frames = getattr(self.sink, 'frames', None)
             if frames is not None:
                 frames(transforms)
