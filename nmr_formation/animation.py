@@ -23,8 +23,8 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
-from .analysis import (NOT_JUDGED, OF_LIMIT_S, SF_LIMIT_S, RunData, _colors, _figure, _max_settle, _save,
-                       _triangle, describe_extent)
+from .analysis import (NOT_JUDGED, OF_LIMIT_S, SF_LIMIT_S, RunData, _claim_line, _colors, _figure, _max_settle,
+                       _save, _triangle, describe_extent)
 from .core.formation import desired_offset_point, desired_pose
 from .core.metrics import SETTLE_ABS
 
@@ -217,7 +217,7 @@ def report_head(run: RunData, summary: dict, claims: List[dict], out) -> Tuple[l
     blocks: list = [('img', files['animation'],
                      f'The run, top view ({frames} frames, {FPS} per s of run time up to {MAX_FRAMES}): robots as '
                      'triangles along their heading, dashed: each follower\'s desired slot, trails, the clock')]
-    held = [f"**{c['claim']}**: {c['status']}" for c in claims]
+    held = [_claim_line(c) for c in claims]          # as in the report's claims section: with the figures
     worst_t, worst = _max_settle(summary)
     lines: list = [('h2', 'Summary'), ('ul', held)]
     if worst is not None:

@@ -192,7 +192,8 @@ def test_report_and_claims(analysed, bags):
         assert ('MET' in line) and any(ch.isdigit() for ch in line), line
         assert html.escape(claim) in page
     assert 'rule:' in md and '20%' in md
-    assert page.count('data:image/png;base64,') == len(result['figures'])
+    head_pngs = [f for f in result['report_files'].values() if f.endswith('.png')]   # the summary's chart
+    assert page.count('data:image/png;base64,') == len(result['figures']) + len(head_pngs)
     assert '<img src="paths.png"' not in page and 'src="data:image/png' in page
     for heading in ('t1cm [s]', 't5% [s]', 'rms [m]', 'peak |v|', 'Observer estimation error', 'latency median'):
         assert heading.replace('|', '\\|') in md or heading in md, heading
