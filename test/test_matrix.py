@@ -16,7 +16,8 @@ and the cell's outcome, from the recording:
 * lockstep: the recorded poses, applied commands and formation errors equal the headless reference's at
   every sample (<= 1e-9), whatever the file.
 
-The cells run two at a time (CELL_WORKERS) in a module-scoped pool; each test waits for its own cell.
+The lockstep cells run two at a time (CELL_WORKERS), then the wall-clock cells one at a time, alone on
+the machine (module-scoped pools); each test waits for its own cell.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ import math
 import os
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -108,11 +109,23 @@ def matrix(request, tmp_path_factory):
     # only the cells this session runs (`-k tree_fleet` runs that file's cells, not the whole matrix)
     selected = {item.callspec.params['cell'].id for item in request.session.items
                 if getattr(item, 'originalname', None) == 'test_cell' and hasattr(item, 'callspec')}
-    pool = ThreadPoolExecutor(max_workers=CELL_WORKERS)
-    futures = {cell.id: pool.submit(_run_cell, cell, tmp_path_factory.mktemp(cell.id)) for cell in CELLS
-               if cell.id in selected}
+    # lockstep cells CELL_WORKERS at a time, then the wall-clock cells one at a time on a machine no other
+    # cell shares: a lockstep run takes every core it can get, and a wall cell beside one measures the load
+    # instead of the stack (CI: a tree_fleet wall cell next to a lockstep one stalled, f1 never settled)
+    lockstep_pool, wall_pool = ThreadPoolExecutor(max_workers=CELL_WORKERS), ThreadPoolExecutor(max_workers=1)
+    chosen = [cell for cell in CELLS if cell.id in selected]
+    futures = {cell.id: lockstep_pool.submit(_run_cell, cell, tmp_path_factory.mktemp(cell.id))
+               for cell in chosen if cell.clock == 'lockstep'}
+    lockstep = list(futures.values())
+
+    def after_lockstep(cell, out):
+        wait(lockstep)
+        return _run_cell(cell, out)
+    futures.update({cell.id: wall_pool.submit(after_lockstep, cell, tmp_path_factory.mktemp(cell.id))
+                    for cell in chosen if cell.clock != 'lockstep'})
     yield futures
-    pool.shutdown(wait=True, cancel_futures=True)
+    for pool in (lockstep_pool, wall_pool):
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def test_every_config_file_has_cells():
