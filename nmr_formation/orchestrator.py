@@ -62,6 +62,8 @@ START_LEAD = 1.0              # s: the start stamp lies this far ahead of its pu
 END_MARGIN = 0.25             # s run past `duration` so the bag covers the sample at t = duration
 MAX_RESPAWNS = 3
 RESUME_TIMEOUT = 60.0         # s (wall) for a node restarted in lockstep to rejoin (start-up, discovery, restore)
+SLOW_STALL_LIMIT = 30.0       # s (wall) a lockstep step may wait on live, running nodes (a loaded machine) before
+                              # the run fails; a dead or frozen node fails it at the clock's first stall report
 RESUMABLE = ('robot_sim', 'formation_controller', 'hgo_observer', 'leader_reference')   # lockstep --respawn
 POLL = 0.05                   # s
 
@@ -328,6 +330,7 @@ class Stack:
         # lockstep --respawn: every stepping node publishes its state each step, the clock keeps the last ones
         self.resume_lockstep = respawn and scenario.clock == 'lockstep' and compose == 'node'
         self.resume_started = None           # wall time of the last resume, until the clock reports progress
+        self.slow_steps: list[dict] = []      # lockstep steps that waited out a stall on live nodes (run.json)
         if self.resume_lockstep:
             self._enable_snapshots()
 
@@ -693,6 +696,7 @@ class LockstepWatch:
         self.t, self.step = 0.0, 0
         self.done = self.stalled = None
         self.done_wall = None
+        self._slow_since = self._slow_checked = None   # wall time a stall on live nodes began to be waited out
         self._printed = 0.0
         stack.node.create_subscription(String, STATUS_TOPIC, self._on_status, QoSProfile(
             depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL))
@@ -704,9 +708,38 @@ class LockstepWatch:
             self.done, self.done_wall = report, time.monotonic()
         elif report['state'] == 'stalled':
             self.stalled = report
+            self._slow_since = self._slow_checked = None
         elif report['state'] in ('running', 'resumed'):
+            if self._slow_since is not None and self.stalled is not None:
+                self.stack.slow_steps.append({'step': self.stalled.get('step'),
+                                              'waited_s': round(time.monotonic() - self._slow_since
+                                                                + float(self.stalled.get('idle_s', 0)), 3)})
             self.stalled = None
+            self._slow_since = None
             self.stack.resume_started = None
+
+    def slow_stall(self, log, recheck: float = 0.25) -> bool:
+        """True while the stalled step waits only on nodes that are alive and running (not stopped), for at
+        most SLOW_STALL_LIMIT s: a loaded machine, not a fault (CI: the recorder of a 16-process run took
+        over the clock's 1 s stall timeout for the last sample).  Said once per stall; the wait goes into
+        run.json's `slow_steps` when the step completes."""
+        now = time.monotonic()
+        if self._slow_since is None:
+            bad, others = self.suspects(self.stalled.get('missing', []))
+            if bad or not others:
+                return False
+            self._slow_since = self._slow_checked = now
+            log(f'warning: {self.describe_stall()} (alive and running): waiting up to '
+                f'{SLOW_STALL_LIMIT:g} s more')
+            return True
+        if now - self._slow_since >= SLOW_STALL_LIMIT:
+            return False
+        if now - self._slow_checked >= recheck:
+            self._slow_checked = now
+            bad, _ = self.suspects(self.stalled.get('missing', []))
+            if bad:
+                return False
+        return True
 
     def progress(self, log, every: float = 5.0) -> None:
         if self.t - self._printed >= every:
@@ -1000,6 +1033,8 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
                         log(f'error: {line}')
                         stop_reason = 'stalled'
                         break
+                    if stack.lockstep.stalled is not None and stack.lockstep.slow_stall(log):
+                        continue                      # every node it waits on is alive and running: a slow step
                     if stack.lockstep.stalled is not None:
                         line = stack.lockstep.describe_stall()
                         stack.failures.append(line)
@@ -1112,5 +1147,5 @@ def _write_run_json(stack: Stack, out_dir: Path, ready_s, since_cmd, stop_reason
             'ready_s': ready_s, 'ready_since_command_s': since_cmd, 'stop_reason': stop_reason,
             'bag': str(stack.bag) if stack.bag else None, 'ok': ok, 'exit_codes': codes,
             'failures': stack.failures, 'restarts': {c.name: c.restarts for c in stack.children if c.restarts},
-            'recording_lost': lost, 'commands': {s.fqn: s.cmd for s in stack.specs}, **(extra or {})}
+            'slow_steps': stack.slow_steps, 'recording_lost': lost, 'commands': {s.fqn: s.cmd for s in stack.specs}, **(extra or {})}
     (out_dir / 'run.json').write_text(json.dumps(info, indent=2) + '\n')

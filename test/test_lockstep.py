@@ -118,3 +118,54 @@ def test_snapshots_restore_noise_controller_and_observer_state_exactly():
             o.update(*inputs(k), 0.01)
         set_observer_state(p, trip(observer_state(o)))
         assert o.update(*inputs(3), 0.01) == p.update(*inputs(3), 0.01)
+
+
+def test_a_stall_on_live_nodes_is_waited_out_and_a_frozen_one_is_not(monkeypatch):
+    """The orchestrator's view of a stall report (orchestrator.LockstepWatch.slow_stall): while the nodes
+    the step waits on are alive and running the run waits (a loaded machine), up to SLOW_STALL_LIMIT s;
+    once one of them is stopped (SIGSTOP) it fails at the next recheck; a completed step records the wait."""
+    import json
+    import signal
+    import subprocess
+    import time
+    from types import SimpleNamespace
+
+    from nmr_formation import orchestrator
+
+    proc = subprocess.Popen(['sleep', '60'])
+    try:
+        child = SimpleNamespace(name='/recorder', popen=proc, poll=proc.poll,
+                                spec=SimpleNamespace(executable='recorder', members=[], robot=None))
+        stack = SimpleNamespace(children=[child], slow_steps=[], resume_started=None,
+                                node=SimpleNamespace(create_subscription=lambda *a, **k: None))
+        watch = orchestrator.LockstepWatch(stack)
+        said = []
+
+        def report(state, **kw):
+            watch._on_status(SimpleNamespace(data=json.dumps({'state': state, 'step': 300, 't': 3.0, **kw})))
+
+        report('stalled', missing=['recorder'], idle_s=1.03)
+        assert watch.slow_stall(said.append) and len(said) == 1
+        assert 'alive and running' in said[0] and 'no answer from /recorder' in said[0]
+        assert watch.slow_stall(said.append) and len(said) == 1          # said once
+        report('resumed')
+        assert watch.stalled is None and stack.slow_steps[0]['step'] == 300
+        assert stack.slow_steps[0]['waited_s'] >= 1.03
+
+        report('stalled', missing=['recorder'], idle_s=1.0)
+        assert watch.slow_stall(said.append)
+        proc.send_signal(signal.SIGSTOP)
+        time.sleep(0.1)
+        watch._slow_checked -= 1.0                                        # the recheck is due
+        assert not watch.slow_stall(said.append)
+        assert '(frozen: stopped)' in watch.describe_stall()
+        proc.send_signal(signal.SIGCONT)
+
+        report('stalled', missing=['recorder'], idle_s=1.0)
+        monkeypatch.setattr(orchestrator, 'SLOW_STALL_LIMIT', 0.05)
+        assert watch.slow_stall(said.append)
+        time.sleep(0.1)
+        assert not watch.slow_stall(said.append)                        # waited long enough: a failure
+    finally:
+        proc.kill()
+        proc.wait()
