@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .kinematics import TWO_PI, wrap
-from .observer import DiscreteHGO
+from .observer import DiscreteHGO, hgo_step
 from .step import _eta, _grid, held_sum
 
 ROBOT_COLUMNS = ('x', 'y', 'theta', 'v', 'w')
@@ -163,13 +163,7 @@ class _HGO:
         self.q, self.p, self.y_prev = y0.copy(), np.zeros_like(y0), y0.copy()
 
     def update(self, y: np.ndarray, T: float, known_input=0.0) -> np.ndarray:
-        (f11, f12, f21, f22), (g11, g12, g21, g22), (h11, h12, h21, h22), (l1, l2) = self.coef
-        u1, u2 = l1 * y + known_input, l2 * y
-        slope = (y - self.y_prev) / T
-        r1, r2 = l1 * slope, l2 * slope
-        q, p = self.q, self.p
-        self.q = f11 * q + f12 * p + g11 * u1 + g12 * u2 - (h11 * r1 + h12 * r2)
-        self.p = f21 * q + f22 * p + g21 * u1 + g22 * u2 - (h21 * r1 + h22 * r2)
+        self.q, self.p = hgo_step(self.coef, self.q, self.p, self.y_prev, y, T, known_input)
         self.y_prev = y
         return self.p
 

@@ -70,15 +70,21 @@ class DiscreteHGO:
         held and entering q^'; returns (q^, p^)."""
         if T != self._T:
             self._coef, self._T = self._coefficients(T), T
-        (f11, f12, f21, f22), (g11, g12, g21, g22), (h11, h12, h21, h22), (l1, l2) = self._coef
-        u1, u2 = l1 * y + known_input, l2 * y
-        slope = (y - self._y_prev) / T
-        r1, r2 = l1 * slope, l2 * slope
-        q, p = self.q_hat, self.p_hat
-        self.q_hat = f11 * q + f12 * p + g11 * u1 + g12 * u2 - (h11 * r1 + h12 * r2)
-        self.p_hat = f21 * q + f22 * p + g21 * u1 + g22 * u2 - (h21 * r1 + h22 * r2)
+        self.q_hat, self.p_hat = hgo_step(self._coef, self.q_hat, self.p_hat, self._y_prev, y, T, known_input)
         self._y_prev = y
         return self.q_hat, self.p_hat
+
+
+def hgo_step(coef, q, p, y_prev, y, T: float, known_input=0.0):
+    """One exact-discretisation step of the HGO (DiscreteHGO's coefficients `coef` for T): the estimate
+    (q, p) at the previous sample y_prev advanced by T to the sample y, first-order hold between them, the
+    known input held.  Floats or numpy arrays alike (core.fleet runs every follower's channel at once)."""
+    (f11, f12, f21, f22), (g11, g12, g21, g22), (h11, h12, h21, h22), (l1, l2) = coef
+    u1, u2 = l1 * y + known_input, l2 * y
+    slope = (y - y_prev) / T
+    r1, r2 = l1 * slope, l2 * slope
+    return (f11 * q + f12 * p + g11 * u1 + g12 * u2 - (h11 * r1 + h12 * r2),
+            f21 * q + f22 * p + g21 * u1 + g22 * u2 - (h21 * r1 + h22 * r2))
 
 
 class ParentVelocityObserver:
