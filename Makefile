@@ -62,6 +62,7 @@ bench: install
 	$(PY) bench/bench_agreement.py --scenario config/v_formation_paper.yaml
 	$(PY) bench/bench_lockstep.py
 	$(PY) bench/bench_scale.py
+	$(PY) bench/bench_tls.py
 
 clean:
 	rm -rf $(OUT) build *.egg-info .pytest_cache
