@@ -63,6 +63,7 @@ bench: install
 	$(PY) bench/bench_lockstep.py
 	$(PY) bench/bench_scale.py
 	$(PY) bench/bench_tls.py
+	$(PY) bench/bench_hosts.py --hosts 3 10
 
 clean:
 	rm -rf $(OUT) build *.egg-info .pytest_cache
