@@ -26,8 +26,8 @@ from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Header  # noqa: E402
 
 from nmr_formation.core.formation import Geometry, parent_term  # noqa: E402
-from nmr_formation.nodes.common import (LATCHED_QOS, SENSOR_QOS, pose_from_odom,  # noqa: E402
-                                        quaternion_from_yaw)
+from nmr_formation.nodes.inputs import pose_from_odom, quaternion_from_yaw  # noqa: E402
+from nmr_formation.nodes.qos import LATCHED_QOS, SENSOR_QOS  # noqa: E402
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
 from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
@@ -247,8 +247,8 @@ def test_controller_sees_both_robots_at_one_instant(ros):
     old = now - Duration(seconds=5.0)                                            # beyond parent_timeout
     assert node._parent_now(((1.0, 2.0, 0.5), (1.0, 0.0), old), now) == (1.0, 2.0, 0.5)
     # own: 1 m/s straight from t - 0.1 s, then turning at 1 rad/s from t - 0.05 s
-    node.commands.record(now - Duration(seconds=0.1), 1.0, 0.0)
-    node.commands.record(now - Duration(seconds=0.05), 0.0, 1.0)
+    node.commands.record((now - Duration(seconds=0.1)).nanoseconds, 1.0, 0.0)
+    node.commands.record((now - Duration(seconds=0.05)).nanoseconds, 0.0, 1.0)
     assert node._own_at((0.0, 0.0, 0.0), stamp, now) == pytest.approx((0.05, 0.0, 0.05))
     assert node._own_at((0.05, 0.0, 0.05), now, stamp) == pytest.approx((0.0, 0.0, 0.0), abs=1e-12)
 
@@ -405,7 +405,8 @@ def test_shell_node_refuses_a_with_info_callback_of_create_subscription(ros):
     """A (msg, info) callback on plain create_subscription is refused when the node is built, whatever the
     executor: the EventsExecutor would call it with one tuple (the stabilizer's crash at its first pose).
     `subscribe_with_info` is the one way, and it delivers (msg, info) under the production executor."""
-    from nmr_formation.nodes.common import ShellNode, subscribe_with_info
+    from nmr_formation.nodes.common import ShellNode
+    from nmr_formation.nodes.inputs import subscribe_with_info
     node = ros.add_node(ShellNode('probe_shell', [], context=ros.context, namespace='/shell'))
     with pytest.raises(TypeError, match='subscribe_with_info'):
         node.create_subscription(Pose2D, 'pose', lambda msg, info: None, SENSOR_QOS)

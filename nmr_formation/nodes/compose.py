@@ -24,7 +24,7 @@ import rclpy.logging
 from rclpy.signals import SignalHandlerOptions
 
 from nmr_formation.nodes import process
-from nmr_formation.nodes.common import ConfigError
+from nmr_formation.nodes.params import ConfigError
 
 PROFILE_ENV = 'NMR_FORMATION_PROFILE'     # a path: cProfile the spin loop, stats to <path>.<pid>
 

@@ -49,16 +49,19 @@ from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 from rclpy.time import Time
 
+from nmr_formation.core.alignment import CommandHistory, advance_pose
 from nmr_formation.core.formation import FormationController, FormationGains, Geometry, check_gains
-from nmr_formation.nodes.common import (ERROR, OK, RESET_AFTER_STOP, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD,
-                                        CommandHistory, ConfigError, Input, ShellNode, advance_pose,
-                                        all_finite, is_finite_odom, limits_from, pose_from_odom, seconds,
+from nmr_formation.core.watchdog import STOP, WAIT, WATCHDOG_PERIOD, Watchdog
+from nmr_formation.nodes.common import ShellNode
+from nmr_formation.nodes.health import OK
+from nmr_formation.nodes.inputs import (Input, all_finite, is_finite_odom, pose_from_odom, seconds,
                                         subscribe_with_info, twist_predictor)
+from nmr_formation.nodes.params import ConfigError, limits_from
+from nmr_formation.nodes.qos import PUBLISHER_QOS, SENSOR_QOS
 from nmr_formation.nodes.lockstep_nodes import ControllerLockstep
 from nmr_formation.nodes.process import run_node
 
 MISDATED_WARMUP = 1.0     # s after the start before parent poses are checked against the estimate
-ALIGN_DT = 0.001          # s, RK4 step when advancing an odom pose from its stamp to the control instant
 
 
 from nmr_formation.node_params import FORMATION_CONTROLLER as PARAMS  # noqa: E402  ROS-free, read by check
@@ -89,7 +92,7 @@ class FormationControllerNode(ControllerLockstep, ShellNode):
         except ValueError as exc:
             raise ConfigError(f'parameters: {exc}') from None
         self.dt = 1.0 / p.rate
-        self.timeout = p.parent_timeout
+        self.watchdog = Watchdog(p.parent_timeout)
         parent = f'parent {p.parent}' if p.parent else 'parent'
 
         if p.lockstep:
@@ -113,7 +116,6 @@ class FormationControllerNode(ControllerLockstep, ShellNode):
         self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
         self.error_pub = self.create_publisher(Vector3Stamped, 'formation/error', PUBLISHER_QOS)
         self.sliding_pub = self.create_publisher(Vector3Stamped, 'formation/sliding', PUBLISHER_QOS)
-        self.stopped_since = None
         self.commands = CommandHistory()     # what this node sent its robot, to move its own pose in time
         self.last_used = None                # measurement stamp of the own input the last update used
         self.last_own = None                 # measurement stamp of the previous own input
@@ -136,7 +138,7 @@ class FormationControllerNode(ControllerLockstep, ShellNode):
             base()
             self.controller.set_gains(gains)     # keeps the ISM's integral state (s does not jump)
             self.controller.limits = limits
-            self.timeout = p.parent_timeout
+            self.watchdog.timeout = p.parent_timeout
         return commit
 
     # -- inputs ---------------------------------------------------------------------------------------
@@ -175,12 +177,13 @@ class FormationControllerNode(ControllerLockstep, ShellNode):
         if inp is self.own:
             # the sim applies a command some ms after it was sent: a change of v within the interval
             # (and the period before it) may shift the pose by up to |dv| * period
-            v = self.commands.command_at(inp.measured.nanoseconds)[0]
+            measured = inp.measured.nanoseconds
+            v = self.commands.command_at(measured)[0]
             period = self.pose_period_ns
 
             def own_at(t):
-                spread = self.commands.speed_spread(inp.measured.nanoseconds - period, t.nanoseconds)
-                return self.commands.advance(inp.value, inp.measured, t), v, spread * period * 1e-9
+                spread = self.commands.speed_spread(measured - period, t.nanoseconds)
+                return self.commands.advance(inp.value, measured, t.nanoseconds), v, spread * period * 1e-9
             return own_at
         if self.extended or self.estimate.value is None or self.gate.elapsed(self.now()) < MISDATED_WARMUP:
             return None                      # (the estimate is still converging in the first second)
@@ -219,26 +222,13 @@ class FormationControllerNode(ControllerLockstep, ShellNode):
         age = seconds(now - stamp)
         if not 0.0 < age <= self.timeout:
             return pose
-        return advance_pose(pose, velocity[0], velocity[1], age, ALIGN_DT)
+        return advance_pose(pose, velocity[0], velocity[1], age)
 
     def _own_at(self, pose, measured, t):
         """The own pose moved from its measurement instant to t with the commands this node sent."""
         if abs(seconds(t - measured)) > self.timeout:
             return pose
-        return self.commands.advance(pose, measured, t, ALIGN_DT)
-
-    def _publish_cmd(self, v: float, w: float) -> None:
-        self.commands.record(self.now(), v, w)
-        cmd = Twist()
-        cmd.linear.x, cmd.angular.z = float(v), float(w)
-        self.cmd_pub.publish(cmd)
-
-    def _stop(self, now, state: str, message: str) -> None:
-        if self.stopped_since is None:
-            self.stopped_since = now
-            self.health.count('timeouts')
-        self.health.set(ERROR, state, message)
-        self._publish_cmd(0.0, 0.0)
+        return self.commands.advance(pose, measured.nanoseconds, t.nanoseconds)
 
     def _tick(self) -> None:
         """Watchdog timer: while the own input is stale no measurement triggers an update, so run it here."""
@@ -247,21 +237,14 @@ class FormationControllerNode(ControllerLockstep, ShellNode):
             self._update(now)
 
     def _update(self, now: Time) -> None:
-        if not self.gate.started(now):
+        decision = self.watch(now, self.inputs, 'v = w = 0')
+        if decision is None or decision.action == WAIT:
             return
-        stale = [inp for inp in self.inputs if not inp.fresh(now, self.timeout)]
-        if stale:
-            if (self.stopped_since is None and all(inp.received is None for inp in stale)
-                    and self.gate.elapsed(now) <= self.timeout):
-                self.health.set(OK, 'waiting_for_inputs')       # start-up: the first messages are on the way
-                return
-            self._stop(now, 'stopped', 'stale: ' + '; '.join(
-                inp.describe_stale(now, self.timeout) for inp in stale) + ' -> v = w = 0')
+        if decision.action == STOP:
+            self.publish_cmd(0.0, 0.0)
             return
-        if self.stopped_since is not None:
-            if seconds(now - self.stopped_since) > RESET_AFTER_STOP:
-                self.controller.reset()
-            self.stopped_since = None
+        if decision.reset:                   # stopped longer than RESET_AFTER_STOP: the ISM starts afresh
+            self.controller.reset()
         if not self.output:                  # both robots now (see the module doc)
             own_pose = self._own_at(self.own.value[0], self.own.measured, now)
             parent_pose = self._parent_now(self.parent.value, now)
@@ -276,12 +259,13 @@ class FormationControllerNode(ControllerLockstep, ShellNode):
             out = self.controller.update(own_pose, parent_pose, self.dt, parent_velocity=velocity)
         if not all_finite(out.v, out.w):
             self.controller.reset()
-            self._stop(now, 'nonfinite_output', 'the law returned a non-finite command -> v = w = 0; '
-                       'integral state reset')
+            self.halt(now, 'nonfinite_output', 'the law returned a non-finite command -> v = w = 0; '
+                      'integral state reset')
+            self.publish_cmd(0.0, 0.0)
             return
         self.health.set(OK, 'running')
         self.last_used = self.own.measured
-        self._publish_cmd(out.v, out.w)
+        self.publish_cmd(out.v, out.w)
         stamp = self.own.measured.to_msg()          # the measurement this command answers
         err = Vector3Stamped()
         err.header.stamp = stamp

@@ -35,9 +35,13 @@ from rclpy.time import Duration
 
 from nmr_formation.core.formation import Geometry, input_term, offset_point_error
 from nmr_formation.core.observer import ExtendedErrorObserver, ParentVelocityObserver
-from nmr_formation.nodes.common import (COMMAND_QOS, ERROR, OK, PUBLISHER_QOS, SENSOR_QOS, WATCHDOG_PERIOD, CommandHistory,
-                                        Input, ShellNode, is_finite_twist, measurement_time, seconds,
-                                        subscribe_with_info, twist_predictor)
+from nmr_formation.core.alignment import CommandHistory
+from nmr_formation.core.watchdog import STOP, WAIT, WATCHDOG_PERIOD, Watchdog
+from nmr_formation.nodes.common import ShellNode
+from nmr_formation.nodes.health import OK
+from nmr_formation.nodes.inputs import (Input, is_finite_twist, measurement_time, seconds, subscribe_with_info,
+                                        twist_predictor)
+from nmr_formation.nodes.qos import COMMAND_QOS, PUBLISHER_QOS, SENSOR_QOS
 from nmr_formation.nodes.lockstep_nodes import ObserverLockstep
 from nmr_formation.nodes.process import run_node
 
@@ -56,7 +60,7 @@ class HgoObserverNode(ObserverLockstep, ShellNode):
         self.extended = p.observer_type == 'extended'
         self.geometry = Geometry(p.separation, p.bearing, p.offset)
         self.dt = 1.0 / p.rate
-        self.timeout = p.parent_timeout
+        self.watchdog = Watchdog(p.parent_timeout, reset_after=None)   # the estimate is out of date after any stop
         self.observer = self._make_observer()
         parent = f'parent {p.parent}' if p.parent else 'parent'
         self.own = self._pose_input('own pose', 'pose')
@@ -70,7 +74,6 @@ class HgoObserverNode(ObserverLockstep, ShellNode):
             self.pub = self.create_publisher(Vector3Stamped, 'observer/disturbance', PUBLISHER_QOS)
         else:
             self.pub = self.create_publisher(TwistStamped, 'observer/parent_velocity', PUBLISHER_QOS)
-        self.stopped = False
         self.last_sample = None                # publish instant of the parent pose of the last update
         self.samples = 0                       # steps since the observer was (re)started
         self.estimate = (0.0, 0.0)
@@ -96,7 +99,7 @@ class HgoObserverNode(ObserverLockstep, ShellNode):
                 self.observer.bound = p.sigma_bound
             else:
                 self.observer.v_bound, self.observer.w_bound = p.v_bound, p.w_bound
-            self.timeout = p.parent_timeout
+            self.watchdog.timeout = p.parent_timeout
         return commit
 
     def _pose_input(self, label: str, topic: str) -> Input:
@@ -126,7 +129,7 @@ class HgoObserverNode(ObserverLockstep, ShellNode):
         now = self.now()
         sent = measurement_time(self, info, now, self.timeout)
         self.cmd.put((msg.linear.x, msg.angular.z), now, sent)
-        self.commands.record(sent, msg.linear.x, msg.angular.z)
+        self.commands.record(sent.nanoseconds, msg.linear.x, msg.angular.z)
 
     def _tick(self) -> None:
         """Watchdog: while an input is stale no parent pose triggers a step, so look here."""
@@ -135,22 +138,10 @@ class HgoObserverNode(ObserverLockstep, ShellNode):
             self._step(now)
 
     def _step(self, now) -> None:
-        if not self.gate.started(now):
+        decision = self.watch(now, self.inputs, 'no estimates')
+        if decision is None or decision.action in (WAIT, STOP):
             return
-        stale = [inp for inp in self.inputs if not inp.fresh(now, self.timeout)]
-        if stale:
-            if (not self.stopped and all(inp.received is None for inp in stale)
-                    and self.gate.elapsed(now) <= self.timeout):
-                self.health.set(OK, 'waiting_for_inputs')
-                return
-            if not self.stopped:
-                self.stopped = True
-                self.health.count('timeouts')
-            self.health.set(ERROR, 'stopped', 'stale: ' + '; '.join(
-                inp.describe_stale(now, self.timeout) for inp in stale) + ' -> no estimates')
-            return
-        if self.stopped:                       # the observer's state is out of date: start it afresh
-            self.stopped = False
+        if decision.reset:                     # the observer's state is out of date: start it afresh
             self.observer = self._make_observer()
             self.last_sample = None
             self.samples = 0
@@ -176,7 +167,7 @@ class HgoObserverNode(ObserverLockstep, ShellNode):
         else:
             # e at that instant: the own pose moved there with the own commands (the known input)
             if abs(seconds(sample - self.own.measured)) <= self.timeout:
-                own = self.commands.advance(own, self.own.measured, sample)
+                own = self.commands.advance(own, self.own.measured.nanoseconds, sample.nanoseconds)
             # the command in force over the interval (held at its middle)
             mid = sample - Duration(nanoseconds=int(T * 0.5e9))
             v_j, w_j = self.commands.command_at(mid.nanoseconds)

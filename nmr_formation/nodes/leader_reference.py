@@ -12,8 +12,10 @@ import json
 from geometry_msgs.msg import Twist, TwistStamped
 
 from nmr_formation.core.trajectories import make_trajectory
-from nmr_formation.nodes.common import (OK, PUBLISHER_QOS, ConfigError, ShellNode,
-                                        limits_from)
+from nmr_formation.nodes.common import ShellNode
+from nmr_formation.nodes.health import OK
+from nmr_formation.nodes.params import ConfigError, limits_from
+from nmr_formation.nodes.qos import PUBLISHER_QOS
 from nmr_formation.nodes.lockstep_nodes import ReferenceLockstep
 from nmr_formation.nodes.process import run_node
 

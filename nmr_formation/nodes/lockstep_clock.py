@@ -32,7 +32,10 @@ from std_msgs.msg import String
 
 from nmr_formation.lockstep import (SNAPSHOT_TOPIC, STATUS_TOPIC, StepBarrier, header_stamp_ns, parse_snapshot,
                                     period_ns, snapshot_key, stamp_ns, step_of)
-from nmr_formation.nodes.common import ERROR, OK, SENSOR_QOS, ShellNode, steady_clock
+from nmr_formation.nodes.common import ShellNode
+from nmr_formation.nodes.health import ERROR, OK
+from nmr_formation.nodes.inputs import steady_clock
+from nmr_formation.nodes.qos import SENSOR_QOS
 from nmr_formation.nodes.process import run_node
 
 PROGRESS_EVERY = 100           # samples between `running` reports

@@ -27,27 +27,26 @@ dropped without moving the topic's sample count (`SeqCounter.restore`): the genu
 Respawn (docs/interfaces.md, "Respawn in lockstep"): with `lockstep_snapshots: true` every node publishes
 its state on /formation/lockstep/snapshot once per step, *before* the outputs it describes (so whatever a
 node published is in its last snapshot); with `lockstep_resume: <file>` a restarted node restores its last
-snapshot, waits until its endpoints are matched, then rejoins at the stalled step (`_Resume`).
+snapshot, waits until its endpoints are matched, then rejoins at the stalled step (`nodes.lockstep_resume`).
 """
 from __future__ import annotations
 
 from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
-from rclpy.clock import ClockType, JumpThreshold
+from rclpy.clock import JumpThreshold
 from rclpy.duration import Duration
-from rclpy.time import Time
 
 from nmr_formation.core.kinematics import wrap
 from nmr_formation.core.step import (controller_state, controller_step, noise_state, observer_state, observer_step,
                                      plant_step, set_controller_state, set_noise_state, set_observer_state)
-from nmr_formation.lockstep import (SNAPSHOT_TOPIC, Resume, SampleBuffer, SeqCounter, last_two, period_ns,
-                                    snapshot_text, stamp_ns, step_of)
-from nmr_formation.nodes.common import (ERROR, OK, SENSOR_QOS, Input, all_finite, is_finite_pose,
-                                        is_finite_twist, quaternion_from_yaw, steady_clock, subscribe_with_info)
+from nmr_formation.lockstep import Resume, SampleBuffer, SeqCounter, last_two, period_ns, stamp_ns, step_of
+from nmr_formation.nodes.health import ERROR, OK
+from nmr_formation.nodes.inputs import (Input, all_finite, is_finite_pose, is_finite_twist, quaternion_from_yaw,
+                                        subscribe_with_info)
+from nmr_formation.nodes.lockstep_resume import LockstepResume, commander_of, drop_timer, sim_time
+from nmr_formation.nodes.qos import SENSOR_QOS
 
 LOCKSTEP_QOS = SENSOR_QOS
-RESUME_GRACE = 1.0        # s (wall) a restarted node waits once its endpoints are matched before it acts: the
-                          # peers' side of the discovery (their writers learning of its readers) is not visible
 
 
 def on_clock_steps(node, period: int, callback):
@@ -66,16 +65,6 @@ def on_clock_steps(node, period: int, callback):
     return handle
 
 
-def sim_time(ns: int) -> Time:
-    return Time(nanoseconds=ns, clock_type=ClockType.ROS_TIME)
-
-
-def _drop_timer(node, timer) -> None:
-    if timer is not None:
-        timer.cancel()
-        node.destroy_timer(timer)
-
-
 def _lockstep_started(node, k: int) -> bool:
     """Whether sample k may be computed: after /formation/start, or (`wait_for_start: false`, e.g. `ros2 run`
     under an external /clock) from the first sample the clock announces."""
@@ -84,88 +73,12 @@ def _lockstep_started(node, k: int) -> bool:
     return node.gate.start_time is not None
 
 
-class _Resume:
-    """Snapshots and the restart of a node in lockstep (shared by every lockstep node)."""
-
-    def _resume_init(self, publishers=()) -> Resume | None:
-        """Snapshot publisher (`lockstep_snapshots`) and, for a restarted node (`lockstep_resume`), its resume
-        file: the gate counts as started (the run did), and `_resume_check` runs until the node acts."""
-        self.ls_fqn = self.get_fully_qualified_name()
-        self.ls_snap = None
-        if self.p.lockstep_snapshots:
-            from std_msgs.msg import String
-            from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-            self.ls_snap = self.create_publisher(String, SNAPSHOT_TOPIC, QoSProfile(
-                history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.VOLATILE))
-            self.ls_snap_msg = String()
-        self.ls_resume = None
-        if not self.p.lockstep_resume:
-            return None
-        self.ls_resume = Resume.load(self.p.lockstep_resume)
-        if self.ls_resume.node != self.ls_fqn or self.ls_fqn not in self.ls_resume.snapshots:
-            raise RuntimeError(f'parameter lockstep_resume: {self.p.lockstep_resume} holds no snapshot of '
-                               f'{self.ls_fqn}')
-        self.gate.start_time = sim_time(0)
-        self.gate.run_id = self.ls_resume.run_id
-        self.ls_matched_since = None
-        self.ls_resume_publishers = publishers
-        self.ls_resume_timer = self.create_timer(0.05, self._resume_check, clock=steady_clock())
-        self.health.set(OK, 'resuming', f'restarted: rejoins at sample {self.ls_resume.step}')
-        return self.ls_resume
-
-    def _publish_snapshot(self, state: dict) -> None:
-        if self.ls_snap is not None:
-            self.ls_snap_msg.data = snapshot_text(self.ls_fqn, state)
-            self.ls_snap.publish(self.ls_snap_msg)
-
-    def _resume_check(self) -> None:
-        import time
-        r = self.ls_resume
-        pubs = [getattr(self, name) for name in self.ls_resume_publishers]
-        unmatched = ([sub.topic_name for sub in self.subscriptions
-                      if sub.get_publisher_count() < max(1, r.writers.get(sub.topic_name, 0))]
-                     + [pub.topic_name for pub in pubs
-                        if pub.get_subscription_count() < max(1, r.readers.get(pub.topic_name, 0))])
-        now = time.monotonic()
-        if unmatched:
-            if self.ls_matched_since is not None or not hasattr(self, 'ls_unmatched_logged'):
-                self.ls_unmatched_logged = True
-                self.get_logger().info(f'resuming: waiting for {", ".join(unmatched)}')
-            self.ls_matched_since = None
-            return
-        if self.ls_matched_since is None:
-            self.ls_matched_since = now
-        if now - self.ls_matched_since < RESUME_GRACE:
-            return
-        _drop_timer(self, self.ls_resume_timer)
-        resume, self.ls_resume = self.ls_resume, None
-        self.get_logger().info(f'resuming at sample {resume.step} from the snapshot of sample '
-                               f'{resume.own["step"]}')
-        try:
-            self._resume(resume)
-        except LookupError as exc:
-            self.health.set(ERROR, 'resume_failed', str(exc))
-            self.get_logger().error(f'cannot resume: {exc}')
-
-    def _resumed_input(self, resume: Resume, node: str, what: str, k: int):
-        value = resume.output(node, what, k)
-        if value is None:
-            raise LookupError(f'no {what} of sample {k} in the snapshot of {node}')
-        return tuple(float(q) for q in value)
-
-
-def _commander(resume: Resume, ns: str) -> str:
-    """The node that sends a robot's cmd_vel: its controller (a follower) or its leader_reference."""
-    return f'{ns}/controller' if f'{ns}/controller' in resume.snapshots else f'{ns}/reference'
-
-
-class SimLockstep(_Resume):
+class SimLockstep(LockstepResume):
     """robot_sim's lockstep mode."""
 
     def _lockstep_init(self) -> None:
         p = self.p
-        _drop_timer(self, self.timer)                  # the wall-clock publish tick
+        drop_timer(self, self.timer)                  # the wall-clock publish tick
         self.timer = None
         self.ls_period = period_ns(p.publish_rate)
         self.ls_T = 1.0 / p.publish_rate
@@ -189,7 +102,7 @@ class SimLockstep(_Resume):
         j = c - 1 (command j applied, then the sim died): apply command j again (acknowledged again), and
         publish sample c now that /clock reads t_c."""
         j, c = self.ls_k, resume.step
-        commander = _commander(resume, self.get_namespace())
+        commander = commander_of(resume, self.get_namespace())
         if j == c:
             if self.ls_pending is None:
                 cmd = resume.command(commander, c)
@@ -272,11 +185,11 @@ class SimLockstep(_Resume):
         self.ls_published = k
 
 
-class ReferenceLockstep(_Resume):
+class ReferenceLockstep(LockstepResume):
     """leader_reference's lockstep mode."""
 
     def _lockstep_init(self) -> None:
-        _drop_timer(self, self.timer)
+        drop_timer(self, self.timer)
         self.timer = None
         self.ls_period = period_ns(self.p.rate)
         self.ls_T = 1.0 / self.p.rate
@@ -320,11 +233,11 @@ class ReferenceLockstep(_Resume):
         self.ref_pub.publish(msg)
 
 
-class _Stepper(_Resume):
+class _Stepper(LockstepResume):
     """The per-sample input handling the observer and the controller share."""
 
     def _lockstep_drop_watchdog(self) -> None:
-        _drop_timer(self, getattr(self, 'timer', None))  # the wall-clock watchdog
+        drop_timer(self, getattr(self, 'timer', None))  # the wall-clock watchdog
         self.timer = None
 
     def _lockstep_setup(self, names, publishers) -> Resume | None:

@@ -40,7 +40,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from nmr_formation.nodes import exit_timer
-from nmr_formation.nodes.common import ConfigError, parameters_help
+from nmr_formation.nodes.params import ConfigError, parameters_help
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 SPIN_STEP = 0.1           # s: longest wait of one spin_once, i.e. the latest a stop signal is acted upon

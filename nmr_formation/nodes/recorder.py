@@ -46,7 +46,8 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from nmr_formation.bag import (BagError, BagWriter, load_message_class, qos_profiles_yaml,
                                storage_path)
-from nmr_formation.nodes.common import declare_parameters, steady_clock, subscribe_with_info
+from nmr_formation.nodes.inputs import steady_clock, subscribe_with_info
+from nmr_formation.nodes.params import declare_parameters
 from nmr_formation.view import FRAMES_TOPIC, MARKERS_TOPIC, ViewWriter
 
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph

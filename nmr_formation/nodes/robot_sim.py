@@ -47,9 +47,12 @@ from rclpy.time import Duration, Time
 from nmr_formation.core.plausibility import over_limit
 from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
                                            wrap)
-from nmr_formation.nodes.common import (COMMAND_QOS, OK, PUBLISHER_QOS, WARN, ConfigError, ShellNode,
-                                        is_finite_twist, limits_from, quaternion_from_yaw,
-                                        sample_period_ns)
+from nmr_formation.core.alignment import sample_period_ns
+from nmr_formation.nodes.common import ShellNode
+from nmr_formation.nodes.health import OK, WARN
+from nmr_formation.nodes.inputs import is_finite_twist, quaternion_from_yaw
+from nmr_formation.nodes.params import ConfigError, limits_from
+from nmr_formation.nodes.qos import COMMAND_QOS, PUBLISHER_QOS
 from nmr_formation.nodes.lockstep_nodes import SimLockstep
 from nmr_formation.nodes.process import run_node
 

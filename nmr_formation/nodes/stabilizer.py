@@ -13,8 +13,10 @@ from geometry_msgs.msg import Vector3Stamped
 
 from nmr_formation.core.kinematics import wrap
 from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains, check_gains
-from nmr_formation.nodes.common import (RESET_AFTER_STOP, PUBLISHER_QOS, ConfigError, SingleRobotNode,
-                                        all_finite, limits_from)
+from nmr_formation.nodes.common import SingleRobotNode
+from nmr_formation.nodes.inputs import all_finite
+from nmr_formation.nodes.params import ConfigError, limits_from
+from nmr_formation.nodes.qos import PUBLISHER_QOS
 from nmr_formation.nodes.process import run_node
 
 
@@ -54,9 +56,8 @@ class StabilizerNode(SingleRobotNode):
             self.limits = limits
         return commit
 
-    def on_resume(self, stopped_for: float) -> None:
-        if stopped_for > RESET_AFTER_STOP:
-            self.law.reset()
+    def on_reset(self) -> None:
+        self.law.reset()
 
     def _tick(self) -> None:
         now = self.now()

@@ -16,7 +16,10 @@ from geometry_msgs.msg import Pose2D, Vector3Stamped
 
 from nmr_formation.core.kinematics import integrate_held, wrap
 from nmr_formation.core.tracking import SlidingModeTracker, TrackerGains
-from nmr_formation.nodes.common import (PUBLISHER_QOS, SingleRobotNode, all_finite, limits_from)
+from nmr_formation.nodes.common import SingleRobotNode
+from nmr_formation.nodes.inputs import all_finite
+from nmr_formation.nodes.params import limits_from
+from nmr_formation.nodes.qos import PUBLISHER_QOS
 from nmr_formation.nodes.process import run_node
 from nmr_formation.nodes.leader_reference import build_trajectory
 
