@@ -69,8 +69,9 @@ def jump_bounds_of(p) -> JumpBounds:
 class ShellNode(Node):
     """Node with the common parameters (`wait_for_start`, `robot`), a Health and a StartGate.
 
-    A subclass lists its own parameters in `PARAMS`; `parameter_specs()` is everything it declares (what
-    its --help shows).  Its dynamic parameters take effect through `prepare_parameters`.
+    A subclass gives its default name and its own parameters in its class statement
+    (`class X(ShellNode, name=..., params=...)`: `DEFAULT_NAME`, `PARAMS`); `parameter_specs()` is
+    everything it declares (what its --help shows).  Its dynamic parameters take effect through `prepare_parameters`.
     """
 
     PARAMS: Sequence[Param] = ()
@@ -80,8 +81,17 @@ class ShellNode(Node):
     def parameter_specs(cls, params: Optional[Sequence[Param]] = None) -> list[Param]:
         return [*COMMON_PARAMS, *(cls.PARAMS if params is None else params)]
 
-    def __init__(self, node_name: str, params: Optional[Sequence[Param]] = None, **kwargs):
-        super().__init__(node_name, **kwargs)
+    def __init_subclass__(cls, name: Optional[str] = None, params: Optional[Sequence[Param]] = None, **kwargs):
+        """`class X(ShellNode, name='controller', params=SPECS)`: the node's default name (`DEFAULT_NAME`, also
+        its executable's) and its own parameter specs (`PARAMS`)."""
+        super().__init_subclass__(**kwargs)
+        if name is not None:
+            cls.DEFAULT_NAME = name
+        if params is not None:
+            cls.PARAMS = params
+
+    def __init__(self, node_name: Optional[str] = None, params: Optional[Sequence[Param]] = None, **kwargs):
+        super().__init__(node_name or self.DEFAULT_NAME, **kwargs)
         robot_default = self.get_namespace().strip('/')
         self.specs = [dataclasses.replace(s, default=robot_default) if s.name == 'robot' else s
                       for s in self.parameter_specs(params)]
@@ -305,7 +315,7 @@ class SingleRobotNode(ShellNode):
     def parameter_specs(cls, params: Optional[Sequence[Param]] = None) -> list[Param]:
         return [*super().parameter_specs(params), *SINGLE_ROBOT_EXTRA]
 
-    def __init__(self, node_name: str, params: Optional[Sequence[Param]] = None, **kwargs):
+    def __init__(self, node_name: Optional[str] = None, params: Optional[Sequence[Param]] = None, **kwargs):
         super().__init__(node_name, params, **kwargs)
         self.watchdog = Watchdog(self.p.pose_timeout)
         self.pose = Input('pose', self.resolve_topic_name('pose'))

@@ -10,6 +10,10 @@ How.  `timer_create(CLOCK_MONOTONIC, SIGEV_THREAD)`: on expiry glibc starts a na
 notify function with the timer's value, here `_exit(code)`.  No Python code, no GIL.  `faulthandler`
 first writes every thread's Python stack to stderr (the node's log), the evidence of where it hung.
 
+Why not `faulthandler.dump_traceback_later(seconds, exit=True)`, also a native thread: it always exits with
+status 1 (CPython's faulthandler calls `_exit(1)`), and a node stopped by SIGINT must exit 0 (`process`
+arms this with the run's status); it also keeps one deadline only, which the stack dump here already uses.
+
 Linux / glibc only (the platform of this stack); elsewhere `arm` returns False and the caller falls back to
 a Python timer.
 """

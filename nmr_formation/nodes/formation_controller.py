@@ -73,11 +73,8 @@ def gains_from(p) -> FormationGains:
                           desai_k=tuple(p.desai_k))
 
 
-class FormationControllerNode(ControllerLockstep, ShellNode):
-    DEFAULT_NAME = 'controller'
-    PARAMS = PARAMS
-
-    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+class FormationControllerNode(ControllerLockstep, ShellNode, name='controller', params=PARAMS):
+    def __init__(self, node_name=None, **kwargs):
         super().__init__(node_name, **kwargs)
         p = self.p
         self.output = p.feedback == 'output'

@@ -50,11 +50,8 @@ WARMUP_SAMPLES = 100     # parent poses before the misdating check (about 1 s: t
 from nmr_formation.node_params import HGO_OBSERVER as PARAMS  # noqa: E402  ROS-free, read by check too
 
 
-class HgoObserverNode(ObserverLockstep, ShellNode):
-    DEFAULT_NAME = 'observer'
-    PARAMS = PARAMS
-
-    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+class HgoObserverNode(ObserverLockstep, ShellNode, name='observer', params=PARAMS):
+    def __init__(self, node_name=None, **kwargs):
         super().__init__(node_name, **kwargs)
         p = self.p
         self.extended = p.observer_type == 'extended'

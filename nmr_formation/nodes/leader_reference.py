@@ -38,11 +38,8 @@ def build_trajectory(kind: str, params_json: str):
     return traj
 
 
-class LeaderReference(ReferenceLockstep, ShellNode):
-    DEFAULT_NAME = 'reference'
-    PARAMS = PARAMS
-
-    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+class LeaderReference(ReferenceLockstep, ShellNode, name='reference', params=PARAMS):
+    def __init__(self, node_name=None, **kwargs):
         super().__init__(node_name, **kwargs)
         p = self.p
         self.trajectory = build_trajectory(p.trajectory, p.trajectory_params)

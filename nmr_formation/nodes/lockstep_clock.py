@@ -50,11 +50,8 @@ from nmr_formation.node_params import LOCKSTEP_CLOCK as PARAMS  # ROS-free, read
 
 
 
-class LockstepClock(ShellNode):
-    DEFAULT_NAME = 'clock_source'
-    PARAMS = PARAMS
-
-    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+class LockstepClock(ShellNode, name='clock_source', params=PARAMS):
+    def __init__(self, node_name=None, **kwargs):
         super().__init__(node_name, **kwargs)
         p = self.p
         robots = [r for r in p.robots if r]

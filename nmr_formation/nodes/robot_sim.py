@@ -64,11 +64,8 @@ PHASE_PATIENCE = 10        # ... and this many late ticks in a row re-align the 
 from nmr_formation.node_params import ROBOT_SIM as PARAMS  # ROS-free, read by nmr-formation check too
 
 
-class RobotSim(SimLockstep, ShellNode):
-    DEFAULT_NAME = 'sim'
-    PARAMS = PARAMS
-
-    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+class RobotSim(SimLockstep, ShellNode, name='sim', params=PARAMS):
+    def __init__(self, node_name=None, **kwargs):
         super().__init__(node_name, **kwargs)
         p = self.p
         self.plant_dt = p.plant_dt

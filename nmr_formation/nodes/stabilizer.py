@@ -28,11 +28,8 @@ def gains_from(p) -> StabilizerGains:
     return StabilizerGains(k0=p.k0, eps0=p.eps0, lam=p.lam, a=p.a, phi=p.phi)
 
 
-class StabilizerNode(SingleRobotNode):
-    DEFAULT_NAME = 'stabilizer'
-    PARAMS = PARAMS
-
-    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+class StabilizerNode(SingleRobotNode, name='stabilizer', params=PARAMS):
+    def __init__(self, node_name=None, **kwargs):
         super().__init__(node_name, **kwargs)
         p = self.p
         try:

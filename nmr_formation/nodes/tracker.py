@@ -33,11 +33,8 @@ def gains_from(p) -> TrackerGains:
     return TrackerGains(k1=p.k1, k2=p.k2, phi=p.phi, d_min=p.d_min)
 
 
-class TrackerNode(SingleRobotNode):
-    DEFAULT_NAME = 'tracker'
-    PARAMS = PARAMS
-
-    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+class TrackerNode(SingleRobotNode, name='tracker', params=PARAMS):
+    def __init__(self, node_name=None, **kwargs):
         super().__init__(node_name, **kwargs)
         p = self.p
         self.law = SlidingModeTracker(gains_from(p))
