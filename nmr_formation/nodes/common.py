@@ -65,7 +65,6 @@ def jump_bounds_of(p) -> JumpBounds:
                       p.jump_turn_rate if p.jump_turn_rate > 0.0 else math.inf, p.jump_slack, p.jump_heading_slack)
 
 
-
 class ShellNode(Node):
     """Node with the common parameters (`wait_for_start`, `robot`), a Health and a StartGate.
 
