@@ -12,8 +12,10 @@ import json
 from geometry_msgs.msg import Twist, TwistStamped
 
 from nmr_formation.core.trajectories import make_trajectory
-from nmr_formation.nodes.common import (OK, PUBLISHER_QOS, ConfigError, ShellNode,
-                                        limits_from)
+from nmr_formation.nodes.common import ShellNode
+from nmr_formation.nodes.health import OK
+from nmr_formation.nodes.params import ConfigError, limits_from
+from nmr_formation.nodes.qos import PUBLISHER_QOS
 from nmr_formation.nodes.lockstep_nodes import ReferenceLockstep
 from nmr_formation.nodes.process import run_node
 
@@ -36,11 +38,8 @@ def build_trajectory(kind: str, params_json: str):
     return traj
 
 
-class LeaderReference(ReferenceLockstep, ShellNode):
-    DEFAULT_NAME = 'reference'
-    PARAMS = PARAMS
-
-    def __init__(self, node_name: str = DEFAULT_NAME, **kwargs):
+class LeaderReference(ReferenceLockstep, ShellNode, name='reference', params=PARAMS):
+    def __init__(self, node_name=None, **kwargs):
         super().__init__(node_name, **kwargs)
         p = self.p
         self.trajectory = build_trajectory(p.trajectory, p.trajectory_params)
