@@ -24,6 +24,7 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-jinja2</exec_depend>
   <!-- the shipped launch files (share/nmr_formation/launch/*.launch.xml): `ros2 launch`, its XML frontend and
        the <node> action; not on PyPI, and not needed by `nmr-formation run`, which starts the nodes itself -->
   <exec_depend>ros2launch</exec_depend>

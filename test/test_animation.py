@@ -1,4 +1,4 @@
-"""The report's animation and one-screen summary (nmr_formation/animation.py), on synthetic bags."""
+"""The report's animation and one-screen summary (nmr_formation/analysis/animation.py), on synthetic bags."""
 import base64
 import html
 import os
@@ -13,7 +13,7 @@ import pytest
 import bagfactory
 from nmr_formation import cli
 from nmr_formation.analysis import analyze, load_run
-from nmr_formation.animation import ANIMATION, FPS, MAX_FRAMES, SETTLE_CHART, frame_times
+from nmr_formation.analysis.animation import ANIMATION, FPS, MAX_FRAMES, SETTLE_CHART, frame_times
 
 LIMIT_BYTES = 5 * 1024 * 1024
 

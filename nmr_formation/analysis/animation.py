@@ -8,7 +8,7 @@ offset point), the digraph edges parent -> child, trails, and a clock.  The work
 shows run time).  Frames are quantized on arrival to one small fixed palette, so the file stays small
 (about 1 MB for a 30 s V formation run) and the frames held in memory are 1 byte per pixel.
 
-A truncated recording animates what exists: the grid of `analysis.load_run` ends where the data end, a
+A truncated recording animates what exists: the grid of `reconstruction.load_run` ends where the data end, a
 robot with no pose at an instant is not drawn, and the clock says where the recording stops.
 
 `report_head(run, summary, claims, out)` writes the animation and the settle-time bar chart and returns the
@@ -23,10 +23,12 @@ from typing import Dict, List, Tuple
 
 import numpy as np
 
-from .analysis import (NOT_JUDGED, OF_LIMIT_S, SF_LIMIT_S, RunData, _claim_line, _colors, _figure, _max_settle,
-                       _save, _triangle, describe_extent)
-from .core.formation import desired_offset_point, desired_pose
-from .core.metrics import SETTLE_ABS
+from ..core.formation import desired_offset_point, desired_pose
+from ..core.metrics import SETTLE_ABS
+from .claims import NOT_JUDGED, OF_LIMIT_S, SF_LIMIT_S, worst_settle
+from .extent import describe_extent
+from .figures import new_figure, robot_colors, save_png, triangle
+from .reconstruction import RunData
 
 ANIMATION = 'animation.gif'          # the file analyze writes beside report.html
 SETTLE_CHART = 'settle_times.png'
@@ -86,7 +88,7 @@ def write_animation(run: RunData, path, fps: float = FPS, max_frames: int = MAX_
     path = Path(path)
     c = run.columns
     names = list(run.robots) + (['reference'] if 'reference.x' in c else [])
-    colors = _colors(names)
+    colors = robot_colors(names)
     times = frame_times(run.t, fps, max_frames)
     ks = np.clip(np.searchsorted(run.t, times), 0, run.t.size - 1)
 
@@ -111,7 +113,7 @@ def write_animation(run: RunData, path, fps: float = FPS, max_frames: int = MAX_
     size = max(0.03 * span, 0.08)
     pad = 3 * size
 
-    fig = _figure(*FIG_SIZE)
+    fig = new_figure(*FIG_SIZE)
     fig.set_dpi(DPI)
     ax = fig.add_axes((0.1, 0.1, 0.68, 0.8))
     ax.set_xlim(xs.min() - pad, xs.max() + pad)
@@ -158,13 +160,13 @@ def write_animation(run: RunData, path, fps: float = FPS, max_frames: int = MAX_
                 ok = bool(np.isfinite(x[k]) and np.isfinite(y[k]) and np.isfinite(th[k]))
                 bodies[r].set_visible(ok)
                 if ok:
-                    bodies[r].set_xy(_triangle(x[k], y[k], th[k], size))
+                    bodies[r].set_xy(triangle(x[k], y[k], th[k], size))
             for ch, (pose, point) in slots.items():
                 ok = bool(np.all(np.isfinite(pose[i])))
                 slot_shapes[ch].set_visible(ok)
                 slot_points[ch].set_visible(ok)
                 if ok:
-                    slot_shapes[ch].set_xy(_triangle(*pose[i], size))
+                    slot_shapes[ch].set_xy(triangle(*pose[i], size))
                     slot_points[ch].set_data([point[i, 0]], [point[i, 1]])
                 par = run.parents[ch]
                 edges[ch].set_data([c[f'{par}.x'][k], c[f'{ch}.x'][k]], [c[f'{par}.y'][k], c[f'{ch}.y'][k]])
@@ -182,12 +184,12 @@ def plot_settle_times(run: RunData, summary: dict, path) -> Path:
     key = 'followers' if 'followers' in summary else 'robots'
     rows = summary.get(key, {})
     names = list(rows)
-    fig = _figure(6.0, 0.5 + 0.28 * max(len(names), 1))
+    fig = new_figure(6.0, 0.5 + 0.28 * max(len(names), 1))
     ax = fig.add_subplot(1, 1, 1)
     limit = SF_LIMIT_S if run.feedback == 'state' else OF_LIMIT_S
     settled = [v for v in (r.get('settle_1cm_s') for r in rows.values()) if v is not None and math.isfinite(v)]
     end = 1.25 * max(settled + ([limit] if run.task == 'formation' else []) + [0.1])   # 'never' bars reach here
-    colors = _colors(list(run.robots))
+    colors = robot_colors(list(run.robots))
     for i, n in enumerate(names):
         v = rows[n].get('settle_1cm_s')
         never = v is None or not math.isfinite(v)
@@ -204,7 +206,7 @@ def plot_settle_times(run: RunData, summary: dict, path) -> Path:
     ax.set_xlabel(f't1cm [s]: |e| <= {SETTLE_ABS * 100:g} cm from then on', fontsize=7)
     ax.grid(True, axis='x', alpha=0.3)
     fig.tight_layout(pad=0.4)
-    return _save(fig, Path(path))
+    return save_png(fig, Path(path))
 
 
 def report_head(run: RunData, summary: dict, claims: List[dict], out) -> Tuple[list, Dict[str, Path]]:
@@ -217,9 +219,8 @@ def report_head(run: RunData, summary: dict, claims: List[dict], out) -> Tuple[l
     blocks: list = [('img', files['animation'],
                      f'The run, top view ({frames} frames, {FPS} per s of run time up to {MAX_FRAMES}): robots as '
                      'triangles along their heading, dashed: each follower\'s desired slot, trails, the clock')]
-    held = [_claim_line(c) for c in claims]          # as in the report's claims section: with the figures
-    worst_t, worst = _max_settle(summary)
-    lines: list = [('h2', 'Summary'), ('ul', held)]
+    worst_t, worst = worst_settle(summary)
+    lines: list = [('h2', 'Summary'), ('claims', claims)]   # as in the claims section
     if worst is not None:
         lines.append(('p', f"Worst follower: {worst} (parent {summary['followers'][worst]['parent']}), t1cm "
                            + ('never (|e| > 1 cm at the end)' if worst_t == math.inf else f'{worst_t:.3f} s')
