@@ -204,6 +204,49 @@ def test_report_and_claims(analysed, bags):
     assert [c['status'] for c in written['claims']] == [c['status'] for c in result['claims']]
 
 
+def test_report_templates_render_every_block_kind(tmp_path):
+    """report.md and report.html come from the Jinja2 templates: Markdown table cells escape |, the HTML is
+    autoescaped (text never becomes markup), a claim's status is coloured by its class, images are embedded."""
+    from nmr_formation.analysis import render_report
+    png = tmp_path / 'chart.png'
+    png.write_bytes(b'\x89PNG fake')
+    claims = [{'claim': 'A < 2 s', 'status': 'MET', 'detail': 'x <b>y</b>'},
+              {'claim': 'B', 'status': 'NOT JUDGED', 'detail': 'truncated'}]
+    blocks = [('h1', 'T & <x>'), ('p', 'a <script>alert(1)</script> b'), ('ul', ['one', '**not bold**']),
+              ('claims', claims), ('table', ['k|v', 'n'], [['a|b', '1'], ['c', 2]]), ('img', png, 'cap "q"'),
+              ('h3', 'end')]
+    text = render_report(blocks, 'title <t>')
+    assert text['md'] == ('# T & <x>\n\na <script>alert(1)</script> b\n\n- one\n- **not bold**\n\n'
+                          '- **A < 2 s**: MET — x <b>y</b>\n- **B**: NOT JUDGED — truncated\n\n'
+                          '| k\\|v | n |\n|---|---|\n| a\\|b | 1 |\n| c | 2 |\n\n![cap "q"](chart.png)\n\n### end\n')
+    page = text['html']
+    assert page.startswith('<!DOCTYPE html>\n') and page.endswith('</body></html>\n')
+    assert '<title>title &lt;t&gt;</title>' in page and '<h1>T &amp; &lt;x&gt;</h1>' in page
+    assert '<script>' not in page and '&lt;script&gt;' in page
+    assert '<li>**not bold**</li>' in page
+    assert '<li><b>A &lt; 2 s</b>: <span class="MET">MET</span> — x &lt;b&gt;y&lt;/b&gt;</li>' in page
+    assert '<span class="NA">NOT JUDGED</span>' in page
+    assert '<th>k|v</th>' in page and '<td>2</td>' in page
+    import base64
+    assert f'src="data:image/png;base64,{base64.b64encode(png.read_bytes()).decode()}"' in page
+    assert 'alt="cap &#34;q&#34;"' in page
+
+
+def test_analysis_modules_small_and_layered():
+    """nmr_formation/analysis: each module under 500 lines, each importing only the layers before it (records,
+    extent, reconstruction, claims, figures, animation, report), so a change goes down, never back up."""
+    import ast
+    layers = ['records', 'extent', 'reconstruction', 'claims', 'figures', 'animation', 'report']
+    pkg = REPO / 'nmr_formation' / 'analysis'
+    assert sorted(p.stem for p in pkg.glob('*.py')) == sorted(layers + ['__init__'])
+    for i, name in enumerate(layers):
+        source = (pkg / f'{name}.py').read_text()
+        assert len(source.splitlines()) < 500, name
+        used = {node.module.split('.')[0] for node in ast.walk(ast.parse(source))
+                if isinstance(node, ast.ImportFrom) and node.level == 1 and node.module}
+        assert used <= set(layers[:i]), f'{name} imports {used - set(layers[:i])}'
+
+
 def test_single_bag_claims_not_applicable(bags, tmp_path):
     result = analyze(bags['of'].path, tmp_path)
     status = {c['claim']: c['status'] for c in result['claims']}
