@@ -6,7 +6,7 @@ the whole run's extent, each robot a triangle along its heading, each follower's
 offset point), the digraph edges parent -> child, trails, and a clock.  The work is bounded up front
 (`frame_times`): FPS frames per second of run time, at most MAX_FRAMES (a longer run plays faster; the clock
 shows run time).  Frames are quantized on arrival to one small fixed palette, so the file stays small
-(about 1 MB for a 30 s V formation run) and the frames held in memory are 1 byte per pixel.
+(0.27 MB for a 30 s V formation run of test/bagfactory.py) and the frames held in memory are 1 byte per pixel.
 
 A truncated recording animates what exists: the grid of `reconstruction.load_run` ends where the data end, a
 robot with no pose at an instant is not drawn, and the clock says where the recording stops.
