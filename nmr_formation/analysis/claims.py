@@ -21,7 +21,9 @@ SF_LIMIT_S = 2.0
 OF_LIMIT_S = 1.2
 RECOVER_REL = 0.20          # OF settle_1cm within 20 % of SF ...
 RECOVER_ABS_S = 0.20        # ... or within 0.2 s, whichever is larger
+MET, NOT_MET = 'MET', 'NOT MET'   # a claim's status: the data show it holds, or that it does not
 NOT_JUDGED = 'NOT JUDGED'   # a claim the recording holds too little data for
+NOT_APPLICABLE = 'N/A'      # a claim no bag given applies to
 
 # -------------------------------------------------------------------------------------------- summary
 
@@ -93,14 +95,14 @@ def _convergence_claim(claim: str, feedback: str, limit: float, runs) -> List[di
                      '(truncated), after the limit' if value == math.inf else
                      f'max t1cm over followers >= {fmt_settle(value)} ({worst}) in {run.name}, shown by its data up '
                      f'to t = {until:.3f} s (truncated)')
-            out.append({'claim': claim, 'status': 'NOT MET', 'measured': value, 'run': run.name,
+            out.append({'claim': claim, 'status': NOT_MET, 'measured': value, 'run': run.name,
                         'detail': f'{shown}; {criterion}'})
             continue
-        out.append({'claim': claim, 'status': 'MET' if met else 'NOT MET', 'measured': value, 'run': run.name,
+        out.append({'claim': claim, 'status': MET if met else NOT_MET, 'measured': value, 'run': run.name,
                     'detail': f'max t1cm over followers = {fmt_settle(value)} ({worst}) in {run.name}; {criterion}'})
     if not out:
         kind = 'state' if feedback == 'state' else 'output'
-        out.append({'claim': claim, 'status': 'N/A', 'measured': None, 'run': None,
+        out.append({'claim': claim, 'status': NOT_APPLICABLE, 'measured': None, 'run': None,
                     'detail': f'no {kind}-feedback formation bag given (add one with --compare)'})
     return out
 
@@ -110,7 +112,7 @@ def _recovers_claim(runs, comparing: bool) -> dict:
     rule = (f"rule: every follower's OF t1cm within max({RECOVER_REL:.0%} of SF, {RECOVER_ABS_S:g} s) of its SF "
             "t1cm, and both final errors < 1 cm")
     if not comparing:
-        return dict(base, status='N/A', detail='needs a state- and an output-feedback bag (analyze SF_BAG '
+        return dict(base, status=NOT_APPLICABLE, detail='needs a state- and an output-feedback bag (analyze SF_BAG '
                                                 '--compare OF_BAG); ' + rule)
     formation = [(r, s) for r, s in runs if r.task == 'formation']
     main = formation[0] if formation else None
@@ -121,7 +123,7 @@ def _recovers_claim(runs, comparing: bool) -> dict:
     elif main is not None:
         sf = main
     if sf is None or of is None:
-        return dict(base, status='N/A', detail='the bags compared are not one state- and one output-feedback '
+        return dict(base, status=NOT_APPLICABLE, detail='the bags compared are not one state- and one output-feedback '
                                                 'formation run; ' + rule)
     cut = [r for r, _ in (sf, of) if r.recording.get('truncated')]
     if cut:
@@ -132,7 +134,7 @@ def _recovers_claim(runs, comparing: bool) -> dict:
     worst, worst_name, failures, finals = 0.0, None, [], 0.0
     common = [f for f in sf[1]['followers'] if f in of[1]['followers']]
     if not common:
-        return dict(base, status='N/A', detail='the two runs have no follower in common; ' + rule)
+        return dict(base, status=NOT_APPLICABLE, detail='the two runs have no follower in common; ' + rule)
     for f in common:
         a, b = sf[1]['followers'][f], of[1]['followers'][f]
         finals = max(finals, a['final_error_m'], b['final_error_m'])
@@ -152,7 +154,7 @@ def _recovers_claim(runs, comparing: bool) -> dict:
               f'{f" ({worst_name})" if worst_name else ""}, max final error {finals:.2e} m; ' + rule)
     if failures:
         detail += '; fails: ' + '; '.join(failures)
-    return dict(base, status='NOT MET' if failures else 'MET', measured=worst, run=f'{sf[0].name} vs {of[0].name}',
+    return dict(base, status=NOT_MET if failures else MET, measured=worst, run=f'{sf[0].name} vs {of[0].name}',
                 detail=detail)
 
 

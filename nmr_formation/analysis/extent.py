@@ -19,6 +19,7 @@ from .records import T_HEADER, T_ODOM, T_STRING, AnalysisError, first_line, stam
 STOPPED_S = 1.0             # a robot whose odom ends this long before the leader's had stopped publishing
 RUN_JSON = 'run.json'       # `nmr-formation run`'s record, beside the bag directory
 
+
 def _run_json(where) -> Optional[dict]:
     """The run.json of `nmr-formation run` beside the bag directory (beside a bare .mcap file), if it
     describes this bag."""

@@ -21,7 +21,7 @@ import numpy as np
 from ..bag import locate_bag
 from ..core.metrics import SETTLE_ABS, SETTLE_REL
 from .animation import report_head
-from .claims import NOT_JUDGED, evaluate_claims, summary_from_run
+from .claims import MET, NOT_APPLICABLE, NOT_JUDGED, NOT_MET, evaluate_claims, summary_from_run
 from .extent import describe_extent
 from .figures import plot_compare, plot_errors, plot_inputs, plot_paths, plot_sliding
 from .reconstruction import OBSERVER_SKIP_S, RunData, load_run
@@ -137,7 +137,7 @@ def _run_blocks(run: RunData, summary: dict, title: str) -> list:
     return blocks
 
 
-STATUS_CLASS = {'MET': 'MET', 'NOT MET': 'NOT', NOT_JUDGED: 'NA', 'N/A': 'NA'}   # report.html's colour per status
+STATUS_CLASS = {MET: 'MET', NOT_MET: 'NOT', NOT_JUDGED: 'NA', NOT_APPLICABLE: 'NA'}   # report.html's colour per status
 
 
 def _data_uri(path: Path) -> str:
