@@ -39,58 +39,15 @@ import yaml
 
 from .analysis import AnalysisError, bag_extent, describe_extent
 from .bag import BagError, load_message_class, open_bag, read_bag
+from .qos_yaml import qos_from_yaml
+from .view import FRAMES_TOPIC, MARKERS_TOPIC, T_MARKERS, TRAIL_MAX_POINTS, TRAIL_PERIOD_NS
 
 DEFAULT_DELAY = 0.5          # s before the first message (discovery)
 DEFAULT_CLOCK_HZ = 100.0
 MARKER_HZ = 10.0
-from .view import FRAMES_TOPIC, MARKERS_TOPIC, T_MARKERS, TRAIL_MAX_POINTS, TRAIL_PERIOD_NS  # noqa: E402
 CLOCK_TOPIC = '/clock'
 ACK_TIMEOUT_S = 1.0
 LATENESS_WINDOW = 65536      # messages whose lateness is kept for the median and p95 (512 KB)
-
-
-# ------------------------------------------------------------------------------------------------ QoS
-
-_RELIABILITY = {'reliable': 1, 'best_effort': 2, 'system_default': 0, 'best_available': 4}
-_DURABILITY = {'transient_local': 1, 'volatile': 2, 'system_default': 0, 'best_available': 4}
-_HISTORY = {'keep_last': 1, 'keep_all': 2, 'system_default': 0}
-
-
-def _policy(value, names: Dict[str, int]) -> Optional[int]:
-    if isinstance(value, bool):
-        return None
-    if isinstance(value, int):
-        return value
-    if isinstance(value, str):
-        return names.get(value.strip().lower())
-    return None
-
-
-def qos_from_yaml(text: str):
-    """An rclpy QoSProfile from rosbag2's offered_qos_profiles YAML (merged over all publishers)."""
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    default = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
-    try:
-        profiles = yaml.safe_load(text) if text else None
-    except yaml.YAMLError:
-        return default
-    if not isinstance(profiles, list) or not profiles or not all(isinstance(p, dict) for p in profiles):
-        return default
-    reliability = [_policy(p.get('reliability'), _RELIABILITY) for p in profiles]
-    durability = [_policy(p.get('durability'), _DURABILITY) for p in profiles]
-    history = [_policy(p.get('history'), _HISTORY) for p in profiles]
-    depths = [p.get('depth') for p in profiles
-              if isinstance(p.get('depth'), int) and not isinstance(p.get('depth'), bool)]
-    # A reliable / transient_local publisher matches every subscriber a weaker one would.
-    rel = ReliabilityPolicy.RELIABLE if any(r in (1, 0, 4, None) for r in reliability) \
-        else ReliabilityPolicy.BEST_EFFORT
-    dur = DurabilityPolicy.TRANSIENT_LOCAL if any(d == 1 for d in durability) else DurabilityPolicy.VOLATILE
-    keep_all = all(h == 2 for h in history)
-    depth = max([d for d in depths if d > 0] or [10])
-    if keep_all:
-        return QoSProfile(history=HistoryPolicy.KEEP_ALL, depth=depth, reliability=rel, durability=dur)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=rel, durability=dur)
 
 
 # ----------------------------------------------------------------------------------------------- plan
