@@ -26,7 +26,7 @@ from rclpy.serialization import serialize_message  # noqa: E402
 
 from nmr_formation.orchestrator import pick_domain_id  # noqa: E402
 from nmr_formation.bag import (  # noqa: E402
-    METADATA_FILE, METADATA_KEY, BagError, BagWriter, DEFAULT_QOS_PROFILES, bag_info, locate_bag,
+    METADATA_FILE, METADATA_KEY, BagError, BagWriter, DEFAULT_QOS_PROFILES, bag_info, bag_status, locate_bag,
     message_definition, metadata_path, qos_profiles_yaml, read_bag, storage_path,
     type_description_hash)
 
@@ -382,6 +382,104 @@ def test_killed_writer_file_is_readable(tmp_path):
     assert [m.log_time_ns for m in got] == list(range(len(got)))
     assert not os.path.exists(metadata_path(path))
     assert locate_bag(path) == (storage_path(path), os.path.normpath(path), None)
+
+
+
+def _chunk_indexes(path):
+    from mcap.reader import make_reader
+    with open(path, 'rb') as f:
+        return sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+
+
+def test_corrupt_chunk_ends_the_readable_data(tmp_path):
+    """A byte flipped inside a chunk of a closed bag: the chunk fails its check, the data end before it, the
+    status names it; a corrupt message index (not needed to read) is skipped and every message is read."""
+    full = Path(storage_path(tmp_path / 'full'))
+    expected = write_sample_bag(full.parent, n=30, chunk_size=1024, shuffle_times=False)
+    data = full.read_bytes()
+    ends = chunk_ends(full)
+    index = _chunk_indexes(full)[3]
+    broken = bytearray(data)
+    broken[index.chunk_start_offset + index.chunk_length - 20] ^= 0x5A      # in the compressed data
+    path = tmp_path / 'flipped.mcap'
+    path.write_bytes(bytes(broken))
+    status = bag_status(path)
+    assert status.readable == index.chunk_start_offset and status.messages == ends[2][1] and status.lost_data
+    assert any(p.startswith(f'corrupt chunk record at offset {index.chunk_start_offset} (') for p in status.problems)
+    got = [(m.log_time_ns, m.topic, key_of(m.topic, m.msg)) for m in read_bag(path)]
+    assert got == expected[:ends[2][1]]
+
+    from mcap.records import MessageIndex
+    from mcap.stream_reader import StreamReader
+    with open(full, 'rb') as f:
+        offset = 8
+        for record in StreamReader(f, skip_magic=False, emit_chunks=True).records:
+            if isinstance(record, MessageIndex):
+                break
+            offset = f.tell()
+    broken = bytearray(data)
+    broken[offset + 9 + 2:offset + 9 + 6] = (2 ** 32 - 1).to_bytes(4, 'little')  # its array's length
+    path.write_bytes(bytes(broken))
+    assert [(m.log_time_ns, m.topic, key_of(m.topic, m.msg)) for m in read_bag(path)] == expected
+    assert bag_status(path).intact
+
+
+def test_zero_tail_stops_at_once(tmp_path):
+    """A tail of zeros (64 MB here) is where the data end: named, and not read record by record."""
+    full = Path(storage_path(tmp_path / 'full'))
+    write_sample_bag(full.parent, n=30, chunk_size=1024, shuffle_times=False)
+    end, count = chunk_ends(full)[4]
+    path = tmp_path / 'zeros.mcap'
+    with open(path, 'wb') as f:
+        f.write(full.read_bytes()[:end])
+        f.truncate(end + 64 * 2 ** 20)
+    start = time.process_time()
+    status = bag_status(path)
+    assert time.process_time() - start < 5.0      # a record-by-record walk of 64 MB of zeros takes minutes
+    assert status.readable == end and status.messages == count
+    assert any('bytes of zeros after its last complete record' in p for p in status.problems)
+
+
+def test_reading_raw_needs_no_rclpy(sample_bag, tmp_path):
+    """The analysis reads bags where rclpy may be missing: bag_info, bag_status and raw reads, and writing
+    with string QoS policies, work with rclpy blocked."""
+    path, expected = sample_bag
+    script = (
+        'import sys\n'
+        "sys.modules['rclpy'] = None\n"
+        f'sys.path.insert(0, {str(REPO)!r})\n'
+        'from nmr_formation.bag import BagWriter, DEFAULT_QOS_PROFILES, bag_info, bag_status, read_bag\n'
+        f'info = bag_info({str(path)!r})\n'
+        f'n = sum(1 for _ in read_bag({str(path)!r}, raw=True))\n'
+        f'w = BagWriter({str(tmp_path / "w")!r}); w.close()\n'
+        f'print(n, sum(v["count"] for v in info.values()), bag_status({str(path)!r}).intact)\n')
+    proc = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split() == [str(len(expected)), str(len(expected)), 'True']
+
+
+def test_qos_policy_names_are_rclpys():
+    """Every rclpy policy is written as rmw spells it (its enum name, lower case) and read back to itself;
+    ints as older distributions wrote them read too; unknown names fall back as replay documents."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, ReliabilityPolicy
+
+    from nmr_formation.qos_yaml import qos_from_yaml
+    for history in (HistoryPolicy.KEEP_LAST, HistoryPolicy.KEEP_ALL):
+        for reliability in (ReliabilityPolicy.RELIABLE, ReliabilityPolicy.BEST_EFFORT):
+            for durability in (DurabilityPolicy.VOLATILE, DurabilityPolicy.TRANSIENT_LOCAL):
+                profile = {'history': history, 'depth': 3, 'reliability': reliability, 'durability': durability,
+                           'liveliness': LivelinessPolicy.MANUAL_BY_TOPIC}
+                text = qos_profiles_yaml([profile])
+                assert text.split('\n')[0] == f'- history: {history.name.lower()}'
+                assert '  liveliness: manual_by_topic' in text
+                assert qos_profiles_yaml([{k: int(v) for k, v in profile.items()}]) == text
+                q = qos_from_yaml(text)
+                assert (q.history, q.depth, q.reliability, q.durability) == (history, 3, reliability, durability)
+    assert '  reliability: unknown' in qos_profiles_yaml([{'reliability': 3}])
+    assert '  reliability: unknown' in qos_profiles_yaml([{'reliability': 99}])
+    assert qos_from_yaml('- reliability: unknown\n  durability: nonsense\n').reliability == ReliabilityPolicy.RELIABLE
+    assert qos_from_yaml('- reliability: best_effort\n- reliability: 2\n').reliability == \
+        ReliabilityPolicy.BEST_EFFORT
 
 
 @pytest.mark.parametrize('content', [b'', b'\x89MCA', os.urandom(4096),
