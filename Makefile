@@ -56,6 +56,7 @@ bench: install
 	$(PY) bench/bench_stack.py --feedback both --duration 8 --out $$B; \
 	$(PY) bench/bench_timing.py $$B/state/v_formation $$B/output/v_formation
 	$(PY) bench/bench_analysis.py
+	$(PY) bench/bench_bag_read.py
 	$(PY) bench/bench_replay_loop.py --rate 50 --seconds 30
 	$(PY) bench/profile_controller.py --feedback output --top 15
 	$(PY) bench/bench_agreement.py --scenario config/v_formation.yaml
