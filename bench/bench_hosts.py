@@ -110,13 +110,16 @@ def main() -> int:
             print(f'{n} hosts: FAILED {r["failed"]}\n' + '\n'.join(f'--- {h}\n{t}' for h, t in r['logs'].items()))
             continue
         ready = sorted(r['ready_s'].values())
-        worst = max(abs(a - b) / b for a, b in r['settle_5pct_s'].values() if a is not None and b)
+        off = [abs(a - b) / b for a, b in r['settle_5pct_s'].values() if a is not None and b]
+        unsettled = [f for f, (a, _) in r['settle_5pct_s'].items() if a is None]
+        settle = (f'5 % settle times within {100 * max(off):.0f} % of the headless reference' if off else
+                  'no follower within 5 %') + (f' (never: {", ".join(unsettled)})' if unsettled else '')
         print(f"{n} hosts ({args.discovery}): ready in {ready[0]:.1f}-{ready[-1]:.1f} s per host "
               f"({r['ready_wall_s']:.1f} s from the first command to the last host ready); discovery traffic "
               f"{r['discovery_bytes'] / 1e6:.2f} MB on the bridge until all were ready; "
               f"{r['bytes_per_robot_s'] / 1e3:.1f} kB/s sent per robot host "
               f"(leader + recorder host {r['leader_host_bytes_s'] / 1e3:.1f} kB/s); recording lost: "
-              f"{r['recording_lost']}; 5 % settle times within {100 * worst:.0f} % of the headless reference")
+              f"{r['recording_lost']}; {settle}")
         print('  ' + json.dumps(r))
     return 0
 
