@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .config import rate_setting, setting
 from .kinematics import Limits, wrap
 from .stabilization import sat
 
@@ -46,6 +47,34 @@ class FormationGains:
     damping: float = 0.05                 # delta [m] of the damped inverse of G
     anti_windup_tau: float = 0.05         # tau_aw [s]
     desai_k: tuple[float, float] = (8.0, 8.0)   # (k_L, k_psi) for the baseline
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """controller: the follower's law, its offset point, gains (defaults: `FormationGains`) and rate."""
+    type: str = setting('ism', 'formation law', ros='law', choices=LAWS)
+    offset: float = setting(0.6, 'offset d of the controlled point ahead of the axle [m]', ros=None, min=1e-6)
+    k: tuple[float, float] = setting(FormationGains.k, 'K = diag(k1, k2) [1/s], both > 0', check='positive',
+                                     dynamic=True)
+    switching_gain: float = setting(FormationGains.a, 'switching gain a [m/s], > sup |eta|', min=0.0,
+                                    dynamic=True)
+    boundary_layer: float = setting(FormationGains.boundary_layer, 'boundary layer eps [m]', min=1e-9,
+                                    dynamic=True)
+    reaching_gain: float = setting(FormationGains.reaching, "reaching gain q [1/s]; 0 = the paper's law",
+                                   min=0.0, dynamic=True)
+    damping: float = setting(FormationGains.damping, 'delta [m] of the damped inverse of G', min=0.0,
+                             dynamic=True)
+    anti_windup_tau: float = setting(FormationGains.anti_windup_tau, 'anti-windup time constant [s]',
+                                     min=1e-9, dynamic=True)
+    desai_k: tuple[float, float] = setting(FormationGains.desai_k, '(k_L, k_psi) of the desai baseline [1/s], '
+                                           'both > 0', check='positive', dynamic=True)
+    rate: float = rate_setting()
+
+    @property
+    def gains(self) -> FormationGains:
+        return FormationGains(k=self.k, a=self.switching_gain, boundary_layer=self.boundary_layer,
+                              reaching=self.reaching_gain, damping=self.damping,
+                              anti_windup_tau=self.anti_windup_tau, desai_k=self.desai_k)
 
 
 @dataclass(frozen=True)

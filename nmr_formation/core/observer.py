@@ -28,6 +28,36 @@ would need T < eps).  Initialisation q^(0) = q(0), p^(0) = 0 avoids peaking.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
+
+from .config import setting
+
+OBSERVERS = ('extended', 'parent_velocity')
+
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    """observer: which observer output feedback uses, its time scale and the bound of its estimates."""
+    type: str = setting('extended', "extended: lumped term of the error (HGO-B); parent_velocity: the parent's "
+                        'v, w (HGO-A)', ros='observer_type', choices=OBSERVERS)
+    epsilon: float = setting(0.01, 'observer time scale eps [s] (poles at -1/eps)', min=1e-6, dynamic=True)
+    estimate_bound: float | None = setting(None, 'saturation of every estimate; unset: from the limits '
+                                           '(`observer_bounds`)', ros=None, check='positive')
+
+
+def observer_bounds(observer: ObserverConfig, limits) -> tuple[float, float, float]:
+    """(v, w, sigma) saturation of the observers' estimates: `observer.estimate_bound` when set, else 1.2 x
+    the actuator limits (`kinematics.Limits`) when there are any."""
+    bound = observer.estimate_bound
+    v_b = bound or (1.2 * limits.v_max if math.isfinite(limits.v_max) else 100.0)
+    w_b = bound or (1.2 * limits.w_max if math.isfinite(limits.w_max) else 100.0)
+    if bound:
+        s_b = bound
+    elif limits.active and math.isfinite(limits.v_max) and math.isfinite(limits.w_max):
+        s_b = 1.2 * (limits.v_max + 2 * limits.w_max) + 0.05
+    else:
+        s_b = 300.0
+    return v_b, w_b, s_b
 
 
 def _clip(x: float, bound: float) -> float:

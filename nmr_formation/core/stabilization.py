@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .config import rate_setting, setting
 from .kinematics import wrap
 
 
@@ -39,6 +40,22 @@ class StabilizerGains:
     kick_threshold: float = 1e-3   # rad: below this |x0| with p != 0, rotate open-loop first
     arrive_position: float = 1e-9  # m: dead-band
     arrive_heading: float = 1e-9   # rad
+
+
+@dataclass(frozen=True)
+class StabilizerConfig:
+    """stabilizer: the gains a scenario sets (defaults: `StabilizerGains`) and the rate."""
+    k0: float = setting(StabilizerGains.k0, 'heading rate gain k0 [1/s]', min=1e-9, dynamic=True)
+    eps0: float = setting(StabilizerGains.eps0, 'heading saturation eps0 [rad]: |w| <= k0 eps0', min=1e-9,
+                          dynamic=True)
+    lam: float = setting(StabilizerGains.lam, 'sliding-surface slope lambda [1/s], > k0', min=1e-9, dynamic=True)
+    a: float = setting(StabilizerGains.a, 'switching gain a [m/s]', min=1e-9, dynamic=True)
+    phi: float = setting(StabilizerGains.phi, 'boundary layer phi [m]', min=1e-9, dynamic=True)
+    rate: float = rate_setting()
+
+    @property
+    def gains(self) -> StabilizerGains:
+        return StabilizerGains(k0=self.k0, eps0=self.eps0, lam=self.lam, a=self.a, phi=self.phi)
 
 
 def check_gains(gains: StabilizerGains) -> None:

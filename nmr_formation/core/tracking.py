@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .config import rate_setting, setting
 from .kinematics import wrap
 from .stabilization import sat
 
@@ -27,6 +28,21 @@ class TrackerGains:
     k2: float = 8.0
     phi: float = 1.0          # boundary layer (the paper's unit saturation)
     d_min: float = 0.5        # divide by D = 1 - by ex only while D >= d_min
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """tracker: the gains a scenario sets (defaults: `TrackerGains`) and the rate."""
+    k1: float = setting(TrackerGains.k1, 'gain K1 of s1 = e_x', min=1e-9, dynamic=True)
+    k2: float = setting(TrackerGains.k2, 'gain K2 of s2 = e_theta + atan(v_r e_y)', min=1e-9, dynamic=True)
+    phi: float = setting(TrackerGains.phi, 'boundary layer phi', min=1e-9, dynamic=True)
+    d_min: float = setting(TrackerGains.d_min, 'divide by D = 1 - b_y e_x only while D >= d_min', min=1e-9,
+                           dynamic=True)
+    rate: float = rate_setting()
+
+    @property
+    def gains(self) -> TrackerGains:
+        return TrackerGains(k1=self.k1, k2=self.k2, phi=self.phi, d_min=self.d_min)
 
 
 def tracking_error(pose, ref_pose) -> tuple[float, float, float]:
