@@ -86,7 +86,7 @@ def main() -> int:
         print(f'[limits] |v|<=1.5, |w|<=3, anti-windup, {fb:6}: {settle_row(r.summary)}  worst '
               f'{worst(r.summary):.2f} (target <= 6.5)')
     for name, scn in (('unlimited', base), ('limited', lim)):
-        r = simulate(dataclasses.replace(scn, latency=0.01))
+        r = simulate(scn.replaced(simulation__latency=0.01))
         print(f'[latency] {name} V formation with a 10 ms pose->command delay (simulation.latency), state '
               f'feedback: {settle_row(r.summary)}')
     t0 = time.perf_counter()

@@ -314,12 +314,12 @@ def _refuse_jumps(topics: Dict[str, _Topic], odom_topics: Dict[str, str], scn, n
     from .core.plausibility import refused_samples, scenario_bounds
     if scn is None or not scenario_bounds(scn).active:
         return {}
-    bounds, period = scenario_bounds(scn), 1.0 / min(scn.publish_rate, scn.control_rate)
+    bounds, period = scenario_bounds(scn), 1.0 / min(scn.simulation.publish_rate, scn.control_rate)
     out = {}
     for topic in odom_topics.values():
         tp = topics[topic]
         bad = refused_samples([row[:3] for row in tp.rows], [s * 1e-9 for s in tp.stamp],
-                              [t * 1e-9 for t in tp.log], bounds, scn.parent_timeout, period)
+                              [t * 1e-9 for t in tp.log], bounds, scn.watchdog.parent_timeout, period)
         if any(bad):
             keep = [not b for b in bad]
             tp.rows, tp.stamp, tp.log = ([v for v, k in zip(col, keep) if k] for col in (tp.rows, tp.stamp, tp.log))
@@ -596,8 +596,8 @@ def load_run(bag_path) -> RunData:
 
     # -- who is who
     if scn is not None:
-        task, feedback, controller = scn.task, scn.feedback, scn.controller_type
-        observer_type = scn.observer_type if feedback == 'output' else None
+        task, feedback, controller = scn.task, scn.feedback, scn.controller.type
+        observer_type = scn.observer.type if feedback == 'output' else None
         duration = scn.duration
         robots = [r.name for r in scn.robots]
         parents_all = {r.name: r.parent for r in scn.robots if r.parent is not None}
@@ -789,7 +789,7 @@ def summary_from_run(run: RunData) -> dict:
         summary['controller'] = run.controller
         summary['feasibility'] = run.scenario.feasibility() if run.scenario is not None else None
         if run.feedback == 'output':
-            eps = run.scenario.observer_eps if run.scenario is not None else None
+            eps = run.scenario.observer.epsilon if run.scenario is not None else None
             summary['observer'] = {'type': run.observer_type, 'epsilon': eps}
     return summary
 
@@ -1177,7 +1177,7 @@ def _diagnostics_table(run: RunData):
 def clock_mode(run: RunData) -> str:
     """How the run kept time: 'lockstep (simulation time on /clock)' or 'wall (wall-clock time)', from
     /formation/scenario (`clock`, the orchestrator's), else the scenario's simulation.clock."""
-    mode = run.info.get('clock') or (run.scenario.clock if run.scenario is not None else 'wall')
+    mode = run.info.get('clock') or (run.scenario.simulation.clock if run.scenario is not None else 'wall')
     return 'lockstep (simulation time on /clock)' if mode == 'lockstep' else 'wall (wall-clock time)'
 
 

@@ -28,9 +28,9 @@ def grid_key(scn: Scenario) -> tuple:
     """What the scenarios of one vectorised run must share."""
     from .sim import _time_grid
     T, n = _time_grid(scn)
-    observer = scn.observer_type if scn.feedback == 'output' else None
-    disturbance = scn.disturbance if scn.disturbance != 'none' and scn.disturbed else None
-    return (T, n, scn.plant_dt, scn.latency, scn.controller_type, observer, disturbance)
+    observer = scn.observer.type if scn.feedback == 'output' else None
+    disturbance = scn.disturbance.type if scn.disturbance.type != 'none' and scn.disturbance.robots else None
+    return (T, n, scn.simulation.plant_dt, scn.simulation.latency, scn.controller.type, observer, disturbance)
 
 
 def _leader_commands(scn: Scenario, T: float, n: int, cache: dict) -> np.ndarray:
@@ -49,7 +49,8 @@ def _leader_commands(scn: Scenario, T: float, n: int, cache: dict) -> np.ndarray
 def fleet_spec(scenarios: list[Scenario], cache: dict | None = None) -> FleetSpec:
     """The population of `scenarios` (all with one grid_key): the leaders first, in scenario order, then
     every scenario's followers in its robot order."""
-    from .sim import _time_grid, observer_bounds
+    from .core.observer import observer_bounds
+    from .sim import _time_grid
     first = scenarios[0]
     T, n = _time_grid(first)
     key = grid_key(first)
@@ -70,8 +71,8 @@ def fleet_spec(scenarios: list[Scenario], cache: dict | None = None) -> FleetSpe
             rows[r.name] = row
             row += 1
         for i, r in enumerate(scn.robots):
-            noise = robot_noise(scn.noise_position_std, scn.noise_heading_std, scn.noise_seed, i)
-            dist = scn.disturbance != 'none' and r.name in scn.disturbed
+            noise = robot_noise(scn.noise.position_std, scn.noise.heading_std, scn.noise.seed, i)
+            dist = scn.disturbance.type != 'none' and r.name in scn.disturbance.robots
             if i == 0:
                 poses.append(r.pose)
                 disturbed.append(dist)
@@ -80,21 +81,21 @@ def fleet_spec(scenarios: list[Scenario], cache: dict | None = None) -> FleetSpe
             fposes.append(r.pose)
             fdist.append(dist)
             fnoise.append(noise)
-            g, lim = scn.formation_gains, scn.limits
-            v_b, w_b, s_b = observer_bounds(scn)
+            g, lim = scn.controller.gains, scn.limits
+            v_b, w_b, s_b = observer_bounds(scn.observer, scn.limits)
             for name, value in (('parent', rows[r.parent]), ('separation', r.geometry.separation),
                                 ('bearing', r.geometry.bearing), ('offset', r.geometry.offset),
                                 ('k1', g.k[0]), ('k2', g.k[1]), ('a', g.a), ('boundary_layer', g.boundary_layer),
                                 ('reaching', g.reaching), ('damping', g.damping),
                                 ('anti_windup_tau', g.anti_windup_tau), ('desai_k1', g.desai_k[0]),
                                 ('desai_k2', g.desai_k[1]), ('v_max', lim.v_max), ('w_max', lim.w_max),
-                                ('observer_eps', scn.observer_eps), ('v_bound', v_b), ('w_bound', w_b),
+                                ('observer_eps', scn.observer.epsilon), ('v_bound', v_b), ('w_bound', w_b),
                                 ('s_bound', s_b)):
                 fpar[name].append(value)
         leader_cmd.append(_leader_commands(scn, T, n, cache))
     params = {name: np.array(values, dtype=int if name == 'parent' else float) for name, values in fpar.items()}
     disturbance = DISTURBANCES[key[6]] if key[6] is not None else None
-    return FleetSpec(T=T, n=n, plant_dt=first.plant_dt, latency=first.latency, law=first.controller_type,
+    return FleetSpec(T=T, n=n, plant_dt=first.simulation.plant_dt, latency=first.simulation.latency, law=first.controller.type,
                      observer=key[5], disturbance=disturbance,
                      pose=np.array(poses + fposes, dtype=float).reshape(-1, 3),
                      disturbed=np.array(disturbed + fdist, dtype=bool), noise=noises + fnoise,

@@ -112,7 +112,7 @@ def cmd_sim(args) -> int:
             from .preflight import diverged
             raise diverged(scn, exc, '(no results written)') from None
         summary_path, csv_path = write_outputs(result, out.path, claimed=True)
-    print(f'{scn.task}, {scn.feedback} feedback, {scn.duration:g} s, controller {scn.controller_type}')
+    print(f'{scn.task}, {scn.feedback} feedback, {scn.duration:g} s, controller {scn.controller.type}')
     print(format_table(result.summary))
     print(f'wrote {summary_path} and {csv_path}')
     return 0
@@ -228,7 +228,7 @@ def _transport(args, scn):
                                 '(docs/deployment.md)')
         if args.host not in scn.hosts:
             raise ScenarioError('--host', f'unknown host {args.host!r} (hosts: {", ".join(scn.hosts)})')
-        if scn.clock == 'lockstep':
+        if scn.simulation.clock == 'lockstep':
             raise ScenarioError('--host', 'a lockstep run runs on one host; use --clock wall across hosts')
     if args.start_discovery_server and not args.discovery_server:
         raise ScenarioError('--start-discovery-server', 'needs --discovery-server IP:PORT (where it listens)')

@@ -30,8 +30,9 @@ from pathlib import Path
 import yaml
 
 from .bag import DEFAULT_EXCLUDE
+from .core.config import ros_parameters, ros_value
+from .core.observer import observer_bounds
 from .scenario import Scenario
-from .sim import observer_bounds
 
 ORCHESTRATOR = '/orchestrator'           # FQN of the orchestrator's own node
 START_TOPIC = '/formation/start'
@@ -97,12 +98,6 @@ def expected_pairs(specs) -> list[Pair]:
     return [p for s in specs for p in s.pairs]
 
 
-def _f(x) -> float:
-    """A double parameter: Python float, and 0.0 for 'unlimited' (inf)."""
-    x = float(x)
-    return 0.0 if math.isinf(x) else x
-
-
 def _trajectory_params(traj: dict) -> tuple[str, str]:
     return traj['type'], json.dumps({k: v for k, v in traj.items() if k != 'type'}, sort_keys=True)
 
@@ -116,23 +111,33 @@ def jump_parameters(scn: Scenario) -> dict:
     the scenario (`core.plausibility.scenario_bounds`; 0.0 = unlimited, no check)."""
     from .core.plausibility import scenario_bounds
     b = scenario_bounds(scn)
-    return {'jump_speed': _f(b.speed), 'jump_turn_rate': _f(b.turn_rate), 'jump_slack': float(b.slack),
-            'jump_heading_slack': float(b.heading_slack)}
+    return {'jump_speed': ros_value(b.speed), 'jump_turn_rate': ros_value(b.turn_rate),
+            'jump_slack': ros_value(b.slack), 'jump_heading_slack': ros_value(b.heading_slack)}
+
+
+def _limits(scn: Scenario) -> dict:
+    """v_max, w_max of the nodes that clip a command (0.0 = unlimited)."""
+    return {'v_max': ros_value(scn.limits.v_max), 'w_max': ros_value(scn.limits.w_max)}
+
+
+def _geometry(robot) -> dict:
+    geo = robot.geometry
+    return {'separation': ros_value(geo.separation), 'bearing': ros_value(geo.bearing),
+            'offset': ros_value(geo.offset)}
+
+
+def _inputs(scn: Scenario) -> dict:
+    """What every node that takes measured poses gets: the sensors' rate (its sample grid) and the jump check."""
+    return {'pose_rate': ros_value(scn.simulation.publish_rate), **jump_parameters(scn)}
 
 
 def _sim(scn: Scenario, index: int, robot) -> NodeSpec:
     ns = f'/{robot.name}'
-    disturbed = scn.disturbance != 'none' and robot.name in scn.disturbed
-    params = {**_common(robot.name),
-              'initial_pose': [float(v) for v in robot.pose],
-              'plant_dt': float(scn.plant_dt),
-              'publish_rate': float(scn.publish_rate),
-              'v_max': _f(scn.limits.v_max), 'w_max': _f(scn.limits.w_max),
-              'disturbance': scn.disturbance if disturbed else 'none',
-              'noise_position_std': float(scn.noise_position_std),
-              'noise_heading_std': float(scn.noise_heading_std),
-              'noise_seed': int(scn.noise_seed) + index,       # independent noise per robot
-              'cmd_timeout': float(scn.cmd_timeout)}
+    disturbed = scn.disturbance.type != 'none' and robot.name in scn.disturbance.robots
+    params = {**_common(robot.name), 'initial_pose': ros_value(robot.pose), **ros_parameters(scn.simulation),
+              **_limits(scn), 'disturbance': scn.disturbance.type if disturbed else 'none',
+              **ros_parameters(scn.noise), **ros_parameters(scn.watchdog, 'cmd_timeout')}
+    params['noise_seed'] = int(scn.noise.seed) + index       # independent noise per robot
     return NodeSpec('robot_sim', 'sim', ns, robot.name, params,
                     publishes=[f'{ns}/pose', f'{ns}/odom', f'{ns}/cmd_vel_out'],
                     subscribes=[f'{ns}/cmd_vel'])
@@ -142,28 +147,20 @@ def _reference(scn: Scenario, robot) -> NodeSpec:
     ns = f'/{robot.name}'
     kind, tparams = _trajectory_params(scn.trajectory)
     params = {**_common(robot.name), 'trajectory': kind, 'trajectory_params': tparams,
-              'rate': float(scn.control_rate), 'v_max': _f(scn.limits.v_max), 'w_max': _f(scn.limits.w_max)}
+              'rate': float(scn.control_rate), **_limits(scn)}
     return NodeSpec('leader_reference', 'reference', ns, robot.name, params,
                     publishes=[f'{ns}/cmd_vel', f'{ns}/reference'])
 
 
 def _observer_topic(scn: Scenario) -> str:
-    return 'observer/disturbance' if scn.observer_type == 'extended' else 'observer/parent_velocity'
+    return 'observer/disturbance' if scn.observer.type == 'extended' else 'observer/parent_velocity'
 
 
 def _controller(scn: Scenario, robot) -> NodeSpec:
     ns, parent = f'/{robot.name}', f'/{robot.parent}'
-    g, geo = scn.formation_gains, robot.geometry
-    params = {**_common(robot.name), 'parent': robot.parent,
-              'separation': float(geo.separation), 'bearing': float(geo.bearing), 'offset': float(geo.offset),
-              'law': scn.controller_type, 'k': [float(v) for v in g.k], 'switching_gain': float(g.a),
-              'boundary_layer': float(g.boundary_layer), 'reaching_gain': float(g.reaching),
-              'damping': float(g.damping), 'anti_windup_tau': float(g.anti_windup_tau),
-              'desai_k': [float(v) for v in g.desai_k], 'rate': float(scn.control_rate),
-              'feedback': scn.feedback, 'observer_type': scn.observer_type,
-              'v_max': _f(scn.limits.v_max), 'w_max': _f(scn.limits.w_max),
-              'parent_timeout': float(scn.parent_timeout), 'pose_rate': float(scn.publish_rate),
-              **jump_parameters(scn)}
+    params = {**_common(robot.name), 'parent': robot.parent, **_geometry(robot), **ros_parameters(scn.controller),
+              'feedback': scn.feedback, **ros_parameters(scn.observer, 'type'), **_limits(scn),
+              **ros_parameters(scn.watchdog, 'parent_timeout'), **_inputs(scn)}
     if scn.feedback == 'state':
         remaps = [('parent/odom', f'{parent}/odom')]
         subs = [(f'{ns}/odom', f'{ns}/sim'), (f'{parent}/odom', f'{parent}/sim')]
@@ -180,16 +177,13 @@ def _controller(scn: Scenario, robot) -> NodeSpec:
 
 def _observer(scn: Scenario, robot) -> NodeSpec:
     ns, parent = f'/{robot.name}', f'/{robot.parent}'
-    geo = robot.geometry
-    v_b, w_b, s_b = observer_bounds(scn)
-    params = {**_common(robot.name), 'parent': robot.parent, 'observer_type': scn.observer_type,
-              'epsilon': float(scn.observer_eps), 'rate': float(scn.control_rate),
-              'separation': float(geo.separation), 'bearing': float(geo.bearing), 'offset': float(geo.offset),
+    v_b, w_b, s_b = observer_bounds(scn.observer, scn.limits)
+    params = {**_common(robot.name), 'parent': robot.parent, **ros_parameters(scn.observer),
+              'rate': float(scn.control_rate), **_geometry(robot),
               'v_bound': float(v_b), 'w_bound': float(w_b), 'sigma_bound': float(s_b),
-              'parent_timeout': float(scn.parent_timeout), 'pose_rate': float(scn.publish_rate),
-              **jump_parameters(scn)}
+              **ros_parameters(scn.watchdog, 'parent_timeout'), **_inputs(scn)}
     subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim')]
-    if scn.observer_type == 'extended':
+    if scn.observer.type == 'extended':
         subs.append((f'{ns}/cmd_vel', f'{ns}/controller'))
     spec = NodeSpec('hgo_observer', 'observer', ns, robot.name, params,
                     remaps=[('parent/pose', f'{parent}/pose')],
@@ -199,19 +193,18 @@ def _observer(scn: Scenario, robot) -> NodeSpec:
 
 
 def _single(scn: Scenario, robot) -> NodeSpec:
+    """The stabilizer or tracker: its section, the limits, and the input timeout (watchdog.parent_timeout as
+    its `pose_timeout`)."""
     ns = f'/{robot.name}'
+    tail = {**_limits(scn), 'pose_timeout': ros_value(scn.watchdog.parent_timeout)}
     if scn.task == 'stabilization':
-        g = scn.stabilizer_gains
-        params = {**_common(robot.name), **{k: float(getattr(g, k)) for k in ('k0', 'eps0', 'lam', 'a', 'phi')},
-                  'rate': float(scn.control_rate), 'pose_rate': float(scn.publish_rate), **jump_parameters(scn)}
+        params = {**_common(robot.name), **ros_parameters(scn.stabilizer), **_inputs(scn), **tail}
         return NodeSpec('stabilizer', 'stabilizer', ns, robot.name, params,
                         publishes=[f'{ns}/cmd_vel', f'{ns}/stabilizer/error'], subscribes=[f'{ns}/pose'])
-    g = scn.tracker_gains
     kind, tparams = _trajectory_params(scn.trajectory)
-    params = {**_common(robot.name), **{k: float(getattr(g, k)) for k in ('k1', 'k2', 'phi', 'd_min')},
-              'rate': float(scn.control_rate), 'pose_rate': float(scn.publish_rate),
-              'reference_pose': [float(v) for v in scn.reference_pose],
-              'trajectory': kind, 'trajectory_params': tparams, **jump_parameters(scn)}
+    params = {**_common(robot.name), **ros_parameters(scn.tracker), 'pose_rate': ros_value(scn.simulation.publish_rate),
+              'reference_pose': ros_value(scn.reference_pose), 'trajectory': kind, 'trajectory_params': tparams,
+              **jump_parameters(scn), **tail}
     return NodeSpec('tracker', 'tracker', ns, robot.name, params,
                     publishes=[f'{ns}/cmd_vel', f'{ns}/reference/pose', f'{ns}/tracking/error',
                                f'{ns}/tracking/sliding'], subscribes=[f'{ns}/pose'])
@@ -244,7 +237,7 @@ def lockstep(scn: Scenario, specs) -> NodeSpec:
     clock = NodeSpec('lockstep_clock', 'clock_source', '/', None,
                      {'wait_for_start': True, 'robots': [s.robot for s in sims], 'rate': float(scn.control_rate),
                       'steps': steps(scn),
-                      'recorder_lag': RECORDER_LAG if scn.recording.get('enabled', True) else 0},
+                      'recorder_lag': RECORDER_LAG if scn.recording.enabled else 0},
                      publishes=[CLOCK_TOPIC, STATUS_TOPIC, DIAGNOSTICS],
                      subscribes=[f'{s.namespace}/cmd_vel_out' for s in sims])
     clock.pairs = [Pair(f'{s.namespace}/cmd_vel_out', s.fqn, clock.fqn) for s in sims]
@@ -363,9 +356,9 @@ def bag_path(scenario: Scenario, out_dir) -> Path:
 
 def recorder_exclude(scenario: Scenario) -> str:
     """The recorder's exclude regex: /rosout always, plus the scenario's `recording.exclude`."""
-    extra = scenario.recording.get('exclude') or ''
+    extra = scenario.recording.exclude
     base = DEFAULT_EXCLUDE
-    if scenario.clock == 'lockstep':          # the clock's and the recorder's progress reports, the snapshots
+    if scenario.simulation.clock == 'lockstep':   # the clock's and the recorder's progress reports, the snapshots
         base = f'{base}|^/formation/(lockstep|lockstep/snapshot|recorded)$'
     return f'{base}|{extra}' if extra else base
 
@@ -431,14 +424,14 @@ def node_specs(scenario: Scenario, out_dir) -> list[NodeSpec]:
         s.publishes.append(DIAGNOSTICS)
         s.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, s.fqn))
 
-    if scn.clock == 'lockstep':
+    if scn.simulation.clock == 'lockstep':
         specs.append(lockstep(scn, specs))
 
-    if scn.recording.get('enabled', True):
+    if scn.recording.enabled:
         exclude = recorder_exclude(scn)
         rec = NodeSpec('recorder', 'recorder', '/', None,
                        {'output': str(bag_path(scn, out_dir)), 'exclude': exclude})
-        if scn.clock == 'lockstep':
+        if scn.simulation.clock == 'lockstep':
             rec.parameters['use_sim_time'] = True
         pattern = re.compile(exclude)
         published = [(t, s.fqn) for s in specs for t in s.publishes]

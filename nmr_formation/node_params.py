@@ -12,11 +12,16 @@ import math
 from dataclasses import dataclass
 from typing import Any, Optional
 
-from .core.formation import LAWS, FormationGains
-from .core.kinematics import DISTURBANCES
+from dataclasses import fields
+
+from .core.config import (FEEDBACKS, RATE, RATE_RANGE, NoiseConfig, SimulationConfig, WatchdogConfig, ros_name,
+                          ros_value, section_field)
+from .core.formation import ControllerConfig
+from .core.kinematics import DISTURBANCES, Limits
+from .core.observer import ObserverConfig, observer_bounds
 from .core.plausibility import HEADING_FLOOR, JUMP_FLOOR
-from .core.stabilization import StabilizerGains
-from .core.tracking import TrackerGains
+from .core.stabilization import StabilizerConfig
+from .core.tracking import TrackerConfig
 from .core.trajectories import TRAJECTORIES
 
 # rcl_interfaces/msg/ParameterType
@@ -66,9 +71,26 @@ def _infer_type(default) -> int:
 
 
 # -- the specs ---------------------------------------------------------------------------------------------
+# A parameter that configures a scenario section is declared from the section's field (core/config.py
+# `setting`: name, default, description, range, choices, dynamic); the rest are the nodes' own.
 
-def rate_param(default: float = 100.0, what: str = 'control') -> Param:
-    return Param('rate', default, f'{what} rate [Hz]', min=0.1, max=10000.0)
+def param(section, name: str, ros: str | None = None, what: str | None = None) -> Param:
+    """The node parameter of the field `name` of a section class, under its ROS name (or `ros`)."""
+    f = section_field(section, name)
+    meta = f.metadata
+    return Param(ros or ros_name(f) or f.name, ros_value(f.default), what or meta['what'], min=meta['min'],
+                 max=meta['max'], choices=meta['choices'],
+                 length=len(f.default) if isinstance(f.default, tuple) else None, dynamic=meta['dynamic'])
+
+
+def section_params(section, *names: str) -> list[Param]:
+    """The node parameters of a section class: every field with a ROS name (those of `names`), in order."""
+    return [param(section, f.name) for f in fields(section)
+            if ros_name(f) is not None and (not names or f.name in names)]
+
+
+def rate_param(default: float = RATE, what: str = 'control') -> Param:
+    return Param('rate', default, f'{what} rate [Hz]', min=RATE_RANGE[0], max=RATE_RANGE[1])
 
 
 def limit_params() -> list[Param]:
@@ -105,33 +127,26 @@ COMMON_PARAMS = [
           'node) at the stalled step instead of starting at sample 0'),
 ]
 
-POSE_TIMEOUT_PARAM = Param('pose_timeout', 0.35, 'the pose is stale when older than this [s]: publish '
-                           'v = w = 0', min=1e-3, dynamic=True)
+POSE_TIMEOUT_PARAM = param(WatchdogConfig, 'parent_timeout', 'pose_timeout',
+                           'the pose is stale when older than this [s]: publish v = w = 0')
 
 ROBOT_SIM = [
     Param('initial_pose', [0.0, 0.0, 0.0], 'initial pose [x m, y m, theta rad]', length=3),
-    Param('plant_dt', 0.001, 'plant integration step [s] (RK4)', min=1e-6, max=1.0),
-    Param('publish_rate', 100.0, 'rate of pose and odom [Hz]', min=0.1, max=10000.0),
+    *section_params(SimulationConfig),
     *limit_params(),
     Param('disturbance', 'none', 'slip disturbance acting on this robot', choices=tuple(DISTURBANCES)),
-    Param('noise_position_std', 0.0, 'std of the noise on the published pose position [m]', min=0.0),
-    Param('noise_heading_std', 0.0, 'std of the noise on the published pose heading [rad]', min=0.0),
-    Param('noise_seed', 0, 'seed of the measurement noise', min=0, max=2**31 - 1),
-    Param('cmd_timeout', 0.35, 'stop (hold v = w = 0) when no cmd_vel arrives within this [s]',
-          min=1e-3, dynamic=True),
+    *section_params(NoiseConfig),
+    param(WatchdogConfig, 'cmd_timeout'),
 ]
 
 LEADER_REFERENCE = [
     Param('trajectory', 'paper_sine', 'reference trajectory', choices=tuple(TRAJECTORIES)),
     Param('trajectory_params', '{}', "JSON object of the trajectory's parameters, e.g. "
           '{"v": 1.0, "w": 0.5} for circle'),
-    rate_param(100.0, 'publish'),
+    rate_param(what='publish'),
     *limit_params(),
 ]
 
-FEEDBACKS = ('state', 'output')
-OBSERVER_TYPES = ('extended', 'parent_velocity')
-_FG = FormationGains()
 
 
 def geometry_params() -> list[Param]:
@@ -140,80 +155,48 @@ def geometry_params() -> list[Param]:
         Param('separation', 1.0, 'desired separation L^d from the parent [m]', min=1e-6),
         Param('bearing', math.radians(240.0), 'desired bearing psi^d, counter-clockwise from the '
               "parent's heading [rad]"),
-        Param('offset', 0.6, 'offset d of the controlled point ahead of the axle [m]', min=1e-6),
+        param(ControllerConfig, 'offset', 'offset'),
     ]
 
 
 FORMATION_CONTROLLER = [
     *geometry_params(),
-    Param('law', 'ism', 'formation law', choices=LAWS),
-    Param('k', [float(v) for v in _FG.k], 'K = diag(k1, k2) [1/s], both > 0', length=2, dynamic=True),
-    Param('switching_gain', _FG.a, 'switching gain a [m/s], > sup |eta|', min=0.0, dynamic=True),
-    Param('boundary_layer', _FG.boundary_layer, 'boundary layer eps [m]', min=1e-9, dynamic=True),
-    Param('reaching_gain', _FG.reaching, 'reaching gain q [1/s]; 0 = the paper\'s law', min=0.0, dynamic=True),
-    Param('damping', _FG.damping, 'delta [m] of the damped inverse of G', min=0.0, dynamic=True),
-    Param('anti_windup_tau', _FG.anti_windup_tau, 'anti-windup time constant [s]', min=1e-9, dynamic=True),
-    Param('desai_k', [float(v) for v in _FG.desai_k], '(k_L, k_psi) of the desai baseline [1/s], both > 0',
-          length=2, dynamic=True),
-    rate_param(100.0),
-    Param('feedback', 'state', 'state: odom of both robots; output: poses and the observer estimate',
+    *section_params(ControllerConfig),
+    Param('feedback', FEEDBACKS[0], 'state: odom of both robots; output: poses and the observer estimate',
           choices=FEEDBACKS),
-    Param('observer_type', 'extended', 'observer whose estimate is used in output feedback',
-          choices=OBSERVER_TYPES),
+    param(ObserverConfig, 'type', what='observer whose estimate is used in output feedback'),
     *limit_params(),
     pose_rate_param(),
-    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: publish v = w = 0', min=1e-3,
-          dynamic=True),
+    param(WatchdogConfig, 'parent_timeout'),
     *jump_params(),
 ]
 
-
-def _observer_defaults() -> tuple[float, float, float]:
-    """The reference's bounds for a scenario without limits and without observer.estimate_bound."""
-    from types import SimpleNamespace
-    from .core.kinematics import Limits
-    from .sim import observer_bounds
-    return observer_bounds(SimpleNamespace(limits=Limits(), observer_bound=None))
-
-
-V_BOUND, W_BOUND, SIGMA_BOUND = _observer_defaults()
+# the reference's bounds for a scenario without limits and without observer.estimate_bound
+V_BOUND, W_BOUND, SIGMA_BOUND = observer_bounds(ObserverConfig(), Limits())
 
 HGO_OBSERVER = [
     *geometry_params(),
-    Param('observer_type', 'extended', 'extended: lumped term of the error (HGO-B); parent_velocity: the '
-          "parent's v, w (HGO-A)", choices=OBSERVER_TYPES),
-    Param('epsilon', 0.01, 'observer time scale eps [s] (poles at -1/eps)', min=1e-6, dynamic=True),
-    rate_param(100.0, 'observer'),
-    Param('v_bound', V_BOUND, 'saturation of v_i^ [m/s] (nmr_formation.sim.observer_bounds)', min=1e-9,
-          dynamic=True),
-    Param('w_bound', W_BOUND, 'saturation of w_i^ [rad/s] (nmr_formation.sim.observer_bounds)', min=1e-9,
-          dynamic=True),
-    Param('sigma_bound', SIGMA_BOUND, 'saturation of sigma^ [m/s] (nmr_formation.sim.observer_bounds)',
+    *section_params(ObserverConfig),
+    rate_param(what='observer'),
+    Param('v_bound', V_BOUND, 'saturation of v_i^ [m/s] (nmr_formation.core.observer.observer_bounds)',
+          min=1e-9, dynamic=True),
+    Param('w_bound', W_BOUND, 'saturation of w_i^ [rad/s] (nmr_formation.core.observer.observer_bounds)',
+          min=1e-9, dynamic=True),
+    Param('sigma_bound', SIGMA_BOUND, 'saturation of sigma^ [m/s] (nmr_formation.core.observer.observer_bounds)',
           min=1e-9, dynamic=True),
     pose_rate_param(),
-    Param('parent_timeout', 0.35, 'an input older than this [s] is stale: stop publishing estimates',
-          min=1e-3, dynamic=True),
+    param(WatchdogConfig, 'parent_timeout', what='an input older than this [s] is stale: stop publishing '
+          'estimates'),
     *jump_params(),
 ]
 
-_SG = StabilizerGains()
 STABILIZER = [
-    Param('k0', _SG.k0, 'heading rate gain k0 [1/s]', min=1e-9, dynamic=True),
-    Param('eps0', _SG.eps0, 'heading saturation eps0 [rad]: |w| <= k0 eps0', min=1e-9, dynamic=True),
-    Param('lam', _SG.lam, 'sliding-surface slope lambda [1/s], > k0', min=1e-9, dynamic=True),
-    Param('a', _SG.a, 'switching gain a [m/s]', min=1e-9, dynamic=True),
-    Param('phi', _SG.phi, 'boundary layer phi [m]', min=1e-9, dynamic=True),
-    rate_param(100.0),
+    *section_params(StabilizerConfig),
     *limit_params(),
 ]
 
-_TG = TrackerGains()
 TRACKER = [
-    Param('k1', _TG.k1, 'gain K1 of s1 = e_x', min=1e-9, dynamic=True),
-    Param('k2', _TG.k2, 'gain K2 of s2 = e_theta + atan(v_r e_y)', min=1e-9, dynamic=True),
-    Param('phi', _TG.phi, 'boundary layer phi', min=1e-9, dynamic=True),
-    Param('d_min', _TG.d_min, 'divide by D = 1 - b_y e_x only while D >= d_min', min=1e-9, dynamic=True),
-    rate_param(100.0),
+    *section_params(TrackerConfig),
     Param('reference_pose', [0.0, 0.0, 0.0], 'initial pose of the reference unicycle [x m, y m, theta rad]',
           length=3),
     Param('trajectory', 'circle', 'trajectory of the reference unicycle', choices=tuple(TRAJECTORIES)),

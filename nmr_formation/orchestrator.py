@@ -315,7 +315,7 @@ class Stack:
                 sys.executable, '-m', 'nmr_formation.live', '--port', str(int(foxglove)),
                 '--ros-args', '-r', '__node:=live_view', '-p', f'topics:={json.dumps(live_topics(scenario))}'])
             self.children.append(Child(live, self.out_dir / 'logs' / 'live_view.log'))
-        self.bag = (bag_path(scenario, self.out_dir) if scenario.recording.get('enabled', True) and self.coordinator
+        self.bag = (bag_path(scenario, self.out_dir) if scenario.recording.enabled and self.coordinator
                     else None)
         self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
                        f'-{os.getpid()}-{secrets.token_hex(2)}')
@@ -328,7 +328,7 @@ class Stack:
         self.guards = None                   # GuardWatch: foreign publishers, the nodes' guard counters
         self.wall_start = None
         # lockstep --respawn: every stepping node publishes its state each step, the clock keeps the last ones
-        self.resume_lockstep = respawn and scenario.clock == 'lockstep' and compose == 'node'
+        self.resume_lockstep = respawn and scenario.simulation.clock == 'lockstep' and compose == 'node'
         self.resume_started = None           # wall time of the last resume, until the clock reports progress
         self.slow_steps: list[dict] = []      # lockstep steps that waited out a stall on live nodes (run.json)
         if self.resume_lockstep:
@@ -467,7 +467,7 @@ class Stack:
                         self.unmatched_topics[status.name] = kv.value
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics,
                                       QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
-        if self.scenario.clock == 'lockstep':
+        if self.scenario.simulation.clock == 'lockstep':
             self.lockstep = LockstepWatch(self)
         from .guard_watch import GuardWatch
         self.guards = GuardWatch(self, planned=[s.fqn for s in self.specs]
@@ -607,7 +607,7 @@ class Stack:
             import yaml
             text = yaml.safe_dump(self.scenario.raw, sort_keys=False)
         return json.dumps({'scenario_yaml': text, 'feedback': self.scenario.feedback,
-                           'observer_type': self.scenario.observer_type, 'clock': self.scenario.clock,
+                           'observer_type': self.scenario.observer.type, 'clock': self.scenario.simulation.clock,
                            'duration': self.scenario.duration, 'run_id': self.run_id, 'start_ns': start_ns})
 
     def start(self, lead: float = START_LEAD) -> int:
@@ -617,7 +617,7 @@ class Stack:
         all robots start at that one instant even though the message reaches them at different times.
         """
         from std_msgs.msg import Header, String
-        if self.scenario.clock == 'lockstep':      # simulation time starts at 0 with sample 0
+        if self.scenario.simulation.clock == 'lockstep':      # simulation time starts at 0 with sample 0
             self.start_ns = 0
             self.wall_start = time.monotonic()
             self._scenario_pub.publish(String(data=self.scenario_json(0)))
@@ -634,7 +634,7 @@ class Stack:
         """Scenario time t (s since the start stamp; negative just before it), 0 before the start."""
         if self.start_ns is None or self.node is None:
             return 0.0
-        if self.scenario.clock == 'lockstep':
+        if self.scenario.simulation.clock == 'lockstep':
             return self.lockstep.t if self.lockstep is not None else 0.0
         return (self.node.get_clock().now().nanoseconds - self.start_ns) * 1e-9
 
@@ -970,9 +970,9 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     if foxglove is not None:
         from .live import HOST
         log(f'live view: Foxglove WebSocket ws://{HOST}:{foxglove} (Foxglove: Open connection > Foxglove WebSocket)')
-    log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s, clock {scenario.clock}: '
+    log(f'{scenario.task}, {scenario.feedback} feedback, {scenario.duration:g} s, clock {scenario.simulation.clock}: '
         f'{len(stack.specs)} nodes in {len(stack.children)} processes, logs in {out_dir / "logs"}')
-    lockstep = scenario.clock == 'lockstep'
+    lockstep = scenario.simulation.clock == 'lockstep'
     completed = False
     ready_s = since_cmd = ran_s = None
     stop_reason = None
@@ -1082,7 +1082,7 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     lost = recorder_lost(stack)
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
-    extra = {'clock': scenario.clock, 'compose': compose, 'duration': scenario.duration}
+    extra = {'clock': scenario.simulation.clock, 'compose': compose, 'duration': scenario.duration}
     if host is not None:
         extra.update(host=host, coordinator=scenario.coordinator, hosts_lost=stack.hosts_lost,
                      discovery_server=stack.transport.discovery_server)

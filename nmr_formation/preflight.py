@@ -26,7 +26,8 @@ from . import limits as bounds
 from .limits import short
 from .node_params import check_parameters
 from .outdir import fs_limits
-from .scenario import Scenario, ScenarioError
+from .core.config import ros_name, ros_parameters
+from .scenario import RATE_SECTION, SECTIONS, Scenario, ScenarioError
 
 ROS_NAME_MAX = 255 - 8          # rmw: a fully qualified topic or service name (the DDS name adds a prefix)
 NODE_SERVICES = ('describe_parameters', 'get_parameter_types', 'get_parameters', 'get_type_description',
@@ -34,24 +35,21 @@ NODE_SERVICES = ('describe_parameters', 'get_parameter_types', 'get_parameters',
 NUMERIC_CHECK_S = 2.0           # s of the headless reference run before an unlimited run starts ...
 NUMERIC_CHECK_SAMPLES = 20_000  # ... at most this many robot-samples of it (0.2 s of CPU; a 100-robot fleet 2 s)
 
-# node parameter -> the scenario field it comes from ({i}: the robot's follower index, filled in)
+# node parameter -> the scenario field it comes from: each section's node parameters (core/config.py), plus
+# those a node derives ({robot}: the robot's entry, filled in)
 FIELDS = {
-    'initial_pose': '{robot}.pose', 'plant_dt': 'simulation.plant_dt', 'publish_rate': 'simulation.publish_rate',
-    'pose_rate': 'simulation.publish_rate', 'v_max': 'limits.v_max', 'w_max': 'limits.w_max',
-    'noise_position_std': 'noise.position_std', 'noise_heading_std': 'noise.heading_std',
-    'noise_seed': 'noise.seed', 'cmd_timeout': 'watchdog.cmd_timeout', 'parent_timeout': 'watchdog.parent_timeout',
-    'separation': '{robot}.separation', 'bearing': '{robot}.bearing', 'offset': 'controller.offset',
-    'k': 'controller.k', 'switching_gain': 'controller.switching_gain', 'boundary_layer': 'controller.boundary_layer',
-    'reaching_gain': 'controller.reaching_gain', 'damping': 'controller.damping',
-    'anti_windup_tau': 'controller.anti_windup_tau', 'desai_k': 'controller.desai_k',
-    'epsilon': 'observer.epsilon', 'v_bound': 'observer.estimate_bound', 'w_bound': 'observer.estimate_bound',
-    'sigma_bound': 'observer.estimate_bound', 'trajectory_params': '{robot}.trajectory',
-    'reference_pose': 'reference.pose', 'steps': 'duration', 'exclude': 'recording.exclude',
+    **{ros_name(f): f'{name}.{f.name}' for name, cls in SECTIONS.items() if name not in ('stabilizer', 'tracker')
+       for f in dataclasses.fields(cls) if ros_name(f) is not None},
+    'initial_pose': '{robot}.pose', 'pose_rate': 'simulation.publish_rate', 'v_max': 'limits.v_max',
+    'w_max': 'limits.w_max', 'pose_timeout': 'watchdog.parent_timeout', 'separation': '{robot}.separation',
+    'bearing': '{robot}.bearing', 'offset': 'controller.offset', 'v_bound': 'observer.estimate_bound',
+    'w_bound': 'observer.estimate_bound', 'sigma_bound': 'observer.estimate_bound',
+    'trajectory_params': '{robot}.trajectory', 'reference_pose': 'reference.pose', 'steps': 'duration',
+    'exclude': 'recording.exclude',
 }
 # a generated follower's field -> the `fleet:` key it comes from
 FLEET_FIELDS = {'fleet.pose': 'fleet.perturbation', 'fleet.separation': 'fleet.spacing',
                 'fleet.bearing': 'fleet.spacing'}
-RATE_FIELD = {'formation': 'controller.rate', 'stabilization': 'stabilizer.rate', 'tracking': 'tracker.rate'}
 
 
 def _robot_field(scn: Scenario, robot: str | None) -> str:
@@ -68,10 +66,9 @@ def _robot_field(scn: Scenario, robot: str | None) -> str:
 
 
 def _field(scn: Scenario, spec, name: str) -> str:
-    if name == 'rate' or (name == 'publish_rate' and scn.clock == 'lockstep'):
-        return RATE_FIELD[scn.task]
-    if spec.executable in ('stabilizer', 'tracker') and name in ('k0', 'eps0', 'lam', 'a', 'phi', 'k1', 'k2',
-                                                                 'd_min'):
+    if name == 'rate' or (name == 'publish_rate' and scn.simulation.clock == 'lockstep'):
+        return f'{RATE_SECTION[scn.task]}.rate'
+    if spec.executable in ('stabilizer', 'tracker') and name in ros_parameters(getattr(scn, spec.executable)):
         return f'{spec.executable}.{name}'
     template = FIELDS.get(name)
     if template is None:
@@ -102,7 +99,7 @@ def run_files(scn: Scenario, specs, procs, out) -> list[Path]:
     from .launch_plan import bag_path
     files = [Path('params') / f'{s.key}.yaml' for s in specs]
     files += [Path('logs') / f'{p.key}.log' for p in procs]
-    if scn.recording.get('enabled', True):
+    if scn.recording.enabled:
         bag = bag_path(scn, '.')
         files += [Path(storage_path(bag)), bag / 'metadata.yaml']
     return files
@@ -154,7 +151,7 @@ def diverged(scn: Scenario, exc, where: str) -> ScenarioError:
     """The one-line refusal of a scenario whose closed loop diverges (`sim.Diverged` `exc`)."""
     gains = {'formation': 'controller.k, reaching_gain, switching_gain / boundary_layer',
              'stabilization': 'the stabilizer gains', 'tracking': 'the tracker gains'}[scn.task]
-    rate = RATE_FIELD[scn.task]
+    rate = f'{RATE_SECTION[scn.task]}.rate'
     return ScenarioError(rate.split('.')[0], f'{exc} {where}; lower {gains} against {rate} '
                          f'({scn.control_rate:g} Hz), or set limits.v_max and limits.w_max', scn.path)
 

@@ -19,7 +19,7 @@ from .core.formation import FormationController
 from .core.kinematics import DISTURBANCES, MeasurementNoise, integrate_held
 from .core.step import controller_step, observer_step, plant_step, robot_noise
 from .core.metrics import build_summary
-from .core.observer import ExtendedErrorObserver, ParentVelocityObserver
+from .core.observer import ExtendedErrorObserver, ParentVelocityObserver, observer_bounds
 from .core.stabilization import ChainedFormSMC
 from .core.tracking import SlidingModeTracker
 from .core.trajectories import make_trajectory
@@ -33,29 +33,15 @@ class SimResult:
     summary: dict
 
 
-def observer_bounds(scn: Scenario) -> tuple[float, float, float]:
-    """(v, w, sigma) saturation of the observers' estimates: 1.2 x the actuator limits when there are any."""
-    lim = scn.limits
-    v_b = scn.observer_bound or (1.2 * lim.v_max if math.isfinite(lim.v_max) else 100.0)
-    w_b = scn.observer_bound or (1.2 * lim.w_max if math.isfinite(lim.w_max) else 100.0)
-    if scn.observer_bound:
-        s_b = scn.observer_bound
-    elif lim.active and math.isfinite(lim.v_max) and math.isfinite(lim.w_max):
-        s_b = 1.2 * (lim.v_max + 2 * lim.w_max) + 0.05
-    else:
-        s_b = 300.0
-    return v_b, w_b, s_b
-
-
 def make_controller(scn: Scenario, robot) -> FormationController:
-    return FormationController(robot.geometry, scn.formation_gains, scn.controller_type, scn.limits)
+    return FormationController(robot.geometry, scn.controller.gains, scn.controller.type, scn.limits)
 
 
 def make_observer(scn: Scenario):
-    v_b, w_b, s_b = observer_bounds(scn)
-    if scn.observer_type == 'extended':
-        return ExtendedErrorObserver(scn.observer_eps, s_b)
-    return ParentVelocityObserver(scn.observer_eps, v_b, w_b)
+    v_b, w_b, s_b = observer_bounds(scn.observer, scn.limits)
+    if scn.observer.type == 'extended':
+        return ExtendedErrorObserver(scn.observer.epsilon, s_b)
+    return ParentVelocityObserver(scn.observer.epsilon, v_b, w_b)
 
 
 class _Recorder:
@@ -92,7 +78,7 @@ def sim_budget(scn: Scenario) -> tuple[int, int]:
     """(robot-samples, plant steps) a `simulate(scn)` allocates and integrates (limits.max_sim_*)."""
     n = _time_grid(scn)[1]
     robots = len(scn.robots) + (1 if scn.task == 'tracking' else 0)
-    per_sample = max(1, round(1.0 / scn.control_rate / scn.plant_dt))
+    per_sample = max(1, round(1.0 / scn.control_rate / scn.simulation.plant_dt))
     return n * robots, n * robots * per_sample
 
 
@@ -102,7 +88,7 @@ def check_budget(scn: Scenario) -> None:
     samples, steps = sim_budget(scn)
     what = f'a {scn.duration:g} s simulation of {len(scn.robots)} robots at {scn.control_rate:g} Hz'
     limits.check('max_sim_samples', samples, what)
-    limits.check('max_sim_plant_steps', steps, f'{what} (plant step {scn.plant_dt:g} s)')
+    limits.check('max_sim_plant_steps', steps, f'{what} (plant step {scn.simulation.plant_dt:g} s)')
 
 
 def _fleet_guard(scn: Scenario):
@@ -157,14 +143,14 @@ def _simulate_formation(scn: Scenario) -> SimResult:
     followers = scn.followers
     output = scn.feedback == 'output'
     traj = make_trajectory(scn.trajectory)
-    disturbance = DISTURBANCES[scn.disturbance] if scn.disturbance != 'none' else None
-    disturbed = [name in scn.disturbed for name in names]
+    disturbance = DISTURBANCES[scn.disturbance.type] if scn.disturbance.type != 'none' else None
+    disturbed = [name in scn.disturbance.robots for name in names]
     # one noise stream per robot (core.step.robot_noise), as each robot's sim draws its own
-    noises = [robot_noise(scn.noise_position_std, scn.noise_heading_std, scn.noise_seed, i)
+    noises = [robot_noise(scn.noise.position_std, scn.noise.heading_std, scn.noise.seed, i)
               for i in range(len(robots))]
     controllers = {f.name: make_controller(scn, f) for f in followers}
     observers = {f.name: make_observer(scn) for f in followers} if output else {}
-    extended = output and scn.observer_type == 'extended'
+    extended = output and scn.observer.type == 'extended'
 
     cols = ['t']
     for name in names:
@@ -205,7 +191,7 @@ def _simulate_formation(scn: Scenario) -> SimResult:
             for q, val in zip(('x', 'y', 'theta', 'v', 'w'), (*states[i], *cmd[i])):
                 rec.put(k, f'{name}.{q}', val)
         for i in range(len(robots)):
-            states[i] = plant_step(states[i], applied[i], cmd[i], t, T, scn.plant_dt, scn.latency, disturbance,
+            states[i] = plant_step(states[i], applied[i], cmd[i], t, T, scn.simulation.plant_dt, scn.simulation.latency, disturbance,
                                    disturbed[i])
         applied = list(cmd)
     for name in names:
@@ -217,10 +203,10 @@ def formation_result(scn: Scenario, columns: dict) -> SimResult:
     """The SimResult of a formation run from its columns (either engine): summary.json's content."""
     summary = build_summary(scn.feedback, {f.name: f.parent for f in scn.followers}, columns['t'], columns)
     summary['scenario'] = scn.path
-    summary['controller'] = scn.controller_type
+    summary['controller'] = scn.controller.type
     summary['feasibility'] = scn.feasibility()
     if scn.feedback == 'output':
-        summary['observer'] = {'type': scn.observer_type, 'epsilon': scn.observer_eps}
+        summary['observer'] = {'type': scn.observer.type, 'epsilon': scn.observer.epsilon}
     return SimResult(columns['t'], columns, summary)
 
 
@@ -229,15 +215,15 @@ def _simulate_single(scn: Scenario) -> SimResult:
     T, n = _time_grid(scn)
     robot = scn.robots[0]
     tracking = scn.task == 'tracking'
-    disturbance = DISTURBANCES[scn.disturbance] if scn.disturbance != 'none' else None
-    noise = MeasurementNoise(scn.noise_position_std, scn.noise_heading_std, scn.noise_seed)
+    disturbance = DISTURBANCES[scn.disturbance.type] if scn.disturbance.type != 'none' else None
+    noise = MeasurementNoise(scn.noise.position_std, scn.noise.heading_std, scn.noise.seed)
     names = [robot.name] + (['reference'] if tracking else [])
     cols = ['t'] + [f'{nm}.{q}' for nm in names for q in ('x', 'y', 'theta', 'v', 'w')]
     cols += [f'{robot.name}.{q}' for q in ('e_x', 'e_y', 'e_theta', 's_x', 's_y')]
     rec = _Recorder(n, cols)
     state = np.array([robot.pose] + ([scn.reference_pose] if tracking else []), dtype=float)
-    disturbed = np.array([robot.name in scn.disturbed] + ([False] if tracking else []))
-    law = SlidingModeTracker(scn.tracker_gains) if tracking else ChainedFormSMC(scn.stabilizer_gains)
+    disturbed = np.array([robot.name in scn.disturbance.robots] + ([False] if tracking else []))
+    law = SlidingModeTracker(scn.tracker.gains) if tracking else ChainedFormSMC(scn.stabilizer.gains)
     traj = make_trajectory(scn.trajectory) if tracking else None
     cmd = np.zeros((len(names), 2))
     for k in range(n):
@@ -259,7 +245,7 @@ def _simulate_single(scn: Scenario) -> SimResult:
                 rec.put(k, f'{nm}.{q}', val)
         for q, val in zip(('e_x', 'e_y', 'e_theta', 's_x', 's_y'), (*e, *s)):
             rec.put(k, f'{robot.name}.{q}', val)
-        state = integrate_held(state, cmd[:, 0], cmd[:, 1], t, T, scn.plant_dt, disturbance, disturbed)
+        state = integrate_held(state, cmd[:, 0], cmd[:, 1], t, T, scn.simulation.plant_dt, disturbance, disturbed)
     for nm in names:
         rec.data[f'{nm}.theta'] = (rec.data[f'{nm}.theta'] + math.pi) % (2 * math.pi) - math.pi
     parent = 'reference' if tracking else 'origin'

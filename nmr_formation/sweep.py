@@ -33,7 +33,7 @@ import numpy as np
 import yaml
 
 from . import limits as bounds
-from .scenario import PERTURBATIONS, SECTION_DEFAULTS, Scenario, ScenarioError, SweepSpec, parse_scenario
+from .scenario import PERTURBATIONS, SECTIONS, Scenario, ScenarioError, SweepSpec, parse_scenario
 
 PERCENTILES = (50, 90, 99)
 DEFAULT_WORKERS = 2          # the local Dask cluster's worker processes (this machine has 2 cores)
@@ -85,7 +85,7 @@ def case_document(base: dict, values: dict, unit: np.ndarray, noise_seed: int) -
         elif name == 'rate':
             sim = section('simulation')               # the rate: snapped to whole plant steps (make_cases)
             section('controller')['rate'] = value
-            if float(sim.get('publish_rate', SECTION_DEFAULTS['simulation']['publish_rate'])) < value:
+            if float(sim.get('publish_rate', SECTIONS['simulation'].publish_rate)) < value:
                 sim['publish_rate'] = value           # the sensors publish at least at the control rate
     section('noise')['seed'] = noise_seed
     return raw
@@ -116,7 +116,7 @@ def make_cases(scn: Scenario, spec: SweepSpec) -> list[Case]:
 
     def actual(values):
         if 'rate' in values:
-            values['rate'] = _snap_rate(values['rate'], scn.plant_dt)
+            values['rate'] = _snap_rate(values['rate'], scn.simulation.plant_dt)
         return values
     if spec.grid is None:
         for i in range(spec.samples):

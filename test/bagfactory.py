@@ -169,7 +169,7 @@ def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: 
         nm = f.name
         vec_series(f'/{nm}/formation/error', c[f'{nm}.e_x'], c[f'{nm}.e_y'], c[f'{nm}.e_theta'])
         vec_series(f'/{nm}/formation/sliding', c[f'{nm}.s_x'], c[f'{nm}.s_y'], zeros)
-        if output and scn.observer_type == 'extended':
+        if output and scn.observer.type == 'extended':
             vec_series(f'/{nm}/observer/disturbance', c[f'{nm}.sigma_x'], c[f'{nm}.sigma_y'], zeros)
         elif output:
             lv = lat(n)

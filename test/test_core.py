@@ -232,7 +232,7 @@ def test_v_formation_state_feedback_meets_the_paper_claim(v_sf):
 def test_v_formation_output_feedback_settles_for_both_observers():
     base = load_scenario(V)
     for obs in ('extended', 'parent_velocity'):
-        r = simulate(dataclasses.replace(base, feedback='output', observer_type=obs))
+        r = simulate(base.replaced(feedback='output', observer__type=obs))
         for name, f in r.summary['followers'].items():
             assert f['settle_1cm_s'] is not None and f['final_error_m'] < 1e-3, (obs, name)
 
@@ -240,20 +240,20 @@ def test_v_formation_output_feedback_settles_for_both_observers():
 @pytest.mark.parametrize('obs', ['extended', 'parent_velocity'])
 def test_output_feedback_approaches_state_feedback_as_gain_rises(obs):
     """HGO recovery: the OF error trajectory tends to the SF one as eps -> 0 (sampled fast: 1 kHz)."""
-    base = dataclasses.replace(load_scenario(V), control_rate=1000.0, duration=6.0)
+    base = load_scenario(V).replaced(control_rate=1000.0, duration=6.0)
     sf = simulate(base)
 
     def distance(r):
         return max(np.sqrt(np.mean((np.hypot(r.columns[f'{n}.e_x'], r.columns[f'{n}.e_y'])
                                     - np.hypot(sf.columns[f'{n}.e_x'], sf.columns[f'{n}.e_y'])) ** 2))
                    for n in sf.summary['followers'])
-    d = [distance(simulate(dataclasses.replace(base, feedback='output', observer_type=obs, observer_eps=eps)))
+    d = [distance(simulate(base.replaced(feedback='output', observer__type=obs, observer__epsilon=eps)))
          for eps in (0.04, 0.01, 0.0025)]
     assert d[0] > d[1] > d[2] and d[2] < 0.5 * d[0], d
 
 
 def test_desai_baseline_runs_on_the_same_scenario():
-    r = simulate(dataclasses.replace(load_scenario(V), controller_type='desai'))
+    r = simulate(load_scenario(V).replaced(controller__type='desai'))
     for name, f in r.summary['followers'].items():
         assert f['settle_1cm_s'] is not None and f['final_error_m'] < 5e-3, name   # no integral action: ~1 mm
 

@@ -540,7 +540,7 @@ def test_silent_parent_zero_cmd_then_resume(bad_data):
     s = bad_data
     freeze, thaw = s.ev['freeze'], s.ev['thaw']
     cmds = s.rec.cmds('f3')
-    zero_cmds_after(cmds, freeze, s.scn.parent_timeout + SLACK, until_ns=thaw, what='f3 cmd_vel')
+    zero_cmds_after(cmds, freeze, s.scn.watchdog.parent_timeout + SLACK, until_ns=thaw, what='f3 cmd_vel')
     diag = _statuses_between(s.rec, '/f3/controller', freeze, thaw + 200_000_000)
     assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f1/odom' in st.message for st, v in diag), \
         [(st.message, v) for st, v in diag]
@@ -558,7 +558,7 @@ def test_sim_without_cmd_vel_stops_robot(bad_data):
     s = bad_data
     freeze, thaw = s.ev['freeze'], s.ev['thaw']
     odom = s.rec.odom('f4')
-    stops_after(s.rec, 'f4', freeze, s.scn.cmd_timeout + SLACK, until_ns=thaw, what='f4 odom')
+    stops_after(s.rec, 'f4', freeze, s.scn.watchdog.cmd_timeout + SLACK, until_ns=thaw, what='f4 odom')
     assert any(v['state'] == 'cmd_timeout' and st.level[0] == WARN and 'cmd_vel' in st.message
                for st, v in _statuses_between(s.rec, '/f4/sim', freeze, thaw + 500_000_000))
     assert any(not _still(o) for o in odom if o[0] > thaw), 'f4 did not move again'
@@ -625,7 +625,7 @@ def _stopped_by_controller(s, robot: str, fault_ns: int) -> list[tuple]:
     """The robot whose controller lost an input at the fault: its controller commands v = w = 0, and the
     robot stops within STOP_WITHIN (its sim's record).  The zero commands are seen by the recorder when
     they arrive, which a stall of the domain can delay (SLACK).  Returns the controller's statuses since."""
-    zero_cmds_after(s.rec.cmds(robot), fault_ns, s.scn.parent_timeout + SLACK, what=f'{robot} cmd_vel')
+    zero_cmds_after(s.rec.cmds(robot), fault_ns, s.scn.watchdog.parent_timeout + SLACK, what=f'{robot} cmd_vel')
     stops_after(s.rec, robot, fault_ns, STOP_WITHIN, what=robot)
     return _statuses_between(s.rec, f'/{robot}/controller', fault_ns, s.ev['end'])
 
@@ -638,7 +638,7 @@ def test_dead_parent_sim_stops_children(state_faults):
     diag = _stopped_by_controller(s, 'f3', kill)
     assert any(st.level[0] == ERROR and v['state'] == 'stopped' and '/f1/odom' in st.message
                and int(v['timeouts']) >= 1 for st, v in diag), [(st.message, v) for st, v in diag][-3:]
-    zero_cmds_after(s.rec.cmds('f1'), kill, s.scn.parent_timeout + SLACK, what='f1 cmd_vel')
+    zero_cmds_after(s.rec.cmds('f1'), kill, s.scn.watchdog.parent_timeout + SLACK, what='f1 cmd_vel')
     problems = keeps_formation(s.rec, ['f2'], kill, s.ev['end'])
     assert not problems, '; '.join(problems)
 

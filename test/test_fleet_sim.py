@@ -28,9 +28,9 @@ MODES = [('state', 'extended'), ('output', 'extended'), ('output', 'parent_veloc
 
 def _noisy(scn, duration=3.0, **changes):
     """`scn` with seeded measurement noise and the paper's disturbance on the followers, shortened."""
-    return dataclasses.replace(scn, duration=duration, noise_position_std=0.002, noise_heading_std=0.01,
-                               noise_seed=7, disturbance='paper',
-                               disturbed=tuple(r.name for r in scn.followers), **changes)
+    return scn.replaced(duration=duration, noise__position_std=0.002, noise__heading_std=0.01,
+                               noise__seed=7, disturbance__type='paper',
+                               disturbance__robots=tuple(r.name for r in scn.followers), **changes)
 
 
 def tree_scenario(n_followers=40, branching=2, seed=3, **changes):
@@ -78,7 +78,7 @@ def _both(scn):
 @pytest.mark.parametrize('feedback,observer', MODES)
 def test_fleet_equals_per_robot_on_config_files(path, feedback, observer):
     scn = load_scenario(ROOT / 'config' / path)
-    _both(dataclasses.replace(scn, duration=3.0, feedback=feedback, observer_type=observer))
+    _both(scn.replaced(duration=3.0, feedback=feedback, observer__type=observer))
     _both(_noisy(scn, feedback=feedback, observer_type=observer))
 
 
@@ -91,9 +91,9 @@ def test_fleet_equals_per_robot_other_laws(law, observer, feedback):
 
 def test_fleet_equals_per_robot_with_latency_and_no_disturbance():
     scn = load_scenario(ROOT / 'config/v_formation_paper.yaml')
-    _both(dataclasses.replace(_noisy(scn), latency=0.004))
-    _both(dataclasses.replace(scn, duration=2.0, disturbance='none', disturbed=()))
-    _both(dataclasses.replace(scn, duration=2.0, disturbed=tuple(r.name for r in scn.robots)))   # leader too
+    _both(_noisy(scn).replaced(simulation__latency=0.004))
+    _both(scn.replaced(duration=2.0, disturbance__type='none', disturbance__robots=()))
+    _both(scn.replaced(duration=2.0, disturbance__robots=tuple(r.name for r in scn.robots)))   # leader too
 
 
 @pytest.mark.parametrize('feedback,observer', MODES)
@@ -120,11 +120,11 @@ def test_batch_equals_each_scenario_alone():
                                                                 r.pose[1] + rng.uniform(-2, 2),
                                                                 rng.uniform(-math.pi, math.pi)))
                                   for r in v.followers]
-        batch.append(dataclasses.replace(v, robots=robots, duration=2.0, noise_seed=k,
-                                         noise_position_std=0.001 * (k % 2)))
-    batch[1] = dataclasses.replace(batch[1], formation_gains=dataclasses.replace(v.formation_gains, k=(6.0, 9.0)))
+        batch.append(v.replaced(robots=robots, duration=2.0, noise__seed=k,
+                                         noise__position_std=0.001 * (k % 2)))
+    batch[1] = batch[1].replaced(controller__k=(6.0, 9.0))
     batch[2] = dataclasses.replace(batch[2], trajectory={'type': 'circle', 'v': 1.0, 'w': 0.2})
-    batch[3] = dataclasses.replace(batch[3], control_rate=200.0)                    # another grid
+    batch[3] = batch[3].replaced(control_rate=200.0)                    # another grid
     batch[4] = dataclasses.replace(batch[4], feedback='output')
     batch.append(dataclasses.replace(tree_scenario(12), duration=2.0))
     batch.append(load_scenario(ROOT / 'config/stabilization.yaml'))

@@ -177,7 +177,7 @@ def test_replay_foxglove_serves_every_robot_at_the_recorded_rate(tmp_path):
         assert len(got) >= 0.9 * recorded, (r, len(got), recorded)
         span = got[-1][0] - got[0][0]
         rate = (len(got) - 1) / span
-        assert abs(rate - made.scenario.publish_rate) <= 0.1 * made.scenario.publish_rate, (r, rate)
+        assert abs(rate - made.scenario.simulation.publish_rate) <= 0.1 * made.scenario.simulation.publish_rate, (r, rate)
 
 
 def test_run_foxglove_without_client_completes_and_records_the_view(tmp_path):

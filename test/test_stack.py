@@ -90,9 +90,9 @@ def test_rates(stack):
     topics = {f'/{scn.leader.name}/pose': Pose2D, f'/{last}/odom': Odometry,
               f'/{scn.leader.name}/cmd_vel': Twist, f'/{last}/cmd_vel': Twist,
               f'/{last}/formation/error': Vector3Stamped}
-    configured = {f'/{scn.leader.name}/pose': scn.publish_rate, f'/{last}/odom': scn.publish_rate}
+    configured = {f'/{scn.leader.name}/pose': scn.simulation.publish_rate, f'/{last}/odom': scn.simulation.publish_rate}
     if scn.feedback == 'output':
-        kind = 'disturbance' if scn.observer_type == 'extended' else 'parent_velocity'
+        kind = 'disturbance' if scn.observer.type == 'extended' else 'parent_velocity'
         topics[f'/{last}/observer/{kind}'] = Vector3Stamped if kind == 'disturbance' else TwistStamped
     rates = stack.measure_rates(topics, window=2.0)
     for topic, rate in rates.items():
@@ -120,7 +120,7 @@ def test_formation_converges(stack):
             for name, box in boxes.items():
                 assert box.wait(n, timeout=30.0), f'{name}: only {len(box.items)} error messages in 30 s'
             span = time.monotonic() - t0
-            stalled = len(leader.messages) < 0.5 * stack.scenario.publish_rate * span
+            stalled = len(leader.messages) < 0.5 * stack.scenario.simulation.publish_rate * span
             if stalled and window == 1:
                 print(f'domain stall in the first window ({len(leader.messages)} leader odom in {span:.2f} s): '
                       'measuring again')
@@ -169,7 +169,7 @@ def test_bag_has_every_topic_at_rate(stopped):
     for topic in rec.subscribes:
         if topic.startswith('/formation/') or topic == '/diagnostics':
             continue
-        rate = scn.publish_rate if topic.endswith(('/pose', '/odom')) else scn.control_rate
+        rate = scn.simulation.publish_rate if topic.endswith(('/pose', '/odom')) else scn.control_rate
         assert info[topic]['count'] > RATE_FRACTION * rate * DURATION, (topic, info[topic]['count'])
 
 

@@ -1,5 +1,4 @@
 """Unit tests of core.step, the per-robot computation the headless reference and the lockstep nodes share."""
-import dataclasses
 
 import numpy as np
 
@@ -49,8 +48,8 @@ def test_noise_is_one_stream_per_robot():
 
 
 def test_headless_noise_uses_the_per_robot_streams():
-    scn = dataclasses.replace(load_scenario('config/v_formation.yaml'), duration=0.05, noise_position_std=0.01,
-                              noise_heading_std=0.01, noise_seed=4)
+    scn = load_scenario('config/v_formation.yaml').replaced(duration=0.05, noise__position_std=0.01,
+                              noise__heading_std=0.01, noise__seed=4)
     r = simulate(scn)
     leader = scn.robots[0]
     first = robot_noise(0.01, 0.01, 4, 0).apply(leader.pose)

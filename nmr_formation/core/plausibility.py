@@ -174,5 +174,5 @@ def scenario_bounds(scn) -> JumpBounds:
     """The JumpBounds of a validated scenario's robots (duck-typed `nmr_formation.scenario.Scenario`): its
     limits, plus the slip disturbance's speed when any robot is disturbed, and its measurement noise."""
     from .kinematics import DISTURBANCE_SPEED
-    slip = DISTURBANCE_SPEED.get(scn.disturbance, 0.0) if scn.disturbed else 0.0
-    return jump_bounds(scn.limits.v_max, scn.limits.w_max, slip, scn.noise_position_std, scn.noise_heading_std)
+    slip = DISTURBANCE_SPEED.get(scn.disturbance.type, 0.0) if scn.disturbance.robots else 0.0
+    return jump_bounds(scn.limits.v_max, scn.limits.w_max, slip, scn.noise.position_std, scn.noise.heading_std)

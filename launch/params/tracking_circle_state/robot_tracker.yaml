@@ -15,3 +15,6 @@
     jump_turn_rate: 0.0
     jump_slack: 0.02
     jump_heading_slack: 0.02
+    v_max: 0.0
+    w_max: 0.0
+    pose_timeout: 0.35
