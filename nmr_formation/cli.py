@@ -257,7 +257,7 @@ def _foxglove_ok(port: int) -> bool:
 
 
 def cmd_plan(args) -> int:
-    from .launch_plan import LaunchFileError, launch_params_dir, write_launch
+    from .launch_file import LaunchFileError, launch_params_dir, write_launch
     scn = _load(args, 'plan')
     launch = Path(args.launch)
     try:                       # checked before anything is written: where the file and its parameters go

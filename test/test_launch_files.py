@@ -16,8 +16,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from nmr_formation.launch_plan import (BAG_ARG, LAUNCH_OUT, LAUNCH_WAIT_FOR_START, PACKAGE, START_ARG, bag_path,
-                                       launch_params_dir, launch_stem, plan, write_launch)
+from nmr_formation.launch_file import (BAG_ARG, LAUNCH_OUT, LAUNCH_WAIT_FOR_START, PACKAGE, START_ARG,
+                                       launch_params_dir, launch_stem, write_launch)
+from nmr_formation.launch_plan import bag_path, plan
 from nmr_formation.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
