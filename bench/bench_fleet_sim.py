@@ -59,8 +59,8 @@ def tree(n_followers: int, duration: float = 30.0, seed: int = 1, **changes):
             robots.append(Robot(name, pose[name], parent, geom))
             parents[name] = parent
             queue.append(name)
-    return dataclasses.replace(base, robots=robots, graph=FormationGraph(leader.name, parents),
-                               trajectory={'type': 'line', 'v': 1.0}, duration=duration, **changes)
+    return base.replaced(robots=robots, graph=FormationGraph(leader.name, parents),
+                         trajectory={'type': 'line', 'v': 1.0}, duration=duration, **changes)
 
 
 def timed(fn, repeat: int):
@@ -100,7 +100,7 @@ def main() -> int:
     print(f'python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} cores; {load()}')
 
     for fb in ('state', 'output'):
-        scn = tree(100, feedback=fb, observer_type='extended')
+        scn = tree(100, feedback=fb, observer__type='extended')
         wall, cpu, fleet = timed(lambda: simulate(scn), args.repeat)
         rwall, rcpu, robot = timed(lambda: simulate(scn, engine='robot'), 1)
         print(f'[tree 100] 30 s, {len(scn.robots)} robots, {fb} feedback: vectorised {wall:.2f} s wall '

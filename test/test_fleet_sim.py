@@ -79,14 +79,14 @@ def _both(scn):
 def test_fleet_equals_per_robot_on_config_files(path, feedback, observer):
     scn = load_scenario(ROOT / 'config' / path)
     _both(scn.replaced(duration=3.0, feedback=feedback, observer__type=observer))
-    _both(_noisy(scn, feedback=feedback, observer_type=observer))
+    _both(_noisy(scn, feedback=feedback, observer__type=observer))
 
 
 @pytest.mark.parametrize('law,observer', [('ism_world', 'parent_velocity'), ('desai', 'parent_velocity')])
 @pytest.mark.parametrize('feedback', ['state', 'output'])
 def test_fleet_equals_per_robot_other_laws(law, observer, feedback):
     scn = load_scenario(ROOT / 'config/v_formation.yaml')
-    _both(_noisy(scn, controller_type=law, feedback=feedback, observer_type=observer))
+    _both(_noisy(scn, controller__type=law, feedback=feedback, observer__type=observer))
 
 
 def test_fleet_equals_per_robot_with_latency_and_no_disturbance():
@@ -98,7 +98,7 @@ def test_fleet_equals_per_robot_with_latency_and_no_disturbance():
 
 @pytest.mark.parametrize('feedback,observer', MODES)
 def test_fleet_equals_per_robot_on_a_deep_tree(feedback, observer):
-    scn = _noisy(tree_scenario(), feedback=feedback, observer_type=observer)
+    scn = _noisy(tree_scenario(), feedback=feedback, observer__type=observer)
     assert max(scn.graph.depth(n) for n in scn.graph.order) >= 5
     _both(scn)
 
