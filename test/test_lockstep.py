@@ -65,14 +65,14 @@ def test_seq_counter_prefers_the_publication_sequence_number():
 
 def test_clock_mode_in_the_scenario():
     raw = load_scenario('config/v_formation.yaml').raw
-    assert load_scenario('config/v_formation.yaml').clock == 'wall'
+    assert load_scenario('config/v_formation.yaml').simulation.clock == 'wall'
     sim = dict(raw['simulation'], clock='lockstep')
-    assert parse_scenario({**raw, 'simulation': sim}).clock == 'lockstep'
+    assert parse_scenario({**raw, 'simulation': sim}).simulation.clock == 'lockstep'
     with pytest.raises(ScenarioError, match='simulation.clock'):
         parse_scenario({**raw, 'simulation': dict(sim, clock='sim')})
     with pytest.raises(ScenarioError, match='latency'):
         parse_scenario({**raw, 'simulation': dict(sim, latency=0.01)})
-    assert load_scenario('config/v_formation.yaml').with_overrides(clock='lockstep').clock == 'lockstep'
+    assert load_scenario('config/v_formation.yaml').with_overrides(clock='lockstep').simulation.clock == 'lockstep'
     with pytest.raises(ScenarioError, match='formation task'):
         load_scenario('config/stabilization.yaml').with_overrides(clock='lockstep')
 
