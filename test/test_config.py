@@ -129,3 +129,14 @@ def test_a_node_process_imports_neither_the_simulator_nor_the_loader():
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, cwd=ROOT, timeout=60,
                          check=True).stdout
     assert out.strip() == '[]', out
+
+
+def test_replaced_changes_a_section_field_and_leaves_the_original():
+    scn = parse_scenario(_doc('v_formation'))
+    before = (scn.noise, scn.controller, scn.duration)
+    r = scn.replaced(noise__seed=9, control_rate=50.0, controller__k=(6.0, 9.0), duration=2.0)
+    assert (r.noise.seed, r.controller.rate, r.control_rate, r.controller.gains.k, r.duration) == \
+        (9, 50.0, 50.0, (6.0, 9.0), 2.0)
+    assert r.noise.position_std == scn.noise.position_std and (scn.noise, scn.controller, scn.duration) == before
+    with pytest.raises(TypeError):
+        scn.replaced(noise__sead=3)
