@@ -38,7 +38,7 @@ def summary_from_run(run: RunData) -> dict:
         summary['controller'] = run.controller
         summary['feasibility'] = run.scenario.feasibility() if run.scenario is not None else None
         if run.feedback == 'output':
-            eps = run.scenario.observer_eps if run.scenario is not None else None
+            eps = run.scenario.observer.epsilon if run.scenario is not None else None
             summary['observer'] = {'type': run.observer_type, 'epsilon': eps}
     return summary
 

@@ -136,12 +136,12 @@ def _refuse_jumps(topics: Dict[str, TopicRecord], odom_topics: Dict[str, str], s
     from ..core.plausibility import refused_samples, scenario_bounds
     if scn is None or not scenario_bounds(scn).active:
         return {}
-    bounds, period = scenario_bounds(scn), 1.0 / min(scn.publish_rate, scn.control_rate)
+    bounds, period = scenario_bounds(scn), 1.0 / min(scn.simulation.publish_rate, scn.control_rate)
     out = {}
     for topic in odom_topics.values():
         tp = topics[topic]
         bad = refused_samples([row[:3] for row in tp.rows], [s * 1e-9 for s in tp.stamp],
-                              [t * 1e-9 for t in tp.log], bounds, scn.parent_timeout, period)
+                              [t * 1e-9 for t in tp.log], bounds, scn.watchdog.parent_timeout, period)
         if any(bad):
             keep = [not b for b in bad]
             tp.rows, tp.stamp, tp.log = ([v for v, k in zip(col, keep) if k] for col in (tp.rows, tp.stamp, tp.log))
@@ -267,8 +267,8 @@ def load_run(bag_path) -> RunData:
 
     # -- who is who
     if scn is not None:
-        task, feedback, controller = scn.task, scn.feedback, scn.controller_type
-        observer_type = scn.observer_type if feedback == 'output' else None
+        task, feedback, controller = scn.task, scn.feedback, scn.controller.type
+        observer_type = scn.observer.type if feedback == 'output' else None
         duration = scn.duration
         robots = [r.name for r in scn.robots]
         parents_all = {r.name: r.parent for r in scn.robots if r.parent is not None}

@@ -104,7 +104,7 @@ def _diagnostics_table(run: RunData):
 def clock_mode(run: RunData) -> str:
     """How the run kept time: 'lockstep (simulation time on /clock)' or 'wall (wall-clock time)', from
     /formation/scenario (`clock`, the orchestrator's), else the scenario's simulation.clock."""
-    mode = run.info.get('clock') or (run.scenario.clock if run.scenario is not None else 'wall')
+    mode = run.info.get('clock') or (run.scenario.simulation.clock if run.scenario is not None else 'wall')
     return 'lockstep (simulation time on /clock)' if mode == 'lockstep' else 'wall (wall-clock time)'
 
 
