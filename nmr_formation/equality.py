@@ -22,9 +22,9 @@ import numpy as np
 
 from .bag import read_bag
 from .lockstep import period_ns, step_of
-from .view import VIEW_TOPICS
+from .interfaces import DIAGNOSTICS_TOPIC, PARAMETER_EVENTS, ROSOUT, SCENARIO_TOPIC, START_TOPIC, VIEW_TOPICS
 
-RUN_SPECIFIC = ('/formation/start', '/formation/scenario', '/diagnostics', '/rosout', '/parameter_events',
+RUN_SPECIFIC = (START_TOPIC, SCENARIO_TOPIC, DIAGNOSTICS_TOPIC, ROSOUT, PARAMETER_EVENTS,
                 *VIEW_TOPICS)
 
 

@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import time
 
+from .interfaces import DIAGNOSTICS_TOPIC, EXTRA_PUBLISHERS_KEY, ORCHESTRATOR, PARAMETER_EVENTS, ROSOUT, endpoint_fqn
+
 GRAPH_CHECK_PERIOD = 1.0             # s of wall time between two looks at the graph
-IGNORED_TOPICS = ('/rosout', '/parameter_events')
-
-
-def _fqn(info) -> str:
-    return info.node_namespace.rstrip('/') + '/' + info.node_name
+IGNORED_TOPICS = (ROSOUT, PARAMETER_EVENTS)
 
 
 class GuardWatch:
@@ -27,10 +25,9 @@ class GuardWatch:
 
     def __init__(self, stack, planned=None):
         from diagnostic_msgs.msg import DiagnosticArray
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-        from .launch_plan import ORCHESTRATOR
-        from .nodes.common import DIAGNOSTICS_TOPIC, EXTRA_PUBLISHERS_KEY, GUARD_COUNTERS
+        from .interfaces import DIAGNOSTICS_QOS
+        from .nodes.common import GUARD_COUNTERS
         self.stack = stack
         self.planned = set(planned if planned is not None else (s.fqn for s in stack.specs)) | {ORCHESTRATOR}
         self.counters: dict[str, dict] = {}      # node -> {counter: last reported value}
@@ -50,7 +47,7 @@ class GuardWatch:
                     except ValueError:
                         pass
         self._sub = stack.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics,
-                                                   QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+                                                   DIAGNOSTICS_QOS)
 
     def poll(self, log=None, force: bool = False) -> list[tuple]:
         """Look at the graph (at most every GRAPH_CHECK_PERIOD s unless `force`); the foreign publishers
@@ -66,7 +63,7 @@ class GuardWatch:
                 if topic in IGNORED_TOPICS:
                     continue
                 for info in node.get_publishers_info_by_topic(topic):
-                    who = _fqn(info)
+                    who = endpoint_fqn(info)
                     if who not in self.planned and (topic, who) not in self.foreign:
                         self.foreign[(topic, who)] = round(self.stack.elapsed(), 3)
                         new.append((topic, who))

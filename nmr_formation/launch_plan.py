@@ -34,11 +34,8 @@ from .core.config import ros_parameters, ros_value
 from .core.observer import observer_bounds
 from .scenario import Scenario
 
-ORCHESTRATOR = '/orchestrator'           # FQN of the orchestrator's own node
-START_TOPIC = '/formation/start'
-SCENARIO_TOPIC = '/formation/scenario'
-DIAGNOSTICS = '/diagnostics'
-PARAMETER_EVENTS = '/parameter_events'  # rclpy publishes every accepted parameter set here (every node)
+from .interfaces import CLOCK_TOPIC, ORCHESTRATOR, PARAMETER_EVENTS, SCENARIO_TOPIC, START_TOPIC, STATUS_TOPIC
+from .interfaces import DIAGNOSTICS_TOPIC as DIAGNOSTICS
 # the recorder leaves out bag.DEFAULT_EXCLUDE (/rosout, in the nodes' logs already); /parameter_events is
 # recorded, so a bag shows every live parameter change (which node, which value, when)
 
@@ -53,7 +50,6 @@ EXECUTABLES = {
     'recorder': 'recorder',
     'lockstep_clock': 'clock_source',
 }
-CLOCK_TOPIC = '/clock'
 RECORDER_LAG = 50                        # samples a lockstep run may run ahead of its recorder
 
 
@@ -220,7 +216,6 @@ def lockstep(scn: Scenario, specs) -> NodeSpec:
     simulation time (`use_sim_time`, `lockstep`), the sims sampling at the control rate, the state-feedback
     controllers on the measured poses (as the reference) plus the parent's cmd_vel_out (its applied v, w); returns
     the clock node's spec, which waits for every sim's `cmd_vel_out`."""
-    from .lockstep import STATUS_TOPIC
     for s in specs:
         s.parameters['use_sim_time'] = True
         s.parameters['lockstep'] = True

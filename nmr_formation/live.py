@@ -25,11 +25,11 @@ import socket
 import sys
 from typing import Optional
 
-from .view import FRAMES_TOPIC, WORLD_FRAME
+from .interfaces import (CMD_VEL, DIAGNOSTICS_TOPIC, FORMATION_ERROR, FRAMES_TOPIC, MARKERS_TOPIC, ODOM, SCENARIO_TOPIC,
+                         TF_TOPIC, WORLD_FRAME, robot_topic)
 
 DEFAULT_PORT = 8765                 # Foxglove's default for a WebSocket connection
 HOST = '127.0.0.1'                  # localhost only
-TF_TOPIC = '/formation/tf'          # foxglove.FrameTransforms, live only
 SERVER_NAME = 'nmr_formation'
 INSTALL_HINT = "pip install 'nmr_formation[live]' (or: pip install foxglove-sdk)"
 LAYOUT_FILE = 'nmr_formation_layout.json'
@@ -118,12 +118,11 @@ def live_topics(scenario) -> list:
     """What the live view of a run subscribes to: what the layout shows (odometry, commands, formation
     errors, diagnostics) and the scenario; each further topic would cost the run one more DDS delivery per
     message (a second recorder's worth of CPU for all of them: bench/bench_live.py)."""
-    from .view import SCENARIO_TOPIC
-    topics = [SCENARIO_TOPIC, '/diagnostics']
+    topics = [SCENARIO_TOPIC, DIAGNOSTICS_TOPIC]
     for r in scenario.robots:
-        topics += [f'/{r.name}/odom', f'/{r.name}/cmd_vel']
+        topics += [robot_topic(r.name, ODOM), robot_topic(r.name, CMD_VEL)]
         if r.parent is not None:
-            topics.append(f'/{r.name}/formation/error')
+            topics.append(robot_topic(r.name, FORMATION_ERROR))
     return topics
 
 
@@ -146,7 +145,7 @@ def _live_view_class():
     return LiveView
 
 
-def layout(robots, followers, markers_topic: str = '/formation/markers') -> str:
+def layout(robots, followers, markers_topic: str = MARKERS_TOPIC) -> str:
     """The Foxglove layout (JSON, `foxglove.layouts`) for a fleet: the 3D panel's top view of the fleet
     (markers in `world`), one plot of the formation errors per follower, the commands of every robot and
     the diagnostics.  `followers`: [(name, parent)]."""
@@ -164,7 +163,7 @@ def layout(robots, followers, markers_topic: str = '/formation/markers') -> str:
         fl.PlotSeries(value=f'/{r}/cmd_vel.{path}', label=r) for r in robots], show_legend=True)))
         for title, path in (('v [m/s] commanded', 'linear.x'), ('omega [rad/s] commanded', 'angular.z'))]
     diagnostics = fl.DiagnosticsSummaryPanel(title='diagnostics', config=fl.DiagnosticsSummaryConfig(
-        topic_to_render='/diagnostics', sort_by_level=True))
+        topic_to_render=DIAGNOSTICS_TOPIC, sort_by_level=True))
     content = fl.SplitContainer(direction='row', items=[
         fl.SplitItem(proportion=1.3, content=fl.SplitContainer(direction='column', items=[
             fl.SplitItem(proportion=2.5, content=three_d), fl.SplitItem(proportion=1, content=diagnostics)])),

@@ -21,8 +21,6 @@ import struct
 from dataclasses import dataclass, field
 
 CLOCK_MODES = ('wall', 'lockstep')
-STATUS_TOPIC = '/formation/lockstep'     # the clock's progress / done / stalled reports (std_msgs/String JSON)
-SNAPSHOT_TOPIC = '/formation/lockstep/snapshot'   # the nodes' per-step states (`--respawn`; std_msgs/String)
 
 
 def period_ns(rate: float) -> int:

@@ -336,7 +336,7 @@ class Stack:
 
     def _enable_snapshots(self) -> None:
         from .launch_plan import Pair
-        from .lockstep import SNAPSHOT_TOPIC
+        from .interfaces import SNAPSHOT_TOPIC
         clock = next(c.spec for c in self.children if c.spec.executable == 'lockstep_clock')
         for c in self.children:
             if c.spec.executable in RESUMABLE or c.spec is clock:
@@ -691,7 +691,7 @@ class LockstepWatch:
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from std_msgs.msg import String
 
-        from .lockstep import STATUS_TOPIC
+        from .interfaces import STATUS_TOPIC
         self.stack = stack
         self.t, self.step = 0.0, 0
         self.done = self.stalled = None

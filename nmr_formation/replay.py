@@ -40,12 +40,12 @@ import yaml
 from .analysis import AnalysisError, bag_extent, describe_extent
 from .bag import BagError, load_message_class, open_bag, read_bag
 from .qos_yaml import qos_from_yaml
-from .view import FRAMES_TOPIC, MARKERS_TOPIC, T_MARKERS, TRAIL_MAX_POINTS, TRAIL_PERIOD_NS
+from .interfaces import CLOCK_TOPIC, FRAMES_TOPIC, MARKERS_TOPIC, T_MARKERS
+from .view import TRAIL_MAX_POINTS, TRAIL_PERIOD_NS
 
 DEFAULT_DELAY = 0.5          # s before the first message (discovery)
 DEFAULT_CLOCK_HZ = 100.0
 MARKER_HZ = 10.0
-CLOCK_TOPIC = '/clock'
 ACK_TIMEOUT_S = 1.0
 LATENESS_WINDOW = 65536      # messages whose lateness is kept for the median and p95 (512 KB)
 

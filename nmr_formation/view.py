@@ -26,13 +26,8 @@ import math
 from collections import deque
 from typing import Dict, List, Optional, Tuple
 
-MARKERS_TOPIC = '/formation/markers'
-FRAMES_TOPIC = '/formation/frames'
-VIEW_TOPICS = (MARKERS_TOPIC, FRAMES_TOPIC)     # what the recorder derives for viewers
-SCENARIO_TOPIC = '/formation/scenario'
-WORLD_FRAME = 'world'
-T_MARKERS = 'visualization_msgs/msg/MarkerArray'
-T_TRANSFORM = 'geometry_msgs/msg/TransformStamped'
+from .interfaces import FRAMES_TOPIC, MARKERS_TOPIC, SCENARIO_TOPIC, T_MARKERS, T_TRANSFORM, WORLD_FRAME
+
 VIEW_HZ = 10.0
 VIEW_PERIOD_NS = int(1e9 / VIEW_HZ)
 TRAIL_PERIOD_NS = 100_000_000   # one trail point per 0.1 s of recorded time

@@ -13,14 +13,7 @@ from typing import Any, Dict, List, Optional
 
 from ..bag import BagError, load_message_class, open_bag
 
-T_ODOM = 'nav_msgs/msg/Odometry'
-T_POSE2D = 'geometry_msgs/msg/Pose2D'
-T_TWIST = 'geometry_msgs/msg/Twist'
-T_TWIST_ST = 'geometry_msgs/msg/TwistStamped'
-T_VEC = 'geometry_msgs/msg/Vector3Stamped'
-T_STRING = 'std_msgs/msg/String'
-T_HEADER = 'std_msgs/msg/Header'
-T_DIAG = 'diagnostic_msgs/msg/DiagnosticArray'
+from ..interfaces import T_DIAG, T_HEADER, T_ODOM, T_POSE2D, T_STRING, T_TWIST, T_TWIST_ST, T_VEC  # noqa: F401
 
 
 class AnalysisError(Exception):

@@ -44,15 +44,14 @@ from nmr_formation.nodes.start_gate import StartGate
 # imported from here by modules outside nodes/ (orchestrator, guard_watch, tests)
 from nmr_formation.nodes.inputs import pose_from_odom, quaternion_from_yaw  # noqa: F401
 from nmr_formation.nodes.qos import DIAGNOSTICS_TOPIC, PUBLISHER_QOS, SENSOR_QOS, START_TOPIC  # noqa: F401
+from nmr_formation.interfaces import CLOCK_TOPIC, PARAMETER_EVENTS
 
 MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher
 MATCH_REPORT_PERIOD = 1.0     # s of steady time: the matched report is repeated this often until the start
-UNMATCHED_KEY = 'unmatched_inputs'
-UNMATCHED_TOPICS_KEY = 'unmatched_topics'
+from nmr_formation.interfaces import EXTRA_PUBLISHERS_KEY, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY  # noqa: E402
 PUBLISHER_CHECK_PERIOD = 0.5  # s: how often a node looks for more publishers on its inputs than planned
 PLANNED_PUBLISHERS = 1        # every input topic of the plan has exactly one publisher (launch_plan)
-EXTRA_PUBLISHERS_KEY = 'extra_publishers'
-UNWATCHED_TOPICS = (START_TOPIC, '/clock', '/parameter_events')   # (publishers: the orchestrator, the clock)
+UNWATCHED_TOPICS = (START_TOPIC, CLOCK_TOPIC, PARAMETER_EVENTS)   # (publishers: the orchestrator, the clock)
 JUMP_COUNTER = 'rejected_jump'
 GUARD_COUNTERS = (JUMP_COUNTER, 'jump_reinit', 'over_limit_commands')   # what run.json collects
 

@@ -26,11 +26,12 @@ from __future__ import annotations
 import json
 import time
 
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import String
 
-from nmr_formation.lockstep import (SNAPSHOT_TOPIC, STATUS_TOPIC, StepBarrier, header_stamp_ns, parse_snapshot,
+from nmr_formation.interfaces import (CLOCK_QOS, CLOCK_TOPIC, RECORDED_TOPIC, SNAPSHOT_READER_QOS, SNAPSHOT_TOPIC, STATUS_QOS,
+                                      STATUS_TOPIC)
+from nmr_formation.lockstep import (StepBarrier, header_stamp_ns, parse_snapshot,
                                     period_ns, snapshot_key, stamp_ns, step_of)
 from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import ERROR, OK
@@ -41,10 +42,6 @@ from nmr_formation.nodes.process import run_node
 PROGRESS_EVERY = 100           # samples between `running` reports
 RECORDER_SLACK = 20            # `done` once the recorder reported within this many samples of the end
                                # (it reports every nodes.recorder.PROGRESS_EVERY /clock messages)
-STATUS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                        durability=DurabilityPolicy.TRANSIENT_LOCAL)
-CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
-                       durability=DurabilityPolicy.VOLATILE)
 
 from nmr_formation.node_params import LOCKSTEP_CLOCK as PARAMS  # ROS-free, read by nmr-formation check too
 
@@ -57,7 +54,7 @@ class LockstepClock(ShellNode, name='clock_source', params=PARAMS):
         robots = [r for r in p.robots if r]
         self.period = period_ns(p.rate)
         self.barrier = StepBarrier(robots, int(p.steps))
-        self.clock_pub = self.create_publisher(Clock, '/clock', CLOCK_QOS)
+        self.clock_pub = self.create_publisher(Clock, CLOCK_TOPIC, CLOCK_QOS)
         self.status_pub = self.create_publisher(String, STATUS_TOPIC, STATUS_QOS)
         from geometry_msgs.msg import TwistStamped
         for robot in robots:
@@ -68,13 +65,11 @@ class LockstepClock(ShellNode, name='clock_source', params=PARAMS):
         self.held = False              # t_{k} not published yet: waiting for the recorder
         if self.lag:
             from std_msgs.msg import Header
-            self.create_subscription(Header, '/formation/recorded', self._on_recorded, 10)
+            self.create_subscription(Header, RECORDED_TOPIC, self._on_recorded, 10)
         self.snapshots = {}            # node name (bytes) -> its last snapshot, serialized
         self.acks = {}                 # robot -> its last acknowledgement, serialized (kept with snapshots)
         if p.lockstep_snapshots:
-            self.create_subscription(String, SNAPSHOT_TOPIC, self._on_snapshot, QoSProfile(
-                history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
-                durability=DurabilityPolicy.VOLATILE), raw=True)
+            self.create_subscription(String, SNAPSHOT_TOPIC, self._on_snapshot, SNAPSHOT_READER_QOS, raw=True)
         self.t0 = None                 # wall time of the start
         self.last_progress = None      # wall time of the last completed sample
         self.last_resend = None

@@ -10,7 +10,8 @@ from __future__ import annotations
 from rclpy.clock import ClockType
 from rclpy.time import Time
 
-from nmr_formation.lockstep import SNAPSHOT_TOPIC, Resume, snapshot_text
+from nmr_formation.interfaces import SNAPSHOT_TOPIC
+from nmr_formation.lockstep import Resume, snapshot_text
 from nmr_formation.nodes.health import ERROR, OK
 from nmr_formation.nodes.inputs import steady_clock
 from nmr_formation.nodes.qos import SENSOR_QOS

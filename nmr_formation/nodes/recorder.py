@@ -48,13 +48,13 @@ from nmr_formation.bag import (BagError, BagWriter, load_message_class, qos_prof
                                storage_path)
 from nmr_formation.nodes.inputs import steady_clock, subscribe_with_info
 from nmr_formation.nodes.params import declare_parameters
-from nmr_formation.view import FRAMES_TOPIC, MARKERS_TOPIC, ViewWriter
+from nmr_formation.interfaces import CLOCK_TOPIC, FRAMES_TOPIC, MARKERS_TOPIC, RECORDED_TOPIC
+from nmr_formation.view import ViewWriter
 
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
 QUEUE_DEPTH = 100  # subscription history depth
 LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
-RECORDED_TOPIC = '/formation/recorded'  # with use_sim_time: the last /clock written (std_msgs/Header)
 PROGRESS_EVERY = 20  # /clock messages between two reports on RECORDED_TOPIC
 
 from nmr_formation.node_params import RECORDER as PARAMS  # ROS-free, read by nmr-formation check too
@@ -199,7 +199,7 @@ class Recorder(Node):
                 self._view_failed = True
                 self.get_logger().warning(f'not writing {MARKERS_TOPIC} and {FRAMES_TOPIC} any more: '
                                           f'{type(err).__name__}: {err}')
-        if self._progress_pub is not None and topic == '/clock':
+        if self._progress_pub is not None and topic == CLOCK_TOPIC:
             self._clocks += 1
             if self._clocks % PROGRESS_EVERY == 0:
                 self._report_progress(data)

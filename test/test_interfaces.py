@@ -1,0 +1,60 @@
+"""nmr_formation.interfaces: one definition of each topic, message type and QoS profile, ROS-free."""
+import subprocess
+import sys
+
+import pytest
+
+from nmr_formation import interfaces
+
+
+def test_importing_the_interfaces_loads_no_rclpy():
+    """The names and plain QoS data need no ROS: analysis and bag import them without rclpy."""
+    code = ('import sys; import nmr_formation.interfaces as i; i.QOS["SENSOR_QOS"]; i.robot_topic("f1", i.POSE); '
+            'print(any(m == "rclpy" or m.startswith("rclpy.") for m in sys.modules))')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == 'False'
+
+
+@pytest.mark.parametrize('name, depth, reliability, durability', [
+    ('SENSOR_QOS', 10, 'RELIABLE', 'VOLATILE'),
+    ('COMMAND_QOS', 10, 'RELIABLE', 'VOLATILE'),
+    ('PUBLISHER_QOS', 100, 'RELIABLE', 'VOLATILE'),
+    ('DIAGNOSTICS_QOS', 100, 'RELIABLE', 'VOLATILE'),
+    ('LATCHED_QOS', 1, 'RELIABLE', 'TRANSIENT_LOCAL'),
+    ('STATUS_QOS', 10, 'RELIABLE', 'TRANSIENT_LOCAL'),
+    ('CLOCK_QOS', 10, 'RELIABLE', 'VOLATILE'),
+    ('SNAPSHOT_QOS', 10, 'RELIABLE', 'VOLATILE'),
+    ('SNAPSHOT_READER_QOS', 100, 'RELIABLE', 'VOLATILE'),
+    ('LATEST_QOS', 1, 'RELIABLE', 'VOLATILE'),
+])
+def test_each_profile_builds_the_rclpy_profile_it_names(name, depth, reliability, durability):
+    """`from nmr_formation.interfaces import SENSOR_QOS` is the rclpy profile of QOS['SENSOR_QOS'] (the
+    values the nodes used before the profiles moved here), built once."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    profile = getattr(interfaces, name)
+    assert profile is getattr(interfaces, name)
+    assert profile == QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
+                                 reliability=ReliabilityPolicy[reliability], durability=DurabilityPolicy[durability])
+
+
+def test_unknown_names_raise_attribute_error():
+    with pytest.raises(AttributeError):
+        interfaces.NO_SUCH_QOS    # noqa: B018
+
+
+def test_the_other_modules_use_these_definitions():
+    """The names the nodes, the plan, the recorder and the orchestrator use are these objects."""
+    from nmr_formation import launch_plan, view
+    from nmr_formation.nodes import common, qos, recorder
+    assert qos.SENSOR_QOS is interfaces.SENSOR_QOS and qos.LATCHED_QOS is interfaces.LATCHED_QOS
+    assert common.START_TOPIC is launch_plan.START_TOPIC is interfaces.START_TOPIC == '/formation/start'
+    assert launch_plan.DIAGNOSTICS is qos.DIAGNOSTICS_TOPIC is interfaces.DIAGNOSTICS_TOPIC == '/diagnostics'
+    assert common.UNMATCHED_KEY is interfaces.UNMATCHED_KEY
+    assert view.MARKERS_TOPIC is interfaces.MARKERS_TOPIC and recorder.RECORDED_TOPIC is interfaces.RECORDED_TOPIC
+
+
+def test_every_robot_topic_has_a_message_type():
+    assert interfaces.robot_topic('f1', interfaces.FORMATION_ERROR) == '/f1/formation/error'
+    assert set(interfaces.ROBOT_TOPICS) >= {interfaces.POSE, interfaces.ODOM, interfaces.CMD_VEL, interfaces.CMD_VEL_OUT}
+    assert all(t.count('/msg/') == 1 for t in [*interfaces.ROBOT_TOPICS.values(), *interfaces.GLOBAL_TOPICS.values()])
+    assert interfaces.node_fqn('/', 'recorder') == '/recorder' and interfaces.node_fqn('/f1', 'sim') == '/f1/sim'
