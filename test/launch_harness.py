@@ -25,8 +25,9 @@ from pathlib import Path
 
 import yaml
 
-from nmr_formation.orchestrator import Stack, pid_alive
+from nmr_formation.processes import pid_alive
 from nmr_formation.scenario import Scenario, load_scenario, parse_scenario
+from nmr_formation.stack import Stack
 
 REPO = Path(__file__).resolve().parents[1]
 

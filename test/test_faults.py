@@ -53,7 +53,7 @@ from launch_harness import launched
 from nmr_formation.bag import bag_info, read_bag
 from nmr_formation.core.formation import Geometry, offset_point_error
 from nmr_formation.launch_plan import bag_path
-from nmr_formation.orchestrator import pid_alive
+from nmr_formation.processes import pid_alive
 from nmr_formation.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -889,7 +889,7 @@ def test_two_runs_do_not_hear_each_other(cli):
 def test_run_ids_unique_for_simultaneous_runs_of_one_scenario(tmp_path):
     """Two runs of one scenario started in the same second must still get different run ids (the run id
     names the run in /formation/start, /formation/scenario, run.json and the analysis)."""
-    from nmr_formation.orchestrator import Stack
+    from nmr_formation.stack import Stack
     scenario = load_scenario(write_scenario(tmp_path, v_formation()))
     for _ in range(3):                     # both within one wall-clock second
         t0 = int(time.time())

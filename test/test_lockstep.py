@@ -121,7 +121,7 @@ def test_snapshots_restore_noise_controller_and_observer_state_exactly():
 
 
 def test_a_stall_on_live_nodes_is_waited_out_and_a_frozen_one_is_not(monkeypatch):
-    """The orchestrator's view of a stall report (orchestrator.LockstepWatch.slow_stall): while the nodes
+    """The orchestrator's view of a stall report (lockstep_watch.LockstepWatch.slow_stall): while the nodes
     the step waits on are alive and running the run waits (a loaded machine), up to SLOW_STALL_LIMIT s;
     once one of them is stopped (SIGSTOP) it fails at the next recheck; a completed step records the wait."""
     import json
@@ -130,7 +130,7 @@ def test_a_stall_on_live_nodes_is_waited_out_and_a_frozen_one_is_not(monkeypatch
     import time
     from types import SimpleNamespace
 
-    from nmr_formation import orchestrator
+    from nmr_formation import lockstep_watch
 
     proc = subprocess.Popen(['sleep', '60'])
     try:
@@ -138,7 +138,7 @@ def test_a_stall_on_live_nodes_is_waited_out_and_a_frozen_one_is_not(monkeypatch
                                 spec=SimpleNamespace(executable='recorder', members=[], robot=None))
         stack = SimpleNamespace(children=[child], slow_steps=[], resume_started=None,
                                 node=SimpleNamespace(create_subscription=lambda *a, **k: None))
-        watch = orchestrator.LockstepWatch(stack)
+        watch = lockstep_watch.LockstepWatch(stack)
         said = []
 
         def report(state, **kw):
@@ -162,7 +162,7 @@ def test_a_stall_on_live_nodes_is_waited_out_and_a_frozen_one_is_not(monkeypatch
         proc.send_signal(signal.SIGCONT)
 
         report('stalled', missing=['recorder'], idle_s=1.0)
-        monkeypatch.setattr(orchestrator, 'SLOW_STALL_LIMIT', 0.05)
+        monkeypatch.setattr(lockstep_watch, 'SLOW_STALL_LIMIT', 0.05)
         assert watch.slow_stall(said.append)
         time.sleep(0.1)
         assert not watch.slow_stall(said.append)                        # waited long enough: a failure

@@ -24,7 +24,7 @@ import yaml
 
 from nmr_formation.cli import main
 from nmr_formation.network import LAN_PROFILE, NetworkError, Transport, parse_server, server_command
-from nmr_formation.orchestrator import FASTDDS_PROFILE, child_env, pick_domain_id
+from nmr_formation.network import FASTDDS_PROFILE, child_env, pick_domain_id
 from nmr_formation.scenario import ScenarioError, parse_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
