@@ -40,10 +40,16 @@ def main(argv=None) -> int:
         child.spec.cmd[i:i + 1] = ['-m', 'cProfile', '-o', str(prof), '-m']
         try:
             stack.ros_init()
+            from rclpy.executors import SingleThreadedExecutor
+            executor = SingleThreadedExecutor(context=stack.context)
+            executor.add_node(stack.node)             # the nodes' diagnostics reach the readiness check
             stack.launch()
-            stack.wait_ready(60.0)
+            stack.wait_ready(60.0, poll=lambda s: executor.spin_once(timeout_sec=s))
             stack.start()
-            time.sleep(args.duration + 1.0)
+            end = time.monotonic() + args.duration + 1.0
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.1)
+            executor.remove_node(stack.node)
         finally:
             stack.shutdown()
             stack.ros_close()

@@ -8,6 +8,7 @@ writer was killed).  Writing and reading raw need no rclpy.
 """
 from __future__ import annotations
 
+from .core.config import DEFAULT_EXCLUDE
 from .bag_format import (METADATA_FILE, METADATA_KEY, BagError, BagLocation, dump_metadata, has_footer,
                          locate_bag, metadata_path, read_metadata, storage_path)
 from .bag_read import BagMessage, BagStatus, OpenedBag, bag_info, bag_status, open_bag, read_bag
@@ -15,9 +16,6 @@ from .bag_write import BagWriter
 from .msg_types import load_message_class, message_definition, type_description_hash
 from .qos_yaml import DEFAULT_QOS_PROFILES, qos_profiles_yaml
 
-# Topics a recording leaves out unless told otherwise (a regex searched in the name): rosout, the log, as
-# `ros2 bag record` users usually do; /parameter_events is recorded, so that live parameter sets are in the bag.
-DEFAULT_EXCLUDE = r'^/rosout$'
 
 __all__ = [
     'BagError', 'BagLocation', 'BagMessage', 'BagStatus', 'BagWriter', 'DEFAULT_EXCLUDE', 'DEFAULT_QOS_PROFILES',

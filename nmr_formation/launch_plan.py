@@ -29,7 +29,7 @@ from pathlib import Path
 
 import yaml
 
-from .bag import DEFAULT_EXCLUDE
+from .core.config import DEFAULT_EXCLUDE
 from .core.config import ros_parameters, ros_value
 from .core.observer import observer_bounds
 from .scenario import Scenario

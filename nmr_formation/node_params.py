@@ -206,7 +206,7 @@ TRACKER = [
 
 
 def _recorder() -> list[Param]:
-    from .bag import DEFAULT_EXCLUDE
+    from .core.config import DEFAULT_EXCLUDE     # not from bag: a node process need not load the bag reader
     # All read-only: what is recorded where is fixed for the recording.
     return [
         Param('output', '', 'the bag directory to write; empty = rosbag2_<date>-<time> here'),

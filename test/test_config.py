@@ -124,8 +124,11 @@ def test_a_bad_section_value_names_the_field():
 
 
 def test_a_node_process_imports_neither_the_simulator_nor_the_loader():
-    code = ('import sys, nmr_formation.node_params, nmr_formation.core.observer; '
-            "print(sorted(m for m in sys.modules if m in ('nmr_formation.sim', 'nmr_formation.scenario')))")
+    """Nor the bag reader (mcap and its parsers: about 1 s of start-up per process on this machine)."""
+    code = ('import sys, nmr_formation.node_params, nmr_formation.core.observer, nmr_formation.nodes.robot_sim, '
+            'nmr_formation.nodes.formation_controller, nmr_formation.nodes.hgo_observer; '
+            "print(sorted(m for m in sys.modules if m in ('nmr_formation.sim', 'nmr_formation.scenario', "
+            "'nmr_formation.bag', 'nmr_formation.bag_read', 'mcap')))")
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, cwd=ROOT, timeout=60,
                          check=True).stdout
     assert out.strip() == '[]', out

@@ -110,6 +110,11 @@ class WatchdogConfig:
                                     min=1e-3, dynamic=True)
 
 
+# Topics a recording leaves out unless told otherwise (a regex searched in the name): rosout, the log, as
+# `ros2 bag record` users usually do; /parameter_events is recorded, so that live parameter sets are in the bag.
+DEFAULT_EXCLUDE = r'^/rosout$'
+
+
 @dataclass(frozen=True)
 class RecordingConfig:
     """recording: whether the run records a bag, and which topics it leaves out (beside /rosout)."""
