@@ -287,7 +287,7 @@ def summary_from_odom(bag, scenario: Scenario) -> dict:
     from nmr_formation.bag import read_bag
     from nmr_formation.core.formation import offset_point_error
     from nmr_formation.core.metrics import follower_summary
-    from nmr_formation.nodes.common import pose_from_odom
+    from nmr_formation.nodes.inputs import pose_from_odom
 
     t0 = start_ns_of(bag)
     names = [r.name for r in scenario.robots]

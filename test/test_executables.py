@@ -21,7 +21,7 @@ from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry
 from std_msgs.msg import String
 
-from nmr_formation.nodes.common import PUBLISHER_QOS, SENSOR_QOS
+from nmr_formation.interfaces import PUBLISHER_QOS, SENSOR_QOS
 from nmr_formation.orchestrator import pick_domain_id, use_fleet_transport
 from node_harness import Harness
 

@@ -466,7 +466,7 @@ def _bad_data_script(h, ev):
     """
     from nav_msgs.msg import Odometry
 
-    from nmr_formation.nodes.common import SENSOR_QOS
+    from nmr_formation.interfaces import SENSOR_QOS
     with h.entity_lock:
         pub = h.node.create_publisher(Odometry, '/f1/odom', SENSOR_QOS)
     deadline = time.monotonic() + 30.0                 # f1's and f3's controllers and the recorder

@@ -147,7 +147,8 @@ from geometry_msgs.msg import Pose2D, Twist  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from test_nodes import Harness, diag_of, diag_until, level, twist  # noqa: E402
 
-from nmr_formation.nodes.common import SENSOR_QOS, quaternion_from_yaw  # noqa: E402
+from nmr_formation.interfaces import SENSOR_QOS  # noqa: E402
+from nmr_formation.nodes.inputs import quaternion_from_yaw  # noqa: E402
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
 from nmr_formation.nodes.robot_sim import RobotSim  # noqa: E402
@@ -317,7 +318,7 @@ class Intruder:
         import rclpy
         from rclpy.context import Context
 
-        from nmr_formation.nodes.common import PUBLISHER_QOS
+        from nmr_formation.interfaces import PUBLISHER_QOS
         from nmr_formation.orchestrator import use_fleet_transport
         use_fleet_transport(os.environ)
         self.context = Context()

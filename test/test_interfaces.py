@@ -45,10 +45,10 @@ def test_unknown_names_raise_attribute_error():
 def test_the_other_modules_use_these_definitions():
     """The names the nodes, the plan, the recorder and the orchestrator use are these objects."""
     from nmr_formation import launch_plan, view
-    from nmr_formation.nodes import common, qos, recorder
-    assert qos.SENSOR_QOS is interfaces.SENSOR_QOS and qos.LATCHED_QOS is interfaces.LATCHED_QOS
+    from nmr_formation.nodes import common, health, recorder, start_gate
+    assert common.SENSOR_QOS is interfaces.SENSOR_QOS and start_gate.LATCHED_QOS is interfaces.LATCHED_QOS
     assert common.START_TOPIC is launch_plan.START_TOPIC is interfaces.START_TOPIC == '/formation/start'
-    assert launch_plan.DIAGNOSTICS is qos.DIAGNOSTICS_TOPIC is interfaces.DIAGNOSTICS_TOPIC == '/diagnostics'
+    assert launch_plan.DIAGNOSTICS is health.DIAGNOSTICS_TOPIC is interfaces.DIAGNOSTICS_TOPIC == '/diagnostics'
     assert common.UNMATCHED_KEY is interfaces.UNMATCHED_KEY
     assert view.MARKERS_TOPIC is interfaces.MARKERS_TOPIC and recorder.RECORDED_TOPIC is interfaces.RECORDED_TOPIC
 

@@ -32,7 +32,8 @@ from rclpy.parameter import Parameter  # noqa: E402
 from rclpy.parameter_client import AsyncParameterClient  # noqa: E402
 
 from nmr_formation.nodes.process import make_executor  # noqa: E402
-from nmr_formation.nodes.common import SENSOR_QOS, quaternion_from_yaw  # noqa: E402
+from nmr_formation.interfaces import SENSOR_QOS  # noqa: E402
+from nmr_formation.nodes.inputs import quaternion_from_yaw  # noqa: E402
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
 from nmr_formation.nodes.leader_reference import LeaderReference  # noqa: E402

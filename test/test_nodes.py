@@ -27,7 +27,7 @@ from std_msgs.msg import Header  # noqa: E402
 
 from nmr_formation.core.formation import Geometry, parent_term  # noqa: E402
 from nmr_formation.nodes.inputs import pose_from_odom, quaternion_from_yaw  # noqa: E402
-from nmr_formation.nodes.qos import LATCHED_QOS, SENSOR_QOS  # noqa: E402
+from nmr_formation.interfaces import LATCHED_QOS, SENSOR_QOS  # noqa: E402
 from nmr_formation.nodes.formation_controller import FormationControllerNode  # noqa: E402
 from nmr_formation.nodes.hgo_observer import HgoObserverNode  # noqa: E402
 from nmr_formation.orchestrator import pick_domain_id  # noqa: E402

@@ -41,9 +41,7 @@ from nmr_formation.nodes.inputs import (WITH_INFO_MARK, Input, is_finite_pose, m
                                         steady_clock, subscribe_with_info)
 from nmr_formation.nodes.params import declare_parameters, watch_parameters
 from nmr_formation.nodes.start_gate import StartGate
-# imported from here by modules outside nodes/ (orchestrator, guard_watch, tests)
-from nmr_formation.nodes.inputs import pose_from_odom, quaternion_from_yaw  # noqa: F401
-from nmr_formation.nodes.qos import DIAGNOSTICS_TOPIC, PUBLISHER_QOS, SENSOR_QOS, START_TOPIC  # noqa: F401
+from nmr_formation.interfaces import PUBLISHER_QOS, SENSOR_QOS, START_TOPIC
 from nmr_formation.interfaces import CLOCK_TOPIC, PARAMETER_EVENTS
 
 MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher

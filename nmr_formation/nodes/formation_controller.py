@@ -57,7 +57,7 @@ from nmr_formation.nodes.health import OK
 from nmr_formation.nodes.inputs import (Input, all_finite, is_finite_odom, pose_from_odom, seconds,
                                         subscribe_with_info, twist_predictor)
 from nmr_formation.nodes.params import ConfigError, limits_from
-from nmr_formation.nodes.qos import PUBLISHER_QOS, SENSOR_QOS
+from nmr_formation.interfaces import PUBLISHER_QOS, SENSOR_QOS
 from nmr_formation.nodes.lockstep_nodes import ControllerLockstep
 from nmr_formation.nodes.process import run_node
 

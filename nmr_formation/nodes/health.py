@@ -12,7 +12,7 @@ from rclpy.node import Node
 from rclpy.time import Time
 
 from nmr_formation.nodes.inputs import seconds
-from nmr_formation.nodes.qos import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
+from nmr_formation.interfaces import DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC
 
 OK = 0
 WARN = 1

@@ -41,7 +41,7 @@ from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import OK
 from nmr_formation.nodes.inputs import (Input, is_finite_twist, measurement_time, seconds, subscribe_with_info,
                                         twist_predictor)
-from nmr_formation.nodes.qos import COMMAND_QOS, PUBLISHER_QOS, SENSOR_QOS
+from nmr_formation.interfaces import COMMAND_QOS, PUBLISHER_QOS, SENSOR_QOS
 from nmr_formation.nodes.lockstep_nodes import ObserverLockstep
 from nmr_formation.nodes.process import run_node
 

@@ -15,7 +15,7 @@ from nmr_formation.core.trajectories import make_trajectory
 from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import OK
 from nmr_formation.nodes.params import ConfigError, limits_from
-from nmr_formation.nodes.qos import PUBLISHER_QOS
+from nmr_formation.interfaces import PUBLISHER_QOS
 from nmr_formation.nodes.lockstep_nodes import ReferenceLockstep
 from nmr_formation.nodes.process import run_node
 

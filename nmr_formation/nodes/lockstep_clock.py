@@ -36,7 +36,7 @@ from nmr_formation.lockstep import (StepBarrier, header_stamp_ns, parse_snapshot
 from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import ERROR, OK
 from nmr_formation.nodes.inputs import steady_clock
-from nmr_formation.nodes.qos import SENSOR_QOS
+from nmr_formation.interfaces import SENSOR_QOS
 from nmr_formation.nodes.process import run_node
 
 PROGRESS_EVERY = 100           # samples between `running` reports

@@ -44,7 +44,7 @@ from nmr_formation.nodes.health import ERROR, OK
 from nmr_formation.nodes.inputs import (Input, all_finite, is_finite_pose, is_finite_twist, quaternion_from_yaw,
                                         subscribe_with_info)
 from nmr_formation.nodes.lockstep_resume import LockstepResume, commander_of, drop_timer, sim_time
-from nmr_formation.nodes.qos import SENSOR_QOS
+from nmr_formation.interfaces import SENSOR_QOS
 
 LOCKSTEP_QOS = SENSOR_QOS
 

@@ -14,7 +14,7 @@ from nmr_formation.interfaces import SNAPSHOT_TOPIC
 from nmr_formation.lockstep import Resume, snapshot_text
 from nmr_formation.nodes.health import ERROR, OK
 from nmr_formation.nodes.inputs import steady_clock
-from nmr_formation.nodes.qos import SENSOR_QOS
+from nmr_formation.interfaces import SENSOR_QOS
 
 RESUME_GRACE = 1.0        # s (wall) a restarted node waits once its endpoints are matched before it acts: the
                           # peers' side of the discovery (their writers learning of its readers) is not visible

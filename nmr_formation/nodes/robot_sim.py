@@ -52,7 +52,7 @@ from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import OK, WARN
 from nmr_formation.nodes.inputs import is_finite_twist, quaternion_from_yaw
 from nmr_formation.nodes.params import ConfigError, limits_from
-from nmr_formation.nodes.qos import COMMAND_QOS, PUBLISHER_QOS
+from nmr_formation.interfaces import COMMAND_QOS, PUBLISHER_QOS
 from nmr_formation.nodes.lockstep_nodes import SimLockstep
 from nmr_formation.nodes.process import run_node
 

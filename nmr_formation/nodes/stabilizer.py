@@ -16,7 +16,7 @@ from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains, ch
 from nmr_formation.nodes.common import SingleRobotNode
 from nmr_formation.nodes.inputs import all_finite
 from nmr_formation.nodes.params import ConfigError, limits_from
-from nmr_formation.nodes.qos import PUBLISHER_QOS
+from nmr_formation.interfaces import PUBLISHER_QOS
 from nmr_formation.nodes.process import run_node
 
 

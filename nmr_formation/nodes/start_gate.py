@@ -8,7 +8,7 @@ from rclpy.time import Time
 from std_msgs.msg import Header
 
 from nmr_formation.nodes.inputs import seconds
-from nmr_formation.nodes.qos import LATCHED_QOS, START_TOPIC
+from nmr_formation.interfaces import LATCHED_QOS, START_TOPIC
 
 
 class StartGate:

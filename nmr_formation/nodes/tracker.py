@@ -19,7 +19,7 @@ from nmr_formation.core.tracking import SlidingModeTracker, TrackerGains
 from nmr_formation.nodes.common import SingleRobotNode
 from nmr_formation.nodes.inputs import all_finite
 from nmr_formation.nodes.params import limits_from
-from nmr_formation.nodes.qos import PUBLISHER_QOS
+from nmr_formation.interfaces import PUBLISHER_QOS
 from nmr_formation.nodes.process import run_node
 from nmr_formation.nodes.leader_reference import build_trajectory
 
