@@ -26,6 +26,9 @@ READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python pro
 MAX_RESPAWNS = 3
 
 
+OPTIONAL = ('live_view',)    # executables whose death the run survives: the live view is in no control path
+
+
 class Stack:
     """The processes of one scenario plus the orchestrator's own rclpy node (`/orchestrator`).
 
@@ -136,6 +139,12 @@ class Stack:
                 self.restart_log.append(line)
                 self.log(line)
                 c.start(self.env_of(c))
+            elif c.spec.executable in OPTIONAL:
+                line = (f'warning: {c.describe()} died with exit code {rc} (log: {c.log_path}); it is in no control '
+                        f'path: the run goes on without it')
+                self.log(line)
+                c.returncode, c.popen = rc, None
+                c.close_log()
             else:
                 line = f'{c.describe()} died with exit code {rc} (log: {c.log_path})'
                 self.fail(line)
@@ -144,7 +153,8 @@ class Stack:
         return dead
 
     def any_dead(self) -> bool:
-        return any(c.popen is None and c.deaths and not c.pending_resume for c in self.children)
+        return any(c.popen is None and c.deaths and not c.pending_resume and c.spec.executable not in OPTIONAL
+                   for c in self.children)
 
     def pending_resume(self) -> list[Child]:
         return [c for c in self.children if c.pending_resume]

@@ -209,3 +209,28 @@ def test_foxglove_port_in_use_is_refused_before_anything_starts(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.count('\n') == 1 and f'--foxglove {port}' in proc.stderr
     assert not (tmp_path / 'r').exists()
+
+
+def test_a_dead_live_view_does_not_stop_the_run():
+    """The live view is in no control path: its death is a warning, not a failure, and no node is 'dead';
+    any other node's death still fails the run (stack.Stack.check_children / any_dead)."""
+    from types import SimpleNamespace
+
+    from nmr_formation.stack import Stack
+
+    def child(executable):
+        c = SimpleNamespace(name=f'/{executable}', spec=SimpleNamespace(executable=executable), deaths=[],
+                            pending_resume=False, returncode=None, log_path=f'logs/{executable}.log',
+                            restarts=0, close_log=lambda: None, describe=lambda: f'node /{executable}')
+        c.popen = SimpleNamespace()
+        c.poll = lambda: 1
+        return c
+
+    said, failed = [], []
+    fake = SimpleNamespace(children=[child('live_view')], resume_lockstep=False, respawn=False, max_respawns=0,
+                           restart_log=[], log=said.append, fail=failed.append)
+    assert len(Stack.check_children(fake)) == 1
+    assert not failed and 'the run goes on without it' in said[0] and not Stack.any_dead(fake)
+    fake.children.append(child('robot_sim'))
+    Stack.check_children(fake)
+    assert failed and 'node /robot_sim died with exit code 1' in failed[0] and Stack.any_dead(fake)
