@@ -92,8 +92,10 @@ class _Signals:
 class _Progress:
     """One status line: scenario time and the largest current error of the followers.
 
-    The error topics are subscribed raw and only the latest message of each is deserialized, when the line
-    is drawn: the orchestrator shares the CPU with the nodes.
+    The orchestrator shares the CPU with the nodes, so the error topics (one message per follower and
+    control period) are not taken as they come: their subscriptions (depth 1, raw) are on a node of their
+    own that the run's executor does not spin; when the line is drawn, that node is spun until nothing is
+    pending, which takes the newest message of each topic, and only those are deserialized.
     """
 
     def __init__(self, stack: Stack, enabled: bool, stream=None):
@@ -104,21 +106,36 @@ class _Progress:
         self._raw = {}
         self._last = 0.0
         self._written = False
-        self._subs = []
+        self._node = self._executor = None
         if enabled:
+            import rclpy
             from geometry_msgs.msg import Vector3Stamped
+            from rclpy.executors import SingleThreadedExecutor
             self._type = Vector3Stamped
-            self._subs = [stack.node.create_subscription(Vector3Stamped, topic, self._cb(robot), LATEST_QOS, raw=True)
-                          for robot, topic in error_topics(stack.scenario).items()]
+            self._node = rclpy.create_node(f'{stack.node.get_name()}_progress', context=stack.context)
+            for robot, topic in error_topics(stack.scenario).items():
+                self._node.create_subscription(Vector3Stamped, topic, self._cb(robot), LATEST_QOS, raw=True)
+            self._executor = SingleThreadedExecutor(context=stack.context)
+            self._executor.add_node(self._node)
 
     def _cb(self, robot):
         def cb(data):
             self._raw[robot] = data
         return cb
 
+    def _take(self) -> None:
+        """The newest pending message of every error topic (at most one each: depth 1)."""
+        for _ in range(2 * len(error_topics(self.stack.scenario)) + 1):
+            before = dict(self._raw)
+            self._executor.spin_once(timeout_sec=0.0)
+            if self._raw == before:
+                return
+
     @property
     def errors(self) -> dict:
         from rclpy.serialization import deserialize_message
+        if self._executor is not None:
+            self._take()
         out = {}
         for robot, data in list(self._raw.items()):
             msg = deserialize_message(data, self._type)
@@ -151,6 +168,8 @@ class _Progress:
             if self.tty and self._written:
                 self.stream.write('\n')
                 self.stream.flush()
+            self._executor.shutdown(timeout_sec=1.0)
+            self._node.destroy_node()
 
 
 def _finalize(stack: Stack, out_dir: Path, log) -> bool:

@@ -30,6 +30,44 @@ from nmr_formation.scenario import Scenario, load_scenario, parse_scenario
 from nmr_formation.stack import Stack
 
 REPO = Path(__file__).resolve().parents[1]
+SATURATED = 0.9          # busy fraction of all cores from which the machine counts as saturated
+KEEP_UP = 0.9            # fraction of its configured rate below which a sim has fallen behind
+
+
+def _cpu_times() -> tuple[int, int]:
+    """(busy, total) jiffies of all cores since boot, from /proc/stat (busy: all but idle and iowait)."""
+    with open('/proc/stat') as fh:
+        fields = [int(v) for v in fh.readline().split()[1:]]
+    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
+    total = sum(fields[:8])
+    return total - idle, total
+
+
+class CpuMeter:
+    """How busy the machine's cores were since the meter was made (all processes, this one included).
+
+    A wall-clock stack at 100 Hz needs the cycles it is configured for; on a shared 2-core machine it does
+    not always get them, and its rates then fall for that reason alone.  Tests that judge rates or the
+    errors of a wall-clock run use `saturated()` to tell the two cases apart and say which one they judged.
+    """
+
+    def __init__(self):
+        self.start = _cpu_times()
+
+    def busy(self) -> float:
+        busy, total = _cpu_times()
+        dt = total - self.start[1]
+        return (busy - self.start[0]) / dt if dt > 0 else 0.0
+
+    def starved(self, achieved: float, configured: float) -> bool:
+        """The run did not get its cycles: the cores were saturated and the sims' rate `achieved` fell
+        below KEEP_UP of the `configured` one."""
+        return starved(self.busy(), achieved, configured)
+
+
+def starved(busy: float, achieved: float, configured: float) -> bool:
+    """See CpuMeter.starved (busy: the cores' busy fraction over the same interval)."""
+    return busy >= SATURATED and achieved < KEEP_UP * configured
 
 
 def as_scenario(scenario, out_dir, feedback=None, duration=None) -> Scenario:
@@ -87,6 +125,7 @@ class StackHandle:
         self.bag = stack.bag
         self.domain_id = stack.domain_id
         self.ready_s = None
+        self.cpu = None                   # CpuMeter from the start of the run
         self._executor = None
         self._thread = None
         self._subs = []
@@ -103,11 +142,13 @@ class StackHandle:
     def spec(self, fqn: str):
         return next(s for s in self.specs if s.fqn == fqn)
 
-    def subscribe(self, topic: str, msg_type, depth: int = 100) -> Received:
+    def subscribe(self, topic: str, msg_type, depth: int = 100, raw: bool = False) -> Received:
+        """Messages of `topic` from now on (raw: serialized bytes, for counting at the least cost)."""
         from rclpy.qos import QoSProfile
         box = Received()
         with self.entity_lock:
-            self._subs.append(self.node.create_subscription(msg_type, topic, box.add, QoSProfile(depth=depth)))
+            self._subs.append(self.node.create_subscription(msg_type, topic, box.add, QoSProfile(depth=depth),
+                                                            raw=raw))
         return box
 
     def unsubscribe_all(self) -> None:
@@ -132,7 +173,7 @@ class StackHandle:
 
     def measure_rates(self, topics: dict, window: float = 2.0, timeout: float = 30.0) -> dict:
         """topic -> rate [Hz] over `window` s of reception, all topics measured at once (topics: name -> type)."""
-        boxes = {t: self.subscribe(t, ty, depth=1000) for t, ty in topics.items()}
+        boxes = {t: self.subscribe(t, ty, depth=1000, raw=True) for t, ty in topics.items()}
         deadline = time.monotonic() + timeout
         for box in boxes.values():                # start the window at the first message of each
             box.wait(1, max(0.0, deadline - time.monotonic()))
@@ -239,6 +280,7 @@ def launched(scenario, out_dir, feedback=None, duration=None, domain_id=None, st
         handle.ready_s = time.monotonic() - t0
         if start:
             stack.start()
+            handle.cpu = CpuMeter()
         yield handle
     finally:
         try:
