@@ -32,6 +32,8 @@ from nmr_formation.stack import Stack
 REPO = Path(__file__).resolve().parents[1]
 SATURATED = 0.9          # busy fraction of all cores from which the machine counts as saturated
 KEEP_UP = 0.9            # fraction of its configured rate below which a sim has fallen behind
+FORMATION_BAND = (0.01, 0.005)   # m: p90 and median of |e| of a follower that keeps formation (wall clock)
+STARVED_BAND = (0.04, 0.015)     # m: the same, judged in a starved run (see CpuMeter)
 
 
 def _cpu_times() -> tuple[int, int]:

@@ -30,7 +30,9 @@ from which on its sim applies v = w = 0 for good, and its odometry then shows v 
 then moves only by the paper's slip disturbance, <= 1.1 cm/s, which acts on stopped robots too).  Each
 measured stop delay is printed (`pytest -s -k "dead or respawn" test/test_faults.py` shows them).
 "Keeps formation" is judged like test_stack.py: p90 of |e| < 1 cm and median < 5 mm (not the maximum:
-a 20 ms stall of any process is a 2 cm transient at 1 m/s).
+a 20 ms stall of any process is a 2 cm transient at 1 m/s), `launch_harness.FORMATION_BAND`; in an
+interval in which the machine starved the run (the leader's recorded odometry, which no fault here touches,
+below KEEP_UP of its rate) in the wider STARVED_BAND.
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ from types import SimpleNamespace
 import pytest
 import yaml
 
-from launch_harness import launched
+from launch_harness import FORMATION_BAND, KEEP_UP, STARVED_BAND, launched
 from nmr_formation.bag import bag_info, read_bag
 from nmr_formation.core.formation import Geometry, offset_point_error
 from nmr_formation.launch_plan import bag_path
@@ -63,7 +65,6 @@ FAULT_AT = 3.0               # s of scenario time before the first fault (the fo
 SLACK = 0.75                 # s beyond a watchdog timeout for the stop to show (SIGSTOP cases; a stall of the
                              # domain, which SIGSTOP can cause, delays the zero commands the recorder sees)
 STOP_WITHIN = 0.5            # s: robots that depend on a SIGKILLed node stop within this (the issue's figure)
-ERR_P90, ERR_MEDIAN = 0.01, 0.005     # m: "keeps formation"
 SLIP = 0.02                  # m/s: a stopped follower still drifts with the paper's slip disturbance (<= 0.011)
 CLI_TIMEOUT = 240.0          # s of wall time for one `nmr-formation run`
 OK, WARN, ERROR = 0, 1, 2
@@ -316,8 +317,12 @@ class Recording:
 
 
 def keeps_formation(rec: Recording, robots, a_ns: int, b_ns: int) -> list[str]:
-    """Problems (empty = fine) of the followers' errors in [a, b] against ERR_P90 / ERR_MEDIAN."""
+    """Problems (empty = fine) of the followers' errors in [a, b] against FORMATION_BAND (STARVED_BAND when
+    the leader's odometry shows that the machine starved the run in [a, b]: module doc)."""
     problems = []
+    odom = sum(1 for m in rec.topics.get('/leader/odom', []) if a_ns <= ns_of(m.msg.header.stamp) <= b_ns)
+    starved = odom < KEEP_UP * 100 * (b_ns - a_ns) * 1e-9
+    err_p90, err_median = STARVED_BAND if starved else FORMATION_BAND
     for r in robots:
         err = rec.errors(r, a_ns, b_ns)
         expected = 0.25 * 100 * (b_ns - a_ns) * 1e-9         # > 25 % of the 100 Hz control rate
@@ -325,9 +330,10 @@ def keeps_formation(rec: Recording, robots, a_ns: int, b_ns: int) -> list[str]:
             problems.append(f'{r}: {len(err)} error messages in [{rec.t(a_ns):.2f}, {rec.t(b_ns):.2f}] s')
             continue
         p90, median = err[int(0.9 * (len(err) - 1))], err[len(err) // 2]
-        if not (p90 < ERR_P90 and median < ERR_MEDIAN):
+        if not (p90 < err_p90 and median < err_median):
             problems.append(f'{r}: |e| median {median:.4f} m, p90 {p90:.4f} m, max {err[-1]:.4f} m '
-                            f'in [{rec.t(a_ns):.2f}, {rec.t(b_ns):.2f}] s')
+                            f'in [{rec.t(a_ns):.2f}, {rec.t(b_ns):.2f}] s'
+                            + (f' (starved: {odom} leader odom, judged in {STARVED_BAND})' if starved else ''))
     return problems
 
 

@@ -10,7 +10,7 @@ configured rate for that reason alone.  The tests measure the machine (`launch_h
 run that got its cycles they judge against the configured rates and the 1 cm claim.  In a starved one
 (cores saturated and the sims below 90 % of their rate: `launch_harness.starved`) the sims' floor is
 SATURATED_FRACTION of their rate, each downstream topic must keep pace with the sims' measured rate, the
-errors are judged in the wider SATURATED_ERROR band, and the test prints which case it judged.  A node
+errors are judged in the wider STARVED_BAND, and the test prints which case it judged.  A node
 that blocks, dies or runs at the wrong rate fails either way.
 """
 import math
@@ -21,7 +21,7 @@ import pytest
 from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 
-from launch_harness import CpuMeter, launched, starved
+from launch_harness import FORMATION_BAND, STARVED_BAND, CpuMeter, launched, starved
 from nmr_formation.bag import bag_info
 
 SCENARIO = 'config/v_formation.yaml'
@@ -29,7 +29,6 @@ DURATION = 14.0
 CONVERGED_AFTER = 11.0       # s of scenario time; headless settles to 1 cm by 6.2 s, ROS OF (f4) by ~9.5 s
 RATE_FRACTION = 0.5          # measured rate must exceed this fraction of the configured one
 SATURATED_FRACTION = 0.25    # ... of the sims' configured rate, in a starved run
-SATURATED_ERROR = (0.04, 0.015)   # m: p90 and median bound of the errors judged in a starved run
 
 
 def rate_floors(topics, sim_topics, configured: dict, control_rate: float, sims_rate: float,
@@ -144,7 +143,7 @@ def test_formation_converges(stack):
     the leader at ~1 m/s a 20 ms stall alone is a 2 cm transient; the headless reference is below 1 mm here.
     A window that misses the bound while the whole domain stalled (the leader's odometry, which nothing
     here disturbs, below half its rate: the open DDS defect of README "Faults") or the run was starved
-    is measured once more; a starved last window is judged in the SATURATED_ERROR band (module doc).
+    is measured once more; a starved last window is judged in the STARVED_BAND (module doc).
     """
     stack.wait_until(CONVERGED_AFTER, timeout=60.0)
     n = int(stack.scenario.control_rate)           # ~1 s of messages
@@ -161,7 +160,7 @@ def test_formation_converges(stack):
             busy = meter.busy()
             stalled = len(leader.items) < 0.5 * stack.scenario.simulation.publish_rate * span
             starve = starved(busy, len(leader.items) / span, stack.scenario.simulation.publish_rate)
-            p90_max, median_max = SATURATED_ERROR if starve else (0.01, 0.005)
+            p90_max, median_max = STARVED_BAND if starve else FORMATION_BAND
             misses = []
             for name, box in boxes.items():
                 err = sorted(math.hypot(m.vector.x, m.vector.y) for m in box.messages)
