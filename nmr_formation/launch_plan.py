@@ -75,6 +75,7 @@ class NodeSpec:
     params_file: str = ''
     cmd: list = field(default_factory=list)
     members: list = field(default_factory=list)            # [NodeSpec] of a composed process (`processes`)
+    required: bool = True        # the run ends if it dies; False: a warning, the run goes on (the live view)
 
     @property
     def module(self) -> str:

@@ -26,7 +26,13 @@ READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python pro
 MAX_RESPAWNS = 3
 
 
-OPTIONAL = ('live_view',)    # executables whose death the run survives: the live view is in no control path
+def live_view_spec(scenario: Scenario, port: int) -> NodeSpec:
+    """The live view's process (nmr_formation.live): a subscriber outside the plan and in no control path, so
+    not `required`: the run survives its death."""
+    from .live import live_topics
+    return NodeSpec('live_view', 'live_view', '/', None, {}, required=False, cmd=[
+        sys.executable, '-m', 'nmr_formation.live', '--port', str(int(port)),
+        '--ros-args', '-r', '__node:=live_view', '-p', f'topics:={json.dumps(live_topics(scenario))}'])
 
 
 class Stack:
@@ -66,12 +72,8 @@ class Stack:
         self.compose = compose
         self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log')
                          for s in processes(self.local_specs, compose)]
-        if foxglove is not None:            # the live view (nmr_formation.live): a subscriber outside the plan
-            from .live import live_topics
-            live = NodeSpec('live_view', 'live_view', '/', None, {}, cmd=[
-                sys.executable, '-m', 'nmr_formation.live', '--port', str(int(foxglove)),
-                '--ros-args', '-r', '__node:=live_view', '-p', f'topics:={json.dumps(live_topics(scenario))}'])
-            self.children.append(Child(live, self.out_dir / 'logs' / 'live_view.log'))
+        if foxglove is not None:
+            self.children.append(Child(live_view_spec(scenario, foxglove), self.out_dir / 'logs' / 'live_view.log'))
         self.bag = (bag_path(scenario, self.out_dir) if scenario.recording.enabled and self.coordinator
                     else None)
         self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
@@ -139,7 +141,7 @@ class Stack:
                 self.restart_log.append(line)
                 self.log(line)
                 c.start(self.env_of(c))
-            elif c.spec.executable in OPTIONAL:
+            elif not c.spec.required:
                 line = (f'warning: {c.describe()} died with exit code {rc} (log: {c.log_path}); it is in no control '
                         f'path: the run goes on without it')
                 self.log(line)
@@ -153,7 +155,7 @@ class Stack:
         return dead
 
     def any_dead(self) -> bool:
-        return any(c.popen is None and c.deaths and not c.pending_resume and c.spec.executable not in OPTIONAL
+        return any(c.popen is None and c.deaths and not c.pending_resume and c.spec.required
                    for c in self.children)
 
     def pending_resume(self) -> list[Child]:

@@ -211,15 +211,23 @@ def test_foxglove_port_in_use_is_refused_before_anything_starts(tmp_path):
     assert not (tmp_path / 'r').exists()
 
 
-def test_a_dead_live_view_does_not_stop_the_run():
-    """The live view is in no control path: its death is a warning, not a failure, and no node is 'dead';
-    any other node's death still fails the run (stack.Stack.check_children / any_dead)."""
+def test_a_dead_live_view_does_not_stop_the_run(tmp_path):
+    """The live view is in no control path: its spec is not `required`, so its death is a warning, not a
+    failure, and no node is 'dead'; any other node's death still fails the run (stack.Stack.check_children /
+    any_dead)."""
     from types import SimpleNamespace
 
-    from nmr_formation.stack import Stack
+    from nmr_formation.launch_plan import plan
+    from nmr_formation.scenario import load_scenario
+    from nmr_formation.stack import Stack, live_view_spec
+
+    scn = load_scenario(FLEET)
+    live_spec = live_view_spec(scn, 8765)
+    assert not live_spec.required and all(s.required for s in plan(scn, tmp_path))
 
     def child(executable):
-        c = SimpleNamespace(name=f'/{executable}', spec=SimpleNamespace(executable=executable), deaths=[],
+        spec = live_spec if executable == 'live_view' else SimpleNamespace(executable=executable, required=True)
+        c = SimpleNamespace(name=f'/{executable}', spec=spec, deaths=[],
                             pending_resume=False, returncode=None, log_path=f'logs/{executable}.log',
                             restarts=0, close_log=lambda: None, describe=lambda: f'node /{executable}')
         c.popen = SimpleNamespace()
