@@ -50,8 +50,10 @@ from nmr_formation.interfaces import EXTRA_PUBLISHERS_KEY, UNMATCHED_KEY, UNMATC
 PUBLISHER_CHECK_PERIOD = 0.5  # s: how often a node looks for more publishers on its inputs than planned
 PLANNED_PUBLISHERS = 1        # every input topic of the plan has exactly one publisher (launch_plan)
 UNWATCHED_TOPICS = (START_TOPIC, CLOCK_TOPIC, PARAMETER_EVENTS)   # (publishers: the orchestrator, the clock)
-JUMP_COUNTER = 'rejected_jump'
-GUARD_COUNTERS = (JUMP_COUNTER, 'jump_reinit', 'over_limit_commands')   # what run.json collects
+JUMP_COUNTER = 'rejected_jump'               # input samples refused by the jump guard
+REINIT_COUNTER = 'jump_reinit'                # jump guards re-initialised after a silent input
+OVER_LIMIT_COUNTER = 'over_limit_commands'    # cmd_vel clipped to the limits (robot_sim)
+GUARD_COUNTERS = (JUMP_COUNTER, REINIT_COUNTER, OVER_LIMIT_COUNTER)   # what run.json collects
 
 
 def jump_bounds_of(p) -> JumpBounds:
@@ -200,7 +202,7 @@ class ShellNode(Node):
                                repeat_log=True)
             return False
         if verdict == REINIT:
-            self.health.count('jump_reinit')
+            self.health.count(REINIT_COUNTER)
             self.get_logger().warning(f'{inp.label} ({inp.topic}): {guard.reason}, after {guard.reinit_samples} '
                                       f'agreeing samples and {timeout:g} s without one from the old place')
         return True

@@ -48,7 +48,7 @@ from nmr_formation.core.plausibility import over_limit
 from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
                                            wrap)
 from nmr_formation.core.alignment import sample_period_ns
-from nmr_formation.nodes.common import ShellNode
+from nmr_formation.nodes.common import OVER_LIMIT_COUNTER, ShellNode
 from nmr_formation.nodes.health import OK, WARN
 from nmr_formation.nodes.inputs import is_finite_twist, quaternion_from_yaw
 from nmr_formation.nodes.params import ConfigError, limits_from
@@ -56,7 +56,6 @@ from nmr_formation.interfaces import COMMAND_QOS, PUBLISHER_QOS
 from nmr_formation.nodes.lockstep_nodes import SimLockstep
 from nmr_formation.nodes.process import run_node
 
-OVER_LIMIT_COUNTER = 'over_limit_commands'
 MAX_STEPS_PER_CALL = 20000  # plant steps integrated per integrate_held call (bounds memory after a pause)
 PHASE_TOLERANCE = 0.25     # of a period: a publish tick later than this after its t_k is late ...
 PHASE_PATIENCE = 10        # ... and this many late ticks in a row re-align the timer
