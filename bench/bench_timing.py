@@ -8,7 +8,7 @@ BAG: a recording, its bag directory (e.g. out/bench_stack/state/v_formation) or 
     On a VM that steals the CPU now and then, these are the stalls every process of a run also sees.
 (b) For each recording: per robot, how long after its sample instant t_k each pose went out (the source
     timestamp of the Pose2D published just before the odometry stamped t_k), and how many went out a period
-    or more late (those a receiver would date a period late: `nodes.common.measurement_time`); and the
+    or more late (those a receiver would date a period late: `nodes.inputs.measurement_time`); and the
     counters `late_samples` (sims) and `rejected_misdated` (controllers, observers) from the last
     /diagnostics of each node.
 (c) With --silences: for each recording, the instants at which every robot's odometry fell silent at once

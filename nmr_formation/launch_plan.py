@@ -104,7 +104,7 @@ def _common(robot: str) -> dict:
 
 
 def jump_parameters(scn: Scenario) -> dict:
-    """The jump check's parameters (`nodes.common.jump_params`) of the nodes that take measured poses, from
+    """The jump check's parameters (`node_params.jump_params`) of the nodes that take measured poses, from
     the scenario (`core.plausibility.scenario_bounds`; 0.0 = unlimited, no check)."""
     from .core.plausibility import scenario_bounds
     b = scenario_bounds(scn)

@@ -247,7 +247,7 @@ def specs(executable: str) -> list[Param]:
     return [*COMMON_PARAMS, *own, *extra]
 
 
-# -- checking values against the specs (what rclpy's descriptor and nodes/common.check_value enforce) -----------
+# -- checking values against the specs (what rclpy's descriptor and nodes/params.check_value enforce) -----------
 
 RCLPY_OWN = {'use_sim_time': PARAMETER_BOOL}     # declared by rclpy itself
 

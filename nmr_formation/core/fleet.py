@@ -72,7 +72,7 @@ class FleetSpec:
     desai_k2: np.ndarray
     v_max: np.ndarray           # limits (inf = unlimited)
     w_max: np.ndarray
-    observer_eps: np.ndarray    # observer epsilon [s] and estimate bounds (sim.observer_bounds)
+    observer_eps: np.ndarray    # observer epsilon [s] and estimate bounds (core.observer.observer_bounds)
     v_bound: np.ndarray
     w_bound: np.ndarray
     s_bound: np.ndarray

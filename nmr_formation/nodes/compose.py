@@ -6,7 +6,7 @@ arguments (`use_global_arguments=False`), so namespaces, names, parameter files 
 same as in one process per node.  The nodes share the process's Context, hence one DDS participant: Fast
 DDS delivers between them in-process (no UDP datagram), and to other processes one datagram per
 participant instead of one per node.  `nmr-formation run --compose robot|fleet` uses it (see
-orchestrator.py); the nodes' code is unchanged (every node class takes **kwargs through to rclpy's Node).
+launch_plan.processes); the nodes' code is unchanged (every node class takes **kwargs through to rclpy's Node).
 
 Signals, exit codes and clean-up are `nodes.process`'s: SIGINT/SIGTERM end the spin loop, every node's
 close() runs, then destroy and shutdown under the exit deadline; a node that refuses its parameters exits

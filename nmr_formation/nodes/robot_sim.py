@@ -16,7 +16,7 @@ number of plant steps), as the headless reference samples every robot at the sam
 t_k is kept as the integration passes it, and the publish timer, re-phased at the start to fire just after
 each t_k, publishes that sample: `odom` stamped t_k, and `pose` (Pose2D has no stamp) right away, so its
 DDS source timestamp falls within [t_k, t_k + period) and receivers snap it down to t_k (their
-`pose_rate` parameter; `nodes.common.measurement_time`).  A sim preempted between measuring and
+`pose_rate` parameter; `nodes.inputs.measurement_time`).  A sim preempted between measuring and
 publishing (tens of ms on a loaded VM) thus still sends a correctly dated sample unless the delay exceeds
 a period; dating it by its publication time instead would make the pose older than its date, which a
 high-gain observer or the controller's time alignment turns into a velocity spike or a false error.
