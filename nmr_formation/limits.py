@@ -33,8 +33,8 @@ BOUNDS = {b.name: b for b in (
     Bound('max_sim_samples', 2_000_000, 'robot-samples (duration x controller.rate x robots)'),
     # sim: RK4 plant steps (samples x robots x plant steps per sample), the CPU side of the same (about 1 us each)
     Bound('max_sim_plant_steps', 1_000_000_000, 'plant steps (duration / plant_dt x robots)'),
-    # run: processes started (each a DDS participant; 20 robots one process per node, 42, were not ready
-    # within 90 s on the 2-core machine: README, Lockstep)
+    # run: processes started (each a DDS participant; on the 2-core machine the 42 of 20 robots one process
+    # per node are not ready within 90 s: README, Lockstep)
     Bound('max_processes', 64, 'processes'),
     # sweep: cases (a results.csv row and a scenario document each, all held in memory; 100,000 V formations
     # are about 300 MB)

@@ -54,8 +54,8 @@ class LockstepWatch:
 
     def slow_stall(self, log, recheck: float = 0.25) -> bool:
         """True while the stalled step waits only on nodes that are alive and running (not stopped), for at
-        most SLOW_STALL_LIMIT s: a loaded machine, not a fault (CI: the recorder of a 16-process run took
-        over the clock's 1 s stall timeout for the last sample).  Said once per stall; the wait goes into
+        most SLOW_STALL_LIMIT s: a loaded machine, not a fault (a busy recorder, say, can take longer than
+        the clock's 1 s stall timeout over a sample).  Said once per stall; the wait goes into
         run.json's `slow_steps` when the step completes."""
         now = time.monotonic()
         if self._slow_since is None:

@@ -325,9 +325,9 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     for c in stack.pending_resume():
         stack.fail(f'node {c.name} died (exit code {c.returncode}) and was not restarted: the run ended first')
     died = {c.name for c in stack.children if c.deaths and c.popen is None}   # died and not restarted
-    # A node that ran to the end but ignored SIGINT and SIGTERM at shutdown (an intermittent rclpy hang,
-    # about one run in twenty here) is named, but does not fail a run whose recording is complete; the
-    # recorder itself gets no such leniency.
+    # A node that ran to the end but ignored SIGINT and SIGTERM at shutdown (rclpy can hang in its
+    # teardown) is named, but does not fail a run whose recording is complete; the recorder itself gets no
+    # such leniency: its bag is the result.
     forced = {n: rc for n, rc in codes.items() if rc == -signal.SIGKILL and n not in died
               and stack.child(n).spec.executable != 'recorder'}
     for name in forced:

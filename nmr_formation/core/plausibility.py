@@ -16,9 +16,9 @@ stamp, a Pose2D's publication time), t_last the last accepted sample's and `peri
 sample dated a period off).  The measured instants are the tight figure for genuine samples; a forger
 controls them, but a sample cannot have been measured after it arrived, so t counts only up to its arrival:
 the real robot cannot be farther than speed * (arrival - t_last) from its last accepted place, whatever
-the stamps say.  (An earlier rule bounded dt by the *arrival* interval plus the input's timeout: a genuine
-sample that reached a preempted receiver late, then the next one on time, arrived almost together although
-measured far apart, and the second was refused; seen in CI at load 20, a follower stopped for good.)
+the stamps say.  dt is not bounded by the *arrival* interval: a genuine sample that reaches a preempted
+receiver late, then the next one on time, arrive almost together although measured far apart, and the
+second must not be refused.
 
 Re-initialisation (`JumpGuard`): a robot that is really somewhere else (a sim restarted at another pose,
 a robot carried away) would be refused for ever.  Refused samples that agree with each other form a

@@ -133,14 +133,13 @@ class ShellNode(Node):
         """`unmatched_inputs` in the diagnostics: how many of this node's subscriptions have no publisher
         matched at the DDS level (`get_publisher_count`), and `unmatched_topics` which.  The orchestrator
         starts a run only when every node reports 0: the ROS graph lists both ends of a topic before the two
-        processes have discovered each other, and then the first samples after the start never arrive
-        (seen: an observer without its parent's poses until 0.3 s after the start, in 4 of 10 runs).
+        processes have discovered each other, and samples published before they have are never delivered,
+        so a node could miss its first inputs after the start.
 
         Once 0, the report is repeated every MATCH_REPORT_PERIOD s of steady time until the start instant
-        is known: a report published before this node's diagnostics writer had matched the orchestrator's
+        is known: a report published before this node's diagnostics writer has matched the orchestrator's
         reader is lost (the topic is volatile), and under lockstep the Health's own 1 Hz timer runs on
-        simulation time, which stands still until the start (seen: a run that waited 90 s for a report
-        sent once, 1 in ~60 lockstep runs in CI)."""
+        simulation time, which stands still until the start, so it would not send the report again."""
         if self.gate.start_time is not None:
             self._match_timer.cancel()
             return
@@ -188,7 +187,7 @@ class ShellNode(Node):
             return True
         if inp.guard is None:
             # lockstep: a genuine sample is never late, so a place far from the accepted one is never the
-            # robot's (a forger whose numbering ran ahead of a slow step was taken once, and stalled the run)
+            # robot's and is never taken (a forger whose numbering runs ahead of a slow step would stall the run)
             inp.guard = JumpGuard(self.jump_bounds, timeout, period=(self.pose_period_ns or 0) * 1e-9,
                                   reinit_samples=None if self.p.lockstep else REINIT_SAMPLES)
         guard = inp.guard

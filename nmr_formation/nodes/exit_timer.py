@@ -1,10 +1,10 @@
 """A process exit that does not need Python to run: a POSIX timer whose expiry calls `_exit(code)`.
 
 Why.  A stopped node saves what it must (`close()`), then tears down its DDS entities (`destroy_node`).
-Now and then (about once in ten CI runs of the fault tests) that teardown never returns: the main thread
-sits in rclpy's `Node.destroy_node` -> `destroy_when_not_in_use()`, inside the middleware, holding the GIL
-(the SIGQUIT stack dump of such a node shows it).  A `threading.Timer` watchdog then cannot run either,
-since it needs the GIL, and only the orchestrator's SIGKILL ends the node, which counts as a failure.
+That teardown can fail to return: the main thread then sits in rclpy's `Node.destroy_node` ->
+`destroy_when_not_in_use()`, inside the middleware, holding the GIL.  A `threading.Timer` watchdog cannot
+run either, since it needs the GIL, and only the orchestrator's SIGKILL would end the node, which counts as
+a failure.
 
 How.  `timer_create(CLOCK_MONOTONIC, SIGEV_THREAD)`: on expiry glibc starts a native thread that calls the
 notify function with the timer's value, here `_exit(code)`.  No Python code, no GIL.  `faulthandler`

@@ -18,9 +18,9 @@ refuses its parameters (`ConfigError`), 1 on any other error.
   the middle of whatever callback runs, which then fails to publish ("context is invalid",
   ros2/rclpy#398); the loop never sees that state.
 * The clean-up (`shutdown`): `close()` (what the node must save, e.g. the recorder's bag), then
-  destroy_node and context shutdown, guarded by a native exit timer (`nodes.exit_timer`): about once in
-  ten CI runs destroy_node never returned while holding the GIL, and only a timer that needs no Python
-  ends such a process (with the status it should have, after a stack dump to the log).
+  destroy_node and context shutdown, guarded by a native exit timer (`nodes.exit_timer`): destroy_node can
+  hang while holding the GIL, and only a timer that needs no Python ends such a process (with the status
+  it should have, after a stack dump to the log).
 * SIGQUIT makes faulthandler write every thread's stack to the log (the orchestrator sends it before a
   SIGKILL), whatever holds the GIL.
 """
@@ -93,7 +93,7 @@ def spin(node: Node, stop: StopRequest) -> None:
     """Spin `node` until a stop signal (or until its context is shut down by someone else).
 
     In spin_once steps: rclpy 7.1's EventsExecutor.spin() keeps the GIL while it waits and does not return
-    when the context is shut down (seen here), while its spin_once(timeout) does both right.
+    when the context is shut down, while its spin_once(timeout) does both right.
     """
     executor = make_executor(node.context)
     executor.add_node(node)
