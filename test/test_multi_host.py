@@ -1,21 +1,16 @@
 """Across hosts: the `hosts:` section, `run --host`, discovery (multicast, Fast DDS discovery server), tested
 with network namespaces as hosts.
 
-The namespace tests build one namespace per host plus one holding a bridge (veth pairs, addresses in
-10.77.0.0/24, no default route: all traffic stays inside them) and run the V formation with the leader, the
-F1 branch (f1, f3), the F2 branch (f2, f4) and the recorder on four hosts.  Every namespace, and every
-process in it, is removed in a fixture's finally, failures included; names are unique per test run.
+The namespace tests (test/netns_harness.py, shared with bench/bench_hosts.py) build one namespace per host
+plus one holding a bridge (veth pairs, addresses in 10.77.0.0/24, no default route: all traffic stays inside
+them) and run the V formation with the leader, the F1 branch (f1, f3), the F2 branch (f2, f4) and the
+recorder on four hosts.  Every namespace, and every process in it, is removed in a fixture's finally,
+failures included; names are unique per test run.
 They skip (with the reason) when not root or `ip netns` cannot create a namespace.
 """
 from __future__ import annotations
 
 import json
-import os
-import secrets
-import shutil
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,14 +19,14 @@ import yaml
 
 from nmr_formation.cli import main
 from nmr_formation.network import LAN_PROFILE, NetworkError, Transport, parse_server, server_command
-from nmr_formation.network import FASTDDS_PROFILE, child_env, pick_domain_id
+from nmr_formation.network import FASTDDS_PROFILE, child_env
 from nmr_formation.scenario import ScenarioError, parse_scenario
+from netns_harness import (SERVER_PORT, SUBNET, Fleet, ip, kill_netns_pids, netns_reason, ready_s, start_hosts,
+                           text, until_ready, wait)
 
 ROOT = Path(__file__).resolve().parents[1]
 V_FORMATION = ROOT / 'config' / 'v_formation.yaml'
 HOSTS = {'base': ['leader'], 'branch1': ['f1', 'f3'], 'branch2': ['f2', 'f4'], 'station': ['recorder']}
-SUBNET = '10.77.0'                 # host i gets SUBNET.(i + 1)/24
-SERVER_PORT = 11811
 
 
 def v_raw(**extra) -> dict:
@@ -119,81 +114,9 @@ def test_server_runs_with_the_lan_profile(monkeypatch):
 
 # -- namespaces --------------------------------------------------------------------------------------------------
 
-def _ip(*args, check=True):
-    return subprocess.run(['ip', *args], capture_output=True, text=True, timeout=30, check=check)
-
-
-def _kill_netns_pids(ns: str, sig=signal.SIGKILL) -> list[int]:
-    pids = [int(p) for p in _ip('netns', 'pids', ns, check=False).stdout.split()]
-    for pid in pids:
-        try:
-            os.kill(pid, sig)
-        except ProcessLookupError:
-            pass
-    return pids
-
-
-class Fleet:
-    """Namespaces `<prefix>-<host>` on a bridge in `<prefix>-br`; `addr[host]` its IPv4 address."""
-
-    def __init__(self, hosts):
-        self.prefix = f'nmr{secrets.token_hex(3)}'
-        self.bridge = f'{self.prefix}-br'
-        self.hosts = list(hosts)
-        self.ns = {h: f'{self.prefix}-{h}' for h in self.hosts}
-        self.addr = {h: f'{SUBNET}.{i + 1}' for i, h in enumerate(self.hosts)}
-        self.created: list[str] = []
-
-    def up(self) -> None:
-        _ip('netns', 'add', self.bridge)
-        self.created.append(self.bridge)
-        # no IGMP snooping: without a querier on the bridge it drops DDS's multicast to some ports
-        _ip('-n', self.bridge, 'link', 'add', 'br0', 'type', 'bridge', 'mcast_snooping', '0')
-        _ip('-n', self.bridge, 'link', 'set', 'br0', 'up')
-        for i, h in enumerate(self.hosts):
-            ns = self.ns[h]
-            _ip('netns', 'add', ns)
-            self.created.append(ns)
-            _ip('link', 'add', 'eth0', 'netns', ns, 'type', 'veth', 'peer', 'name', f'p{i}', 'netns', self.bridge)
-            _ip('-n', self.bridge, 'link', 'set', f'p{i}', 'master', 'br0', 'up')
-            _ip('-n', ns, 'addr', 'add', f'{self.addr[h]}/24', 'dev', 'eth0')
-            _ip('-n', ns, 'link', 'set', 'eth0', 'up')
-            _ip('-n', ns, 'link', 'set', 'lo', 'up')
-            _ip('-n', ns, 'route', 'add', '224.0.0.0/4', 'dev', 'eth0')     # DDS multicast discovery; no default
-
-    def tx_bytes(self, host: str) -> int:
-        """Bytes the host sent onto the bridge (its eth0's tx counter)."""
-        info = json.loads(_ip('-n', self.ns[host], '-s', '-j', 'link', 'show', 'eth0').stdout)
-        return int(info[0]['stats64']['tx']['bytes'])
-
-    def down(self) -> None:
-        for ns in reversed(self.created):
-            _kill_netns_pids(ns)
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and any(_ip('netns', 'pids', ns, check=False).stdout.split()
-                                                 for ns in self.created):
-            time.sleep(0.1)
-        for ns in reversed(self.created):
-            _ip('netns', 'del', ns, check=False)
-        self.created.clear()
-
-
-def _netns_reason() -> str | None:
-    if os.geteuid() != 0:
-        return 'needs root to create network namespaces (ip netns add)'
-    if shutil.which('ip') is None:
-        return 'the ip command (iproute2) is not installed'
-    probe = f'nmrprobe{secrets.token_hex(3)}'
-    res = _ip('netns', 'add', probe, check=False)
-    if res.returncode != 0:
-        return f'ip netns add fails here: {res.stderr.strip()}'
-    _ip('netns', 'del', probe, check=False)
-    return None
-
-
 @pytest.fixture
 def fleet():
-    reason = _netns_reason()
+    reason = netns_reason()
     if reason:
         pytest.skip(reason)
     f = Fleet(HOSTS)
@@ -202,64 +125,14 @@ def fleet():
         yield f
     finally:
         f.down()
-        leftover = [ns for ns in _ip('netns', 'list', check=False).stdout.split() if ns.startswith(f.prefix)]
+        leftover = [ns for ns in ip('netns', 'list', check=False).stdout.split() if ns.startswith(f.prefix)]
         assert not leftover, leftover
-
-
-def _start_hosts(fleet: Fleet, scenario: Path, out: Path, extra=(), server_on: str | None = None) -> dict:
-    domain = str(pick_domain_id())
-    procs = {}
-    env = dict(os.environ, PYTHONUNBUFFERED='1')
-    for h in fleet.hosts:
-        args = ['ip', 'netns', 'exec', fleet.ns[h], sys.executable, '-m', 'nmr_formation.cli', 'run', str(scenario),
-                '--host', h, '--out', str(out / h), '--domain-id', domain, '--no-progress', *extra]
-        if server_on == h:
-            args.append('--start-discovery-server')
-        log = open(out / f'{h}.out', 'w')
-        procs[h] = (subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=str(ROOT)), log)
-    return procs
-
-
-def _wait(procs, timeout: float) -> dict:
-    deadline = time.monotonic() + timeout
-    codes = {}
-    for h, (p, log) in procs.items():
-        try:
-            codes[h] = p.wait(timeout=max(1.0, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            p.kill()
-            codes[h] = p.wait()
-        log.close()
-    return codes
-
-
-def _text(out: Path, host: str) -> str:
-    return (out / f'{host}.out').read_text(errors='replace')
 
 
 def _scenario(tmp_path: Path, duration: float) -> Path:
     path = tmp_path / 'v_formation_hosts.yaml'
     path.write_text(yaml.safe_dump(v_raw(hosts=HOSTS, duration=duration, feedback='state'), sort_keys=False))
     return path
-
-
-def _until_ready(fleet: Fleet, procs, out: Path, before: dict, timeout: float) -> dict:
-    """Bytes each host sent onto the bridge from the start until every host logged `ready:` (start-up and
-    discovery: no sample flows before the start), polled every 0.1 s; {} if a host exited first."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        sent = {h: fleet.tx_bytes(h) - before[h] for h in fleet.hosts}
-        if all('ready:' in _text(out, h) for h in fleet.hosts):
-            return sent
-        if any(p.poll() is not None for p, _ in procs.values()):
-            return {}
-        time.sleep(0.1)
-    return {}
-
-
-def _ready_s(log: str) -> float:
-    line = next(ln for ln in log.splitlines() if ln.startswith('ready:'))
-    return float(line.split(' in ')[-1].split()[0])
 
 
 # the discovery server runs on the station host (SUBNET.4), started by its `run --start-discovery-server`
@@ -282,11 +155,11 @@ def test_v_formation_across_hosts(fleet, tmp_path, discovery):
     out.mkdir()
     extra, server_on = DISCOVERY[discovery]
     before = {h: fleet.tx_bytes(h) for h in fleet.hosts}
-    procs = _start_hosts(fleet, scenario, out, extra, server_on)
-    discovery_sent = _until_ready(fleet, procs, out, before, 150)
-    codes = _wait(procs, 240)
+    procs = start_hosts(fleet, scenario, out, extra, server_on)
+    discovery_sent = until_ready(fleet, procs, out, before, 150)
+    codes = wait(procs, 240)
     after = {h: fleet.tx_bytes(h) for h in fleet.hosts}
-    logs = {h: _text(out, h) for h in fleet.hosts}
+    logs = {h: text(out, h) for h in fleet.hosts}
     assert codes == {h: 0 for h in fleet.hosts}, logs
     assert discovery_sent, logs
     assert 'coordinator' in logs['station'] and 'received from host station' in logs['base']
@@ -303,7 +176,7 @@ def test_v_formation_across_hosts(fleet, tmp_path, discovery):
         want = ref['followers'][name]['settle_5pct_s']
         assert f['settle_5pct_s'] is not None and abs(f['settle_5pct_s'] - want) <= 0.2 * want, (name, f, want)
         assert f['final_error_m'] < 0.05, (name, f)
-    measured = {'discovery': discovery, 'ready_s': {h: _ready_s(logs[h]) for h in fleet.hosts},
+    measured = {'discovery': discovery, 'ready_s': {h: ready_s(logs[h]) for h in fleet.hosts},
                 'sent_until_ready': discovery_sent, 'sent_whole_run': {h: after[h] - before[h] for h in fleet.hosts},
                 'settle_1cm_s': {n: f['settle_1cm_s'] for n, f in summary['followers'].items()}}
     (tmp_path / 'measured.json').write_text(json.dumps(measured))
@@ -318,16 +191,16 @@ def test_host_lost_other_branch_keeps_formation(fleet, tmp_path):
     scenario = _scenario(tmp_path, 14.0)
     out = tmp_path / 'out'
     out.mkdir()
-    procs = _start_hosts(fleet, scenario, out)
+    procs = start_hosts(fleet, scenario, out)
     deadline = time.monotonic() + 180
-    while 'start of run' not in _text(out, 'branch1') and time.monotonic() < deadline:
-        assert all(p.poll() is None for p, _ in procs.values()), {h: _text(out, h) for h in fleet.hosts}
+    while 'start of run' not in text(out, 'branch1') and time.monotonic() < deadline:
+        assert all(p.poll() is None for p, _ in procs.values()), {h: text(out, h) for h in fleet.hosts}
         time.sleep(0.2)
     time.sleep(7.0)                             # settled (headless: all by 5.6 s)
-    killed = _kill_netns_pids(fleet.ns['branch1'])
+    killed = kill_netns_pids(fleet.ns['branch1'])
     assert killed
-    codes = _wait(procs, 120)
-    logs = {h: _text(out, h) for h in fleet.hosts}
+    codes = wait(procs, 120)
+    logs = {h: text(out, h) for h in fleet.hosts}
     for h in ('base', 'branch2', 'station'):       # each survivor names the lost host, runs to the end, exits 1
         assert 'host branch1 left the run' in logs[h] and codes[h] == 1, (h, codes, logs[h])
         assert json.loads((out / h / 'run.json').read_text())['stop_reason'] == 'duration'
