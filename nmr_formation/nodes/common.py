@@ -50,8 +50,10 @@ from nmr_formation.interfaces import EXTRA_PUBLISHERS_KEY, UNMATCHED_KEY, UNMATC
 PUBLISHER_CHECK_PERIOD = 0.5  # s: how often a node looks for more publishers on its inputs than planned
 PLANNED_PUBLISHERS = 1        # every input topic of the plan has exactly one publisher (launch_plan)
 UNWATCHED_TOPICS = (START_TOPIC, CLOCK_TOPIC, PARAMETER_EVENTS)   # (publishers: the orchestrator, the clock)
-JUMP_COUNTER = 'rejected_jump'
-GUARD_COUNTERS = (JUMP_COUNTER, 'jump_reinit', 'over_limit_commands')   # what run.json collects
+JUMP_COUNTER = 'rejected_jump'               # input samples refused by the jump guard
+REINIT_COUNTER = 'jump_reinit'                # jump guards re-initialised after a silent input
+OVER_LIMIT_COUNTER = 'over_limit_commands'    # cmd_vel clipped to the limits (robot_sim)
+GUARD_COUNTERS = (JUMP_COUNTER, REINIT_COUNTER, OVER_LIMIT_COUNTER)   # what run.json collects
 
 
 def jump_bounds_of(p) -> JumpBounds:
@@ -131,14 +133,13 @@ class ShellNode(Node):
         """`unmatched_inputs` in the diagnostics: how many of this node's subscriptions have no publisher
         matched at the DDS level (`get_publisher_count`), and `unmatched_topics` which.  The orchestrator
         starts a run only when every node reports 0: the ROS graph lists both ends of a topic before the two
-        processes have discovered each other, and then the first samples after the start never arrive
-        (seen: an observer without its parent's poses until 0.3 s after the start, in 4 of 10 runs).
+        processes have discovered each other, and samples published before they have are never delivered,
+        so a node could miss its first inputs after the start.
 
         Once 0, the report is repeated every MATCH_REPORT_PERIOD s of steady time until the start instant
-        is known: a report published before this node's diagnostics writer had matched the orchestrator's
+        is known: a report published before this node's diagnostics writer has matched the orchestrator's
         reader is lost (the topic is volatile), and under lockstep the Health's own 1 Hz timer runs on
-        simulation time, which stands still until the start (seen: a run that waited 90 s for a report
-        sent once, 1 in ~60 lockstep runs in CI)."""
+        simulation time, which stands still until the start, so it would not send the report again."""
         if self.gate.start_time is not None:
             self._match_timer.cancel()
             return
@@ -186,7 +187,7 @@ class ShellNode(Node):
             return True
         if inp.guard is None:
             # lockstep: a genuine sample is never late, so a place far from the accepted one is never the
-            # robot's (a forger whose numbering ran ahead of a slow step was taken once, and stalled the run)
+            # robot's and is never taken (a forger whose numbering runs ahead of a slow step would stall the run)
             inp.guard = JumpGuard(self.jump_bounds, timeout, period=(self.pose_period_ns or 0) * 1e-9,
                                   reinit_samples=None if self.p.lockstep else REINIT_SAMPLES)
         guard = inp.guard
@@ -200,7 +201,7 @@ class ShellNode(Node):
                                repeat_log=True)
             return False
         if verdict == REINIT:
-            self.health.count('jump_reinit')
+            self.health.count(REINIT_COUNTER)
             self.get_logger().warning(f'{inp.label} ({inp.topic}): {guard.reason}, after {guard.reinit_samples} '
                                       f'agreeing samples and {timeout:g} s without one from the old place')
         return True

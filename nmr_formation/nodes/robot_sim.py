@@ -16,7 +16,7 @@ number of plant steps), as the headless reference samples every robot at the sam
 t_k is kept as the integration passes it, and the publish timer, re-phased at the start to fire just after
 each t_k, publishes that sample: `odom` stamped t_k, and `pose` (Pose2D has no stamp) right away, so its
 DDS source timestamp falls within [t_k, t_k + period) and receivers snap it down to t_k (their
-`pose_rate` parameter; `nodes.common.measurement_time`).  A sim preempted between measuring and
+`pose_rate` parameter; `nodes.inputs.measurement_time`).  A sim preempted between measuring and
 publishing (tens of ms on a loaded VM) thus still sends a correctly dated sample unless the delay exceeds
 a period; dating it by its publication time instead would make the pose older than its date, which a
 high-gain observer or the controller's time alignment turns into a velocity spike or a false error.
@@ -48,7 +48,7 @@ from nmr_formation.core.plausibility import over_limit
 from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
                                            wrap)
 from nmr_formation.core.alignment import sample_period_ns
-from nmr_formation.nodes.common import ShellNode
+from nmr_formation.nodes.common import OVER_LIMIT_COUNTER, ShellNode
 from nmr_formation.nodes.health import OK, WARN
 from nmr_formation.nodes.inputs import is_finite_twist, quaternion_from_yaw
 from nmr_formation.nodes.params import ConfigError, limits_from
@@ -56,7 +56,6 @@ from nmr_formation.interfaces import COMMAND_QOS, PUBLISHER_QOS
 from nmr_formation.nodes.lockstep_nodes import SimLockstep
 from nmr_formation.nodes.process import run_node
 
-OVER_LIMIT_COUNTER = 'over_limit_commands'
 MAX_STEPS_PER_CALL = 20000  # plant steps integrated per integrate_held call (bounds memory after a pause)
 PHASE_TOLERANCE = 0.25     # of a period: a publish tick later than this after its t_k is late ...
 PHASE_PATIENCE = 10        # ... and this many late ticks in a row re-align the timer
