@@ -23,6 +23,7 @@ import numpy as np
 from .bag import read_bag
 from .lockstep import period_ns, step_of
 from .interfaces import DIAGNOSTICS_TOPIC, PARAMETER_EVENTS, ROSOUT, SCENARIO_TOPIC, START_TOPIC, VIEW_TOPICS
+from .interfaces import CMD_VEL_OUT, FORMATION_ERROR, ODOM, robot_topic
 
 RUN_SPECIFIC = (START_TOPIC, SCENARIO_TOPIC, DIAGNOSTICS_TOPIC, ROSOUT, PARAMETER_EVENTS,
                 *VIEW_TOPICS)
@@ -42,10 +43,10 @@ def read_samples(bag, scenario) -> dict:
     names = [r.name for r in scenario.robots]
     topics = {}
     for n in names:
-        topics[f'/{n}/odom'] = (n, 'odom')
-        topics[f'/{n}/cmd_vel_out'] = (n, 'applied')
+        topics[robot_topic(n, ODOM)] = (n, 'odom')
+        topics[robot_topic(n, CMD_VEL_OUT)] = (n, 'applied')
     for f in scenario.followers:
-        topics[f'/{f.name}/formation/error'] = (f.name, 'error')
+        topics[robot_topic(f.name, FORMATION_ERROR)] = (f.name, 'error')
     cols: dict = {}
     for m in read_bag(bag, topics=list(topics)):
         robot, kind = topics[m.topic]

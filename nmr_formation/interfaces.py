@@ -72,6 +72,14 @@ ROBOT_TOPICS = {POSE: T_POSE2D, ODOM: T_ODOM, CMD_VEL: T_TWIST, CMD_VEL_OUT: T_T
                 STABILIZER_ERROR: T_VEC, TRACKING_ERROR: T_VEC, TRACKING_SLIDING: T_VEC}
 
 
+PARENT = 'parent'                               # a follower's node: the parent's topics, remapped by the plan
+
+
+def parent_topic(name: str) -> str:
+    """A follower node's name of its parent's topic `name` (remapped to the parent's): 'parent/pose'."""
+    return f'{PARENT}/{name}'
+
+
 def robot_topic(robot: str, name: str) -> str:
     """The absolute name of a robot's topic: robot_topic('f1', POSE) -> '/f1/pose'."""
     return f'/{robot}/{name}'

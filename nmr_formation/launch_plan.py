@@ -36,6 +36,9 @@ from .scenario import Scenario
 
 from .interfaces import CLOCK_TOPIC, ORCHESTRATOR, PARAMETER_EVENTS, SCENARIO_TOPIC, START_TOPIC, STATUS_TOPIC
 from .interfaces import DIAGNOSTICS_TOPIC as DIAGNOSTICS
+from .interfaces import (CMD_VEL, CMD_VEL_OUT, FORMATION_ERROR, FORMATION_SLIDING, OBSERVER_DISTURBANCE,
+                         OBSERVER_PARENT_VELOCITY, ODOM, POSE, REFERENCE, REFERENCE_POSE, STABILIZER_ERROR,
+                         TRACKING_ERROR, TRACKING_SLIDING, parent_topic, robot_topic)
 # the recorder leaves out bag.DEFAULT_EXCLUDE (/rosout, in the nodes' logs already); /parameter_events is
 # recorded, so a bag shows every live parameter change (which node, which value, when)
 
@@ -136,8 +139,8 @@ def _sim(scn: Scenario, index: int, robot) -> NodeSpec:
               **ros_parameters(scn.noise), **ros_parameters(scn.watchdog, 'cmd_timeout')}
     params['noise_seed'] = int(scn.noise.seed) + index       # independent noise per robot
     return NodeSpec('robot_sim', 'sim', ns, robot.name, params,
-                    publishes=[f'{ns}/pose', f'{ns}/odom', f'{ns}/cmd_vel_out'],
-                    subscribes=[f'{ns}/cmd_vel'])
+                    publishes=[f'{ns}/{POSE}', f'{ns}/{ODOM}', f'{ns}/{CMD_VEL_OUT}'],
+                    subscribes=[f'{ns}/{CMD_VEL}'])
 
 
 def _reference(scn: Scenario, robot) -> NodeSpec:
@@ -146,11 +149,11 @@ def _reference(scn: Scenario, robot) -> NodeSpec:
     params = {**_common(robot.name), 'trajectory': kind, 'trajectory_params': tparams,
               'rate': float(scn.control_rate), **_limits(scn)}
     return NodeSpec('leader_reference', 'reference', ns, robot.name, params,
-                    publishes=[f'{ns}/cmd_vel', f'{ns}/reference'])
+                    publishes=[f'{ns}/{CMD_VEL}', f'{ns}/{REFERENCE}'])
 
 
 def _observer_topic(scn: Scenario) -> str:
-    return 'observer/disturbance' if scn.observer.type == 'extended' else 'observer/parent_velocity'
+    return OBSERVER_DISTURBANCE if scn.observer.type == 'extended' else OBSERVER_PARENT_VELOCITY
 
 
 def _controller(scn: Scenario, robot) -> NodeSpec:
@@ -159,14 +162,14 @@ def _controller(scn: Scenario, robot) -> NodeSpec:
               'feedback': scn.feedback, **ros_parameters(scn.observer, 'type'), **_limits(scn),
               **ros_parameters(scn.watchdog, 'parent_timeout'), **_inputs(scn)}
     if scn.feedback == 'state':
-        remaps = [('parent/odom', f'{parent}/odom')]
-        subs = [(f'{ns}/odom', f'{ns}/sim'), (f'{parent}/odom', f'{parent}/sim')]
+        remaps = [(parent_topic(ODOM), f'{parent}/{ODOM}')]
+        subs = [(f'{ns}/{ODOM}', f'{ns}/sim'), (f'{parent}/{ODOM}', f'{parent}/sim')]
     else:
-        remaps = [('parent/pose', f'{parent}/pose')]
-        subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim'),
+        remaps = [(parent_topic(POSE), f'{parent}/{POSE}')]
+        subs = [(f'{ns}/{POSE}', f'{ns}/sim'), (f'{parent}/{POSE}', f'{parent}/sim'),
                 (f'{ns}/{_observer_topic(scn)}', f'{ns}/observer')]
     spec = NodeSpec('formation_controller', 'controller', ns, robot.name, params, remaps=remaps,
-                    publishes=[f'{ns}/cmd_vel', f'{ns}/formation/error', f'{ns}/formation/sliding'],
+                    publishes=[f'{ns}/{CMD_VEL}', f'{ns}/{FORMATION_ERROR}', f'{ns}/{FORMATION_SLIDING}'],
                     subscribes=[t for t, _ in subs])
     spec.pairs = [Pair(t, pub, spec.fqn) for t, pub in subs]
     return spec
@@ -179,11 +182,11 @@ def _observer(scn: Scenario, robot) -> NodeSpec:
               'rate': float(scn.control_rate), **_geometry(robot),
               'v_bound': float(v_b), 'w_bound': float(w_b), 'sigma_bound': float(s_b),
               **ros_parameters(scn.watchdog, 'parent_timeout'), **_inputs(scn)}
-    subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim')]
+    subs = [(f'{ns}/{POSE}', f'{ns}/sim'), (f'{parent}/{POSE}', f'{parent}/sim')]
     if scn.observer.type == 'extended':
-        subs.append((f'{ns}/cmd_vel', f'{ns}/controller'))
+        subs.append((f'{ns}/{CMD_VEL}', f'{ns}/controller'))
     spec = NodeSpec('hgo_observer', 'observer', ns, robot.name, params,
-                    remaps=[('parent/pose', f'{parent}/pose')],
+                    remaps=[(parent_topic(POSE), f'{parent}/{POSE}')],
                     publishes=[f'{ns}/{_observer_topic(scn)}'], subscribes=[t for t, _ in subs])
     spec.pairs = [Pair(t, pub, spec.fqn) for t, pub in subs]
     return spec
@@ -197,14 +200,14 @@ def _single(scn: Scenario, robot) -> NodeSpec:
     if scn.task == 'stabilization':
         params = {**_common(robot.name), **ros_parameters(scn.stabilizer), **_inputs(scn), **tail}
         return NodeSpec('stabilizer', 'stabilizer', ns, robot.name, params,
-                        publishes=[f'{ns}/cmd_vel', f'{ns}/stabilizer/error'], subscribes=[f'{ns}/pose'])
+                        publishes=[f'{ns}/{CMD_VEL}', f'{ns}/{STABILIZER_ERROR}'], subscribes=[f'{ns}/{POSE}'])
     kind, tparams = _trajectory_params(scn.trajectory)
     params = {**_common(robot.name), **ros_parameters(scn.tracker), 'pose_rate': ros_value(scn.simulation.publish_rate),
               'reference_pose': ros_value(scn.reference_pose), 'trajectory': kind, 'trajectory_params': tparams,
               **jump_parameters(scn), **tail}
     return NodeSpec('tracker', 'tracker', ns, robot.name, params,
-                    publishes=[f'{ns}/cmd_vel', f'{ns}/reference/pose', f'{ns}/tracking/error',
-                               f'{ns}/tracking/sliding'], subscribes=[f'{ns}/pose'])
+                    publishes=[f'{ns}/{CMD_VEL}', f'{ns}/{REFERENCE_POSE}', f'{ns}/{TRACKING_ERROR}',
+                               f'{ns}/{TRACKING_SLIDING}'], subscribes=[f'{ns}/{POSE}'])
 
 
 def steps(scn: Scenario) -> int:
@@ -224,9 +227,9 @@ def lockstep(scn: Scenario, specs) -> NodeSpec:
             s.parameters['publish_rate'] = float(scn.control_rate)
         if s.executable == 'formation_controller' and scn.feedback == 'state':
             ns, parent = s.namespace, f"/{s.parameters['parent']}"
-            s.remaps = [('parent/pose', f'{parent}/pose'), ('parent/cmd_vel_out', f'{parent}/cmd_vel_out')]
-            subs = [(f'{ns}/pose', f'{ns}/sim'), (f'{parent}/pose', f'{parent}/sim'),
-                    (f'{parent}/cmd_vel_out', f'{parent}/sim')]
+            s.remaps = [(parent_topic(POSE), f'{parent}/{POSE}'), (parent_topic(CMD_VEL_OUT), f'{parent}/{CMD_VEL_OUT}')]
+            subs = [(f'{ns}/{POSE}', f'{ns}/sim'), (f'{parent}/{POSE}', f'{parent}/sim'),
+                    (f'{parent}/{CMD_VEL_OUT}', f'{parent}/sim')]
             s.subscribes = [t for t, _ in subs]
             s.pairs = [Pair(t, pub, s.fqn) for t, pub in subs]
     sims = [s for s in specs if s.executable == 'robot_sim']
@@ -235,8 +238,8 @@ def lockstep(scn: Scenario, specs) -> NodeSpec:
                       'steps': steps(scn),
                       'recorder_lag': RECORDER_LAG if scn.recording.enabled else 0},
                      publishes=[CLOCK_TOPIC, STATUS_TOPIC, DIAGNOSTICS],
-                     subscribes=[f'{s.namespace}/cmd_vel_out' for s in sims])
-    clock.pairs = [Pair(f'{s.namespace}/cmd_vel_out', s.fqn, clock.fqn) for s in sims]
+                     subscribes=[f'{s.namespace}/{CMD_VEL_OUT}' for s in sims])
+    clock.pairs = [Pair(f'{s.namespace}/{CMD_VEL_OUT}', s.fqn, clock.fqn) for s in sims]
     clock.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, clock.fqn))
     # (no /clock pairs: a node's TimeSource subscription to /clock is among those its `unmatched_inputs`
     # counts, and in a composed process one TimeSource serves every node: nodes/compose.py)
@@ -362,9 +365,9 @@ def recorder_exclude(scenario: Scenario) -> str:
 def error_topics(scenario: Scenario) -> dict:
     """robot -> its error topic (Vector3Stamped, x/y = position error), for progress displays."""
     if scenario.task == 'formation':
-        return {f.name: f'/{f.name}/formation/error' for f in scenario.followers}
-    sub = 'stabilizer/error' if scenario.task == 'stabilization' else 'tracking/error'
-    return {r.name: f'/{r.name}/{sub}' for r in scenario.robots}
+        return {f.name: robot_topic(f.name, FORMATION_ERROR) for f in scenario.followers}
+    sub = STABILIZER_ERROR if scenario.task == 'stabilization' else TRACKING_ERROR
+    return {r.name: robot_topic(r.name, sub) for r in scenario.robots}
 
 
 def _command(spec: NodeSpec, python: str) -> list[str]:
@@ -410,12 +413,12 @@ def node_specs(scenario: Scenario, out_dir) -> list[NodeSpec]:
         specs += [_sim(scn, 0, robot), _single(scn, robot)]
 
     # cmd_vel of every sim comes from the node that drives it
-    drivers = {s.namespace: s.fqn for s in specs if f'{s.namespace}/cmd_vel' in s.publishes}
+    drivers = {s.namespace: s.fqn for s in specs if f'{s.namespace}/{CMD_VEL}' in s.publishes}
     for s in specs:
         if s.executable == 'robot_sim':
-            s.pairs.append(Pair(f'{s.namespace}/cmd_vel', drivers[s.namespace], s.fqn))
+            s.pairs.append(Pair(f'{s.namespace}/{CMD_VEL}', drivers[s.namespace], s.fqn))
         elif s.executable in ('stabilizer', 'tracker'):
-            s.pairs.append(Pair(f'{s.namespace}/pose', f'{s.namespace}/sim', s.fqn))
+            s.pairs.append(Pair(f'{s.namespace}/{POSE}', f'{s.namespace}/sim', s.fqn))
     for s in specs:
         s.publishes.append(DIAGNOSTICS)
         s.pairs.append(Pair(START_TOPIC, ORCHESTRATOR, s.fqn))

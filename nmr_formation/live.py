@@ -156,11 +156,11 @@ def layout(robots, followers, markers_topic: str = MARKERS_TOPIC) -> str:
                                             target_offset=(6.0, 0.0, 0.0)),
         topics={markers_topic: fl.BaseRendererRosMarkerTopicSettings(visible=True)}))
     errors = [fl.SplitItem(content=fl.PlotPanel(title=f'{f} error (parent {p})', config=fl.PlotConfig(paths=[
-        fl.PlotSeries(value=f'/{f}/formation/error.vector.{axis}', label=f'{f} e_{name}')
+        fl.PlotSeries(value=f'{robot_topic(f, FORMATION_ERROR)}.vector.{axis}', label=f'{f} e_{name}')
         for axis, name in (('x', 'x [m]'), ('y', 'y [m]'), ('z', 'theta [rad]'))], show_legend=True)))
         for f, p in followers]
     commands = [fl.SplitItem(content=fl.PlotPanel(title=title, config=fl.PlotConfig(paths=[
-        fl.PlotSeries(value=f'/{r}/cmd_vel.{path}', label=r) for r in robots], show_legend=True)))
+        fl.PlotSeries(value=f'{robot_topic(r, CMD_VEL)}.{path}', label=r) for r in robots], show_legend=True)))
         for title, path in (('v [m/s] commanded', 'linear.x'), ('omega [rad/s] commanded', 'angular.z'))]
     diagnostics = fl.DiagnosticsSummaryPanel(title='diagnostics', config=fl.DiagnosticsSummaryConfig(
         topic_to_render=DIAGNOSTICS_TOPIC, sort_by_level=True))

@@ -40,7 +40,7 @@ import yaml
 from .analysis import AnalysisError, bag_extent, describe_extent
 from .bag import BagError, load_message_class, open_bag, read_bag
 from .qos_yaml import qos_from_yaml
-from .interfaces import CLOCK_TOPIC, FRAMES_TOPIC, MARKERS_TOPIC, T_MARKERS
+from .interfaces import CLOCK_TOPIC, FRAMES_TOPIC, MARKERS_TOPIC, ODOM, POSE, T_MARKERS, T_ODOM, T_POSE2D
 from .view import TRAIL_MAX_POINTS, TRAIL_PERIOD_NS
 
 DEFAULT_DELAY = 0.5          # s before the first message (discovery)
@@ -108,9 +108,9 @@ def _poses(path: str, info: dict, robots: List[str]) -> Dict[str, np.ndarray]:
     """Recorded odom (or pose) of each robot as rows (log_ns, x, y, theta)."""
     from rclpy.serialization import deserialize_message
     odom = {t.split('/')[1]: t for t, meta in info.items()
-            if t.count('/') == 2 and t.endswith('/odom') and meta['type'] == 'nav_msgs/msg/Odometry'}
+            if t.count('/') == 2 and t.endswith('/' + ODOM) and meta['type'] == T_ODOM}
     pose = {t.split('/')[1]: t for t, meta in info.items()
-            if t.count('/') == 2 and t.endswith('/pose') and meta['type'] == 'geometry_msgs/msg/Pose2D'}
+            if t.count('/') == 2 and t.endswith('/' + POSE) and meta['type'] == T_POSE2D}
     names = robots or sorted(odom) or sorted(pose)
     wanted = {}
     for r in names:
@@ -123,7 +123,7 @@ def _poses(path: str, info: dict, robots: List[str]) -> Dict[str, np.ndarray]:
     for m in read_bag(path, topics=list(wanted), raw=True):
         cls = classes.get(m.type_name) or classes.setdefault(m.type_name, load_message_class(m.type_name))
         msg = deserialize_message(m.msg, cls)
-        if m.type_name == 'nav_msgs/msg/Odometry':
+        if m.type_name == T_ODOM:
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
             th = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
             rows[wanted[m.topic]].append((m.log_time_ns, p.x, p.y, th))

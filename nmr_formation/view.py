@@ -27,6 +27,7 @@ from collections import deque
 from typing import Dict, List, Optional, Tuple
 
 from .interfaces import FRAMES_TOPIC, MARKERS_TOPIC, SCENARIO_TOPIC, T_MARKERS, T_TRANSFORM, WORLD_FRAME
+from .interfaces import ODOM, robot_topic
 
 VIEW_HZ = 10.0
 VIEW_PERIOD_NS = int(1e9 / VIEW_HZ)
@@ -224,7 +225,7 @@ class ViewWriter:
                 view = None
             if view is not None and (self.view is None or view.robots != self.view.robots):
                 self.view = view
-                self._odom = {f'/{r}/odom': r for r in view.robots}
+                self._odom = {robot_topic(r, ODOM): r for r in view.robots}
             return
         if self.view is None or (not self._markers and not self._frames):
             return

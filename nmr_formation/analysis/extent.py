@@ -14,6 +14,7 @@ import os
 from typing import Dict, List, Optional, Sequence
 
 from ..bag import BagStatus, load_message_class
+from ..interfaces import ODOM
 from .records import T_HEADER, T_ODOM, T_STRING, AnalysisError, first_line, stamp_ns
 
 STOPPED_S = 1.0             # a robot whose odom ends this long before the leader's had stopped publishing
@@ -112,7 +113,7 @@ def bag_extent(bag, notes: Optional[List[str]] = None) -> dict:
     from rclpy.serialization import deserialize_message
     notes = [] if notes is None else notes
     info = bag.info()
-    odom = [t for t, m in info.items() if m['type'] == T_ODOM and t.count('/') == 2 and t.endswith('/odom')
+    odom = [t for t, m in info.items() if m['type'] == T_ODOM and t.count('/') == 2 and t.endswith('/' + ODOM)
             and m['count'] > 0]
     wanted = [t for t in ('/formation/scenario', '/formation/start') if t in info] + odom
     scenario = start = None

@@ -31,6 +31,9 @@ import yaml
 from ..bag import BagError, locate_bag
 from ..core.formation import Geometry, offset_point_error, parent_term
 from ..core.kinematics import wrap
+from ..interfaces import (CMD_VEL, FORMATION_ERROR, FORMATION_SLIDING, OBSERVER_DISTURBANCE, OBSERVER_PARENT_VELOCITY,
+                          ODOM, POSE, REFERENCE, REFERENCE_POSE, STABILIZER_ERROR, TRACKING_ERROR, TRACKING_SLIDING,
+                          robot_topic)
 from .extent import common_end, expected_duration, recording_extent
 from .records import T_DIAG, T_ODOM, AnalysisError, TopicRecord, first_line, read_topics
 
@@ -241,7 +244,7 @@ def load_run(bag_path) -> RunData:
         notes.append(f'analysed the {status.messages} complete messages the file holds')
 
     odom_topics = {t.split('/')[1]: t for t, tp in topics.items()
-                   if tp.type == T_ODOM and len(t.split('/')) == 3 and t.endswith('/odom') and tp.rows}
+                   if tp.type == T_ODOM and len(t.split('/')) == 3 and t.endswith('/' + ODOM) and tp.rows}
     if not odom_topics:
         shown = ', '.join(sorted(topics)[:5]) + (' ...' if len(topics) > 5 else '')
         raise AnalysisError(f'{path}: no /<robot>/odom topics of nmr_formation in this bag (topics: {shown})')
@@ -292,7 +295,7 @@ def load_run(bag_path) -> RunData:
     else:
         controller = 'unknown'
         duration = None
-        with_error = sorted(r for r in odom_topics if f'/{r}/formation/error' in topics)
+        with_error = sorted(r for r in odom_topics if robot_topic(r, FORMATION_ERROR) in topics)
         if with_error:
             task = 'formation'
             leaders = [r for r in sorted(odom_topics) if r not in with_error]
@@ -303,21 +306,21 @@ def load_run(bag_path) -> RunData:
             parents = {r: '?' for r in with_error}
         else:
             single = [r for r in sorted(odom_topics)
-                      if f'/{r}/stabilizer/error' in topics or f'/{r}/tracking/error' in topics]
+                      if robot_topic(r, STABILIZER_ERROR) in topics or robot_topic(r, TRACKING_ERROR) in topics]
             if not single:
                 raise AnalysisError(f'{path}: no /formation/scenario and no formation/error topics: cannot '
                                     'tell the formation')
             r = single[0]
-            task = 'tracking' if f'/{r}/tracking/error' in topics else 'stabilization'
+            task = 'tracking' if robot_topic(r, TRACKING_ERROR) in topics else 'stabilization'
             robots = [r]
             parents = {r: 'reference' if task == 'tracking' else 'origin'}
         geometries = {}
-        observer = any(t.endswith('/observer/parent_velocity') or t.endswith('/observer/disturbance')
+        observer = any(t.endswith('/' + OBSERVER_PARENT_VELOCITY) or t.endswith('/' + OBSERVER_DISTURBANCE)
                        for t in topics)
         feedback = 'output' if observer else 'state'
         observer_type = None
         if observer:
-            observer_type = ('parent_velocity' if any(t.endswith('/observer/parent_velocity') for t in topics)
+            observer_type = ('parent_velocity' if any(t.endswith('/' + OBSERVER_PARENT_VELOCITY) for t in topics)
                              else 'extended')
     leader = robots[0]
 
@@ -327,18 +330,18 @@ def load_run(bag_path) -> RunData:
 
     recorded: Dict[str, Series] = {}
     for r in robots:
-        recorded[f'{r}.odom'] = series(f'/{r}/odom', ('x', 'y', 'theta', 'v', 'w'))
-        for key, topic, names in ((f'{r}.pose', f'/{r}/pose', ('x', 'y', 'theta')),
-                                  (f'{r}.cmd_vel', f'/{r}/cmd_vel', ('v', 'w')),
-                                  (f'{r}.reference', f'/{r}/reference', ('v', 'w')),
-                                  (f'{r}.error', f'/{r}/formation/error', ('x', 'y', 'z')),
-                                  (f'{r}.sliding', f'/{r}/formation/sliding', ('x', 'y', 'z')),
-                                  (f'{r}.parent_velocity', f'/{r}/observer/parent_velocity', ('a', 'b')),
-                                  (f'{r}.disturbance', f'/{r}/observer/disturbance', ('a', 'b', 'c')),
-                                  (f'{r}.stabilizer_error', f'/{r}/stabilizer/error', ('x', 'y', 'z')),
-                                  (f'{r}.tracking_error', f'/{r}/tracking/error', ('x', 'y', 'z')),
-                                  (f'{r}.tracking_sliding', f'/{r}/tracking/sliding', ('x', 'y', 'z')),
-                                  (f'{r}.reference_pose', f'/{r}/reference/pose', ('x', 'y', 'theta'))):
+        recorded[f'{r}.odom'] = series(robot_topic(r, ODOM), ('x', 'y', 'theta', 'v', 'w'))
+        for key, topic, names in ((f'{r}.pose', robot_topic(r, POSE), ('x', 'y', 'theta')),
+                                  (f'{r}.cmd_vel', robot_topic(r, CMD_VEL), ('v', 'w')),
+                                  (f'{r}.reference', robot_topic(r, REFERENCE), ('v', 'w')),
+                                  (f'{r}.error', robot_topic(r, FORMATION_ERROR), ('x', 'y', 'z')),
+                                  (f'{r}.sliding', robot_topic(r, FORMATION_SLIDING), ('x', 'y', 'z')),
+                                  (f'{r}.parent_velocity', robot_topic(r, OBSERVER_PARENT_VELOCITY), ('a', 'b')),
+                                  (f'{r}.disturbance', robot_topic(r, OBSERVER_DISTURBANCE), ('a', 'b', 'c')),
+                                  (f'{r}.stabilizer_error', robot_topic(r, STABILIZER_ERROR), ('x', 'y', 'z')),
+                                  (f'{r}.tracking_error', robot_topic(r, TRACKING_ERROR), ('x', 'y', 'z')),
+                                  (f'{r}.tracking_sliding', robot_topic(r, TRACKING_SLIDING), ('x', 'y', 'z')),
+                                  (f'{r}.reference_pose', robot_topic(r, REFERENCE_POSE), ('x', 'y', 'theta'))):
             s = series(topic, names)
             if s is not None:
                 recorded[key] = s

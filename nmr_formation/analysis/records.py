@@ -14,6 +14,7 @@ from typing import Any, Dict, List, Optional
 from ..bag import BagError, load_message_class, open_bag
 
 from ..interfaces import T_DIAG, T_HEADER, T_ODOM, T_POSE2D, T_STRING, T_TWIST, T_TWIST_ST, T_VEC  # noqa: F401
+from ..interfaces import REFERENCE_POSE
 
 
 class AnalysisError(Exception):
@@ -113,7 +114,7 @@ def read_topics(path: str, notes: List[str]):
         if cls is None:
             return False
         if type_name == T_POSE2D:               # measured poses: odom has the ground truth
-            return topic.endswith('/reference/pose')
+            return topic.endswith('/' + REFERENCE_POSE)
         if type_name in EXTRACTORS:
             return True
         try:

@@ -41,7 +41,7 @@ from nmr_formation.nodes.inputs import (WITH_INFO_MARK, Input, is_finite_pose, m
                                         steady_clock, subscribe_with_info)
 from nmr_formation.nodes.params import declare_parameters, watch_parameters
 from nmr_formation.nodes.start_gate import StartGate
-from nmr_formation.interfaces import PUBLISHER_QOS, SENSOR_QOS, START_TOPIC
+from nmr_formation.interfaces import CMD_VEL, POSE, PUBLISHER_QOS, SENSOR_QOS, START_TOPIC
 from nmr_formation.interfaces import CLOCK_TOPIC, PARAMETER_EVENTS
 
 MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher
@@ -315,9 +315,9 @@ class SingleRobotNode(ShellNode):
     def __init__(self, node_name: Optional[str] = None, params: Optional[Sequence[Param]] = None, **kwargs):
         super().__init__(node_name, params, **kwargs)
         self.watchdog = Watchdog(self.p.pose_timeout)
-        self.pose = Input('pose', self.resolve_topic_name('pose'))
-        subscribe_with_info(self, Pose2D, 'pose', self._on_pose, SENSOR_QOS)
-        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
+        self.pose = Input('pose', self.resolve_topic_name(POSE))
+        subscribe_with_info(self, Pose2D, POSE, self._on_pose, SENSOR_QOS)
+        self.cmd_pub = self.create_publisher(Twist, CMD_VEL, PUBLISHER_QOS)
         self.commands = CommandHistory()
 
     @property

@@ -57,7 +57,9 @@ from nmr_formation.nodes.health import OK
 from nmr_formation.nodes.inputs import (Input, all_finite, is_finite_odom, pose_from_odom, seconds,
                                         subscribe_with_info, twist_predictor)
 from nmr_formation.nodes.params import ConfigError, limits_from
-from nmr_formation.interfaces import PUBLISHER_QOS, SENSOR_QOS
+from nmr_formation.interfaces import (CMD_VEL, FORMATION_ERROR, FORMATION_SLIDING, OBSERVER_DISTURBANCE,
+                                      OBSERVER_PARENT_VELOCITY, ODOM, POSE, PUBLISHER_QOS, SENSOR_QOS,
+                                      parent_topic)
 from nmr_formation.nodes.lockstep_nodes import ControllerLockstep
 from nmr_formation.nodes.process import run_node
 
@@ -95,24 +97,24 @@ class FormationControllerNode(ControllerLockstep, ShellNode, name='controller', 
         if p.lockstep:
             self._lockstep_inputs()
         elif self.output:
-            self.own = self._input('own pose', Pose2D, 'pose', self._on_pose, with_info=True)
-            self.parent = self._input(f'{parent} pose', Pose2D, 'parent/pose', self._on_pose, with_info=True)
+            self.own = self._input('own pose', Pose2D, POSE, self._on_pose, with_info=True)
+            self.parent = self._input(f'{parent} pose', Pose2D, parent_topic(POSE), self._on_pose, with_info=True)
             if self.extended:
-                self.estimate = self._input('observer estimate', Vector3Stamped, 'observer/disturbance',
+                self.estimate = self._input('observer estimate', Vector3Stamped, OBSERVER_DISTURBANCE,
                                             self._on_disturbance)
             else:
-                self.estimate = self._input('observer estimate', TwistStamped, 'observer/parent_velocity',
+                self.estimate = self._input('observer estimate', TwistStamped, OBSERVER_PARENT_VELOCITY,
                                             self._on_parent_velocity)
             self.inputs = [self.own, self.parent, self.estimate]
         else:
-            self.own = self._input('own odom', Odometry, 'odom', self._on_odom)
-            self.parent = self._input(f'{parent} odom', Odometry, 'parent/odom', self._on_odom)
+            self.own = self._input('own odom', Odometry, ODOM, self._on_odom)
+            self.parent = self._input(f'{parent} odom', Odometry, parent_topic(ODOM), self._on_odom)
             self.estimate = None
             self.inputs = [self.own, self.parent]
 
-        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
-        self.error_pub = self.create_publisher(Vector3Stamped, 'formation/error', PUBLISHER_QOS)
-        self.sliding_pub = self.create_publisher(Vector3Stamped, 'formation/sliding', PUBLISHER_QOS)
+        self.cmd_pub = self.create_publisher(Twist, CMD_VEL, PUBLISHER_QOS)
+        self.error_pub = self.create_publisher(Vector3Stamped, FORMATION_ERROR, PUBLISHER_QOS)
+        self.sliding_pub = self.create_publisher(Vector3Stamped, FORMATION_SLIDING, PUBLISHER_QOS)
         self.commands = CommandHistory()     # what this node sent its robot, to move its own pose in time
         self.last_used = None                # measurement stamp of the own input the last update used
         self.last_own = None                 # measurement stamp of the previous own input

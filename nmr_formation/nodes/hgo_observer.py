@@ -41,7 +41,8 @@ from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import OK
 from nmr_formation.nodes.inputs import (Input, is_finite_twist, measurement_time, seconds, subscribe_with_info,
                                         twist_predictor)
-from nmr_formation.interfaces import COMMAND_QOS, PUBLISHER_QOS, SENSOR_QOS
+from nmr_formation.interfaces import (CMD_VEL, COMMAND_QOS, OBSERVER_DISTURBANCE, OBSERVER_PARENT_VELOCITY,
+                                      POSE, PUBLISHER_QOS, SENSOR_QOS, parent_topic)
 from nmr_formation.nodes.lockstep_nodes import ObserverLockstep
 from nmr_formation.nodes.process import run_node
 
@@ -60,17 +61,17 @@ class HgoObserverNode(ObserverLockstep, ShellNode, name='observer', params=PARAM
         self.watchdog = Watchdog(p.parent_timeout, reset_after=None)   # the estimate is out of date after any stop
         self.observer = self._make_observer()
         parent = f'parent {p.parent}' if p.parent else 'parent'
-        self.own = self._pose_input('own pose', 'pose')
-        self.parent = self._pose_input(f'{parent} pose', 'parent/pose')
+        self.own = self._pose_input('own pose', POSE)
+        self.parent = self._pose_input(f'{parent} pose', parent_topic(POSE))
         # HGO-A needs only the parent's pose; HGO-B the error, i.e. both poses
         self.inputs = [self.own, self.parent] if self.extended else [self.parent]
-        self.cmd = Input('own cmd_vel', self.resolve_topic_name('cmd_vel'))
+        self.cmd = Input('own cmd_vel', self.resolve_topic_name(CMD_VEL))
         self.commands = CommandHistory()       # the own cmd_vel, by publication time
         if self.extended:
-            subscribe_with_info(self, Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
-            self.pub = self.create_publisher(Vector3Stamped, 'observer/disturbance', PUBLISHER_QOS)
+            subscribe_with_info(self, Twist, CMD_VEL, self._on_cmd, COMMAND_QOS)
+            self.pub = self.create_publisher(Vector3Stamped, OBSERVER_DISTURBANCE, PUBLISHER_QOS)
         else:
-            self.pub = self.create_publisher(TwistStamped, 'observer/parent_velocity', PUBLISHER_QOS)
+            self.pub = self.create_publisher(TwistStamped, OBSERVER_PARENT_VELOCITY, PUBLISHER_QOS)
         self.last_sample = None                # publish instant of the parent pose of the last update
         self.samples = 0                       # steps since the observer was (re)started
         self.estimate = (0.0, 0.0)

@@ -15,7 +15,7 @@ from nmr_formation.core.trajectories import make_trajectory
 from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import OK
 from nmr_formation.nodes.params import ConfigError, limits_from
-from nmr_formation.interfaces import PUBLISHER_QOS
+from nmr_formation.interfaces import CMD_VEL, PUBLISHER_QOS, REFERENCE
 from nmr_formation.nodes.lockstep_nodes import ReferenceLockstep
 from nmr_formation.nodes.process import run_node
 
@@ -44,8 +44,8 @@ class LeaderReference(ReferenceLockstep, ShellNode, name='reference', params=PAR
         p = self.p
         self.trajectory = build_trajectory(p.trajectory, p.trajectory_params)
         self.limits = limits_from(p.v_max, p.w_max)
-        self.cmd_pub = self.create_publisher(Twist, 'cmd_vel', PUBLISHER_QOS)
-        self.ref_pub = self.create_publisher(TwistStamped, 'reference', PUBLISHER_QOS)
+        self.cmd_pub = self.create_publisher(Twist, CMD_VEL, PUBLISHER_QOS)
+        self.ref_pub = self.create_publisher(TwistStamped, REFERENCE, PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         if p.lockstep:
             self._lockstep_init()

@@ -36,7 +36,7 @@ from nmr_formation.lockstep import (StepBarrier, header_stamp_ns, parse_snapshot
 from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import ERROR, OK
 from nmr_formation.nodes.inputs import steady_clock
-from nmr_formation.interfaces import SENSOR_QOS
+from nmr_formation.interfaces import CMD_VEL_OUT, SENSOR_QOS, robot_topic
 from nmr_formation.nodes.process import run_node
 
 PROGRESS_EVERY = 100           # samples between `running` reports
@@ -58,7 +58,7 @@ class LockstepClock(ShellNode, name='clock_source', params=PARAMS):
         self.status_pub = self.create_publisher(String, STATUS_TOPIC, STATUS_QOS)
         from geometry_msgs.msg import TwistStamped
         for robot in robots:
-            self.create_subscription(TwistStamped, f'/{robot}/cmd_vel_out',
+            self.create_subscription(TwistStamped, robot_topic(robot, CMD_VEL_OUT),
                                      lambda data, r=robot: self._on_ack(r, data), SENSOR_QOS, raw=True)
         self.lag = int(p.recorder_lag)
         self.recorded_k = 0            # the last sample the recorder reported written

@@ -44,7 +44,8 @@ from nmr_formation.nodes.health import ERROR, OK
 from nmr_formation.nodes.inputs import (Input, all_finite, is_finite_pose, is_finite_twist, quaternion_from_yaw,
                                         subscribe_with_info)
 from nmr_formation.nodes.lockstep_resume import LockstepResume, commander_of, drop_timer, sim_time
-from nmr_formation.interfaces import SENSOR_QOS
+from nmr_formation.interfaces import (CMD_VEL_OUT, OBSERVER_DISTURBANCE, OBSERVER_PARENT_VELOCITY, POSE,
+                                      SENSOR_QOS, parent_topic)
 
 LOCKSTEP_QOS = SENSOR_QOS
 
@@ -284,7 +285,7 @@ class _Stepper(LockstepResume):
             value = (msg.x, msg.y, msg.theta)
             inp = self.__dict__.setdefault('ls_inputs', {}).get(name)
             if inp is None:
-                topic = self.resolve_topic_name('pose' if name == 'own' else 'parent/pose')
+                topic = self.resolve_topic_name(POSE if name == 'own' else parent_topic(POSE))
                 inp = self.ls_inputs[name] = Input(f'{name} pose', topic)
             if not self.plausible(inp, value, sim_time(stamp_ns(k, self.ls_period)), None, self.timeout):
                 # a jump (a forged sample, a second writer on the topic): dropped, and its sequence number
@@ -345,9 +346,9 @@ class ObserverLockstep(_Stepper):
     def _resume(self, resume: Resume) -> None:
         ns, c = self.get_namespace(), resume.step
         parent = f'/{self.p.parent}/sim'
-        inputs = {'parent': (parent, 'pose', c)}
+        inputs = {'parent': (parent, POSE, c)}
         if self.extended:
-            inputs['own'] = (f'{ns}/sim', 'pose', c)
+            inputs['own'] = (f'{ns}/sim', POSE, c)
             if c > 0 and self.ls_next == c:
                 cmd = resume.command(f'{ns}/controller', c - 1)
                 if cmd is None:
@@ -394,25 +395,25 @@ class ControllerLockstep(_Stepper):
             self.ls_cmds = dict(resume.own['cmd'])
         self.own = self.parent = self.estimate = None
         self.inputs = []
-        subscribe_with_info(self, Pose2D, 'pose', lambda m, i: self._lockstep_pose('own', m, i), LOCKSTEP_QOS)
-        subscribe_with_info(self, Pose2D, 'parent/pose', lambda m, i: self._lockstep_pose('parent', m, i),
+        subscribe_with_info(self, Pose2D, POSE, lambda m, i: self._lockstep_pose('own', m, i), LOCKSTEP_QOS)
+        subscribe_with_info(self, Pose2D, parent_topic(POSE), lambda m, i: self._lockstep_pose('parent', m, i),
                             LOCKSTEP_QOS)
         if not self.output:
             if resume is None:
                 self.ls_buffer.put('parent_applied', 0, (0.0, 0.0))     # nothing was applied before the start
-            self.create_subscription(TwistStamped, 'parent/cmd_vel_out', self._lockstep_parent_applied,
+            self.create_subscription(TwistStamped, parent_topic(CMD_VEL_OUT), self._lockstep_parent_applied,
                                      LOCKSTEP_QOS)
         elif self.extended:
-            self.create_subscription(Vector3Stamped, 'observer/disturbance', lambda m: self._lockstep_stamped(
+            self.create_subscription(Vector3Stamped, OBSERVER_DISTURBANCE, lambda m: self._lockstep_stamped(
                 'estimate', m.header.stamp, (m.vector.x, m.vector.y)), LOCKSTEP_QOS)
         else:
-            self.create_subscription(TwistStamped, 'observer/parent_velocity', lambda m: self._lockstep_stamped(
+            self.create_subscription(TwistStamped, OBSERVER_PARENT_VELOCITY, lambda m: self._lockstep_stamped(
                 'estimate', m.header.stamp, (m.twist.linear.x, m.twist.angular.z)), LOCKSTEP_QOS)
 
     def _resume(self, resume: Resume) -> None:
         ns, c = self.get_namespace(), resume.step
         parent = f'/{self.p.parent}/sim'
-        inputs = {'own': (f'{ns}/sim', 'pose', c), 'parent': (parent, 'pose', c)}
+        inputs = {'own': (f'{ns}/sim', POSE, c), 'parent': (parent, POSE, c)}
         if self.output:
             inputs['estimate'] = (f'{ns}/observer', 'estimate', c)
         else:

@@ -52,7 +52,7 @@ from nmr_formation.nodes.common import OVER_LIMIT_COUNTER, ShellNode
 from nmr_formation.nodes.health import OK, WARN
 from nmr_formation.nodes.inputs import is_finite_twist, quaternion_from_yaw
 from nmr_formation.nodes.params import ConfigError, limits_from
-from nmr_formation.interfaces import COMMAND_QOS, PUBLISHER_QOS
+from nmr_formation.interfaces import CMD_VEL, CMD_VEL_OUT, COMMAND_QOS, ODOM, POSE, PUBLISHER_QOS
 from nmr_formation.nodes.lockstep_nodes import SimLockstep
 from nmr_formation.nodes.process import run_node
 
@@ -89,10 +89,10 @@ class RobotSim(SimLockstep, ShellNode, name='sim', params=PARAMS):
         self.last_published_k = None
         self.late_ticks = 0
         self.align_timer = None
-        self.pose_pub = self.create_publisher(Pose2D, 'pose', PUBLISHER_QOS)
-        self.odom_pub = self.create_publisher(Odometry, 'odom', PUBLISHER_QOS)
-        self.applied_pub = self.create_publisher(TwistStamped, 'cmd_vel_out', PUBLISHER_QOS)
-        self.create_subscription(Twist, 'cmd_vel', self._on_cmd, COMMAND_QOS)
+        self.pose_pub = self.create_publisher(Pose2D, POSE, PUBLISHER_QOS)
+        self.odom_pub = self.create_publisher(Odometry, ODOM, PUBLISHER_QOS)
+        self.applied_pub = self.create_publisher(TwistStamped, CMD_VEL_OUT, PUBLISHER_QOS)
+        self.create_subscription(Twist, CMD_VEL, self._on_cmd, COMMAND_QOS)
         self.timer = self.create_timer(1.0 / p.publish_rate, self._tick)
         if p.lockstep:
             self._lockstep_init()

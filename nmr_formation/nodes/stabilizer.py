@@ -16,7 +16,7 @@ from nmr_formation.core.stabilization import ChainedFormSMC, StabilizerGains, ch
 from nmr_formation.nodes.common import SingleRobotNode
 from nmr_formation.nodes.inputs import all_finite
 from nmr_formation.nodes.params import ConfigError, limits_from
-from nmr_formation.interfaces import PUBLISHER_QOS
+from nmr_formation.interfaces import PUBLISHER_QOS, STABILIZER_ERROR
 from nmr_formation.nodes.process import run_node
 
 
@@ -37,7 +37,7 @@ class StabilizerNode(SingleRobotNode, name='stabilizer', params=PARAMS):
         except ValueError as exc:
             raise ConfigError(str(exc)) from None
         self.limits = limits_from(p.v_max, p.w_max)
-        self.error_pub = self.create_publisher(Vector3Stamped, 'stabilizer/error', PUBLISHER_QOS)
+        self.error_pub = self.create_publisher(Vector3Stamped, STABILIZER_ERROR, PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         self.get_logger().info(f'chained-form SMC to the origin at {p.rate:g} Hz')
 

@@ -19,7 +19,7 @@ from nmr_formation.core.tracking import SlidingModeTracker, TrackerGains
 from nmr_formation.nodes.common import SingleRobotNode
 from nmr_formation.nodes.inputs import all_finite
 from nmr_formation.nodes.params import limits_from
-from nmr_formation.interfaces import PUBLISHER_QOS
+from nmr_formation.interfaces import PUBLISHER_QOS, REFERENCE_POSE, TRACKING_ERROR, TRACKING_SLIDING
 from nmr_formation.nodes.process import run_node
 from nmr_formation.nodes.leader_reference import build_trajectory
 
@@ -44,9 +44,9 @@ class TrackerNode(SingleRobotNode, name='tracker', params=PARAMS):
         self.ref_t = 0.0                                               # scenario time of ref_state
         ref0 = self.trajectory(0.0)
         self.ref_cmd = (ref0.v, ref0.w)                                # (v_r, w_r) held since ref_t
-        self.ref_pub = self.create_publisher(Pose2D, 'reference/pose', PUBLISHER_QOS)
-        self.error_pub = self.create_publisher(Vector3Stamped, 'tracking/error', PUBLISHER_QOS)
-        self.sliding_pub = self.create_publisher(Vector3Stamped, 'tracking/sliding', PUBLISHER_QOS)
+        self.ref_pub = self.create_publisher(Pose2D, REFERENCE_POSE, PUBLISHER_QOS)
+        self.error_pub = self.create_publisher(Vector3Stamped, TRACKING_ERROR, PUBLISHER_QOS)
+        self.sliding_pub = self.create_publisher(Vector3Stamped, TRACKING_SLIDING, PUBLISHER_QOS)
         self.timer = self.create_timer(1.0 / p.rate, self._tick)
         self.get_logger().info(f'sliding-mode tracker of a {p.trajectory} reference at {p.rate:g} Hz')
 
