@@ -159,7 +159,7 @@ def pick_domain_id(seed: int | None = None, exclude=()) -> int:
 # Fast DDS: user data over UDP on loopback only, never shared memory (nmr_formation/fastdds_loopback.xml).  A
 # node that is frozen (SIGSTOP, a debugger, a hung process) or killed while it holds the lock of a
 # shared-memory port otherwise stalls every participant of the domain for about 1 s, i.e. the whole fleet
-# (seen here: 1.0-1.2 s without a single message on any topic, right at a SIGSTOP).  FASTDDS_BUILTIN_TRANSPORTS
+# (1.0-1.2 s without a single message on any topic, right at a SIGSTOP).  FASTDDS_BUILTIN_TRANSPORTS
 # =UDPv4 does not do it: with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST rmw_fastrtps registers the shared-memory
 # transport anyway (test_stack checks that no node maps a shared-memory port).  A user's profile wins.
 FASTDDS_PROFILE = str(Path(__file__).resolve().parent / 'fastdds_loopback.xml')

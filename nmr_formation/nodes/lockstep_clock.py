@@ -8,8 +8,8 @@ The acknowledgements are read raw: only their header stamp is decoded (`lockstep
 With `recorder_lag` > 0 the clock also holds t_{k+1} while the recorder's last report on
 /formation/recorded (nodes/recorder.py, every 20 samples) is more than `recorder_lag` samples behind, and
 reports `done` only once it is within 20 samples of the end: the recorder is off the critical path, but a
-fleet faster than its recorder would otherwise overflow the recorder's queues (seen: 136 samples of every
-topic missing from a 20-robot recording at load average 35).
+fleet faster than its recorder would otherwise overflow the recorder's queues (without the lag bound a
+20-robot recording at load average 35 lacks 136 samples of every topic).
 
 Reports on /formation/lockstep (std_msgs/String, JSON; not recorded): `running` every 100 samples,
 `done` (with the wall time from the start and the real-time factor), and `stalled` when no sample has
