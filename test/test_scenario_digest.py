@@ -1,0 +1,126 @@
+"""The digest of the effective scenario (nmr_formation/scenario/digest.py) .  No ROS."""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import yaml
+
+from nmr_formation.scenario import load_scenario, parse_scenario
+from nmr_formation.scenario.digest import canonical, differing, effective, mismatch_line, scenario_digest
+
+ROOT = Path(__file__).resolve().parents[1]
+V_FORMATION = ROOT / 'config' / 'v_formation.yaml'
+HOSTS = {'base': ['leader'], 'branch1': ['f1', 'f3'], 'branch2': ['f2', 'f4'], 'station': ['recorder']}
+
+
+def digest_of(path, compose='node', **overrides):
+    return scenario_digest(load_scenario(path).with_overrides(**overrides), compose)
+
+
+def write(tmp_path, name, raw=None, text=None) -> Path:
+    path = tmp_path / name
+    path.write_text(text if text is not None else yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def v_raw() -> dict:
+    return yaml.safe_load(V_FORMATION.read_text())
+
+
+def test_same_file_loaded_twice_gives_the_same_digest():
+    a, b = digest_of(V_FORMATION), digest_of(V_FORMATION)
+    assert a == b and len(a['sha256']) == 64 and differing(a, b) == []
+    assert {'controller', 'limits', 'duration', 'feedback', 'robots', 'simulation', 'hosts', 'compose'} <= set(a['sections'])
+
+
+def test_spelling_does_not_count(tmp_path):
+    """Key order, comments, flow or block style, 30 vs 30.0, a default written out: the same experiment."""
+    raw = v_raw()
+    reordered = dict(reversed(list(raw.items())))
+    reordered['controller'] = dict(reversed(list(raw['controller'].items())))
+    commented = '# a comment\n' + V_FORMATION.read_text().replace('\n', '   # here too\n', 3)
+    spelled = v_raw()
+    assert float(raw['duration']).is_integer()
+    spelled['duration'] = float(raw['duration']) if isinstance(raw['duration'], int) else int(raw['duration'])
+    spelled.setdefault('noise', {})['seed'] = 1                  # the default, written out
+    want = digest_of(V_FORMATION)
+    for name, kwargs in [('reordered.yaml', {'raw': reordered}), ('commented.yaml', {'text': commented}),
+                         ('spelled.yaml', {'raw': spelled}), ('flow.yaml', {'text': yaml.safe_dump(raw, default_flow_style=True)})]:
+        got = digest_of(write(tmp_path, name, **kwargs))
+        assert got == want, (name, differing(want, got))
+
+
+@pytest.mark.parametrize('change, section', [
+    (lambda raw: raw['controller'].update(reaching_gain=raw['controller'].get('reaching_gain', 20.0) + 1.0),
+     'controller'),
+    (lambda raw: raw.update(limits={**(raw.get('limits') or {}), 'v_max': 1.25}), 'limits'),
+    (lambda raw: raw['followers'][0].update(separation=1.5), 'robots'),
+    (lambda raw: raw.update(hosts={'base': ['leader', 'f1', 'f2', 'f3', 'f4', 'recorder']}), 'hosts'),
+    (lambda raw: raw.setdefault('simulation', {}).update(publish_rate=200.0), 'simulation'),
+])
+def test_a_changed_value_is_named_by_its_section(tmp_path, change, section):
+    raw = v_raw()
+    change(raw)
+    a, b = digest_of(V_FORMATION), digest_of(write(tmp_path, 'changed.yaml', raw))
+    assert a['sha256'] != b['sha256']
+    assert differing(a, b) == [section]
+
+
+def test_run_options_count():
+    base = digest_of(V_FORMATION)
+    scn = load_scenario(V_FORMATION)
+    other = 'output' if scn.feedback == 'state' else 'state'
+    assert differing(base, digest_of(V_FORMATION, duration=scn.duration + 1.0)) == ['duration']
+    assert differing(base, digest_of(V_FORMATION, feedback=other)) == ['feedback']
+    assert differing(base, digest_of(V_FORMATION, clock='lockstep')) == ['simulation']
+    assert differing(base, digest_of(V_FORMATION, compose='robot')) == ['compose']
+    assert differing(base, digest_of(V_FORMATION, duration=scn.duration + 1.0, compose='robot')) == ['compose', 'duration']
+    # the override that restates the file's value changes nothing
+    assert digest_of(V_FORMATION, duration=scn.duration, feedback=scn.feedback) == base
+
+
+def test_path_and_fleet_spelling_do_not_count(tmp_path):
+    """The same file at another path, and followers generated from `fleet:` vs written out, agree."""
+    copy = write(tmp_path, 'copy.yaml', text=V_FORMATION.read_text())
+    assert digest_of(copy) == digest_of(V_FORMATION)
+    fleet = load_scenario(ROOT / 'config' / 'tree_fleet.yaml')
+    assert fleet.fleet is not None
+    raw = dict(fleet.raw)
+    raw.pop('fleet')
+    raw['followers'] = [{'name': r.name, 'parent': r.parent, 'separation': r.geometry.separation,
+                         'bearing': math.degrees(r.geometry.bearing), 'pose': [r.pose[0], r.pose[1], math.degrees(r.pose[2])]}
+                        for r in fleet.followers]
+    written = parse_scenario(raw, 'written.yaml')
+    # degrees -> radians -> degrees moves the last bit of some angles: compared to 12 digits, they agree
+    assert differing(scenario_digest(fleet), scenario_digest(written)) == []
+    moved = dict(raw, followers=[dict(raw['followers'][0], separation=raw['followers'][0]['separation'] * (1 + 1e-9)),
+                                 *raw['followers'][1:]])
+    assert differing(scenario_digest(fleet), scenario_digest(parse_scenario(moved, 'moved.yaml'))) == ['robots']
+
+
+def test_canonical_forms():
+    assert canonical(30.0) == 30 and canonical(-0.0) == 0 and canonical(0.5) == 0.5
+    assert canonical(0.1 + 0.2) == 0.3 and canonical(1 / 3) == 0.333333333333
+    assert canonical(math.inf) == 'inf' and canonical(-math.inf) == '-inf'
+    assert canonical((1, 2.0)) == [1, 2]
+    import numpy as np
+    assert canonical(np.float64(2.5)) == 2.5 and canonical(np.array([1.0, 2.5])) == [1, 2.5]
+    with pytest.raises(TypeError):
+        canonical(object())
+    json.dumps(effective(load_scenario(V_FORMATION)), allow_nan=False)      # plain JSON all through
+
+
+def test_mismatch_lines():
+    assert mismatch_line({'h2': ['controller', 'duration']}, 'h0') == (
+        'host h2 runs a different scenario than the coordinator h0: controller, duration differ (compare the '
+        'files and the run options on both hosts)')
+    assert 'limits differs' in mismatch_line({'h2': ['limits']}, 'h0')
+    two = mismatch_line({'h3': ['limits'], 'h1': ['duration', 'feedback']}, 'h0')
+    assert two.startswith('hosts h1, h3 run a different scenario than the coordinator h0: h1: duration, feedback '
+                          'differ; h3: limits differs'), two
+    assert mismatch_line({'h0': ['noise']}, 'h0', here='h2').startswith(
+        'this host h2 runs a different scenario than the coordinator h0: noise differs')
+    assert differing({'sha256': 'a', 'sections': {}}, {'sha256': 'b', 'sections': {}})     # never an empty "differ"
