@@ -33,6 +33,7 @@ T_LOG = 'rcl_interfaces/msg/Log'
 ORCHESTRATOR = '/orchestrator'                  # FQN of the orchestrator's own node (publishes the start)
 START_TOPIC = '/formation/start'                # Header: stamp = the start instant, frame_id = the run id
 SCENARIO_TOPIC = '/formation/scenario'          # String: JSON of the scenario, feedback, clock, run id
+HOSTS_TOPIC = '/formation/hosts'                # across hosts: String JSON, each orchestrator's host and scenario digest
 DIAGNOSTICS_TOPIC = '/diagnostics'              # every node's health and counters
 CLOCK_TOPIC = '/clock'                          # lockstep: simulation time; replay --clock
 STATUS_TOPIC = '/formation/lockstep'            # the clock's progress / done / stalled reports (String JSON)
@@ -46,7 +47,7 @@ PARAMETER_EVENTS = '/parameter_events'          # rclpy publishes every accepted
 ROSOUT = '/rosout'
 WORLD_FRAME = 'world'                           # frame id of every drawn pose
 
-GLOBAL_TOPICS = {START_TOPIC: T_HEADER, SCENARIO_TOPIC: T_STRING, DIAGNOSTICS_TOPIC: T_DIAG,
+GLOBAL_TOPICS = {START_TOPIC: T_HEADER, SCENARIO_TOPIC: T_STRING, HOSTS_TOPIC: T_STRING, DIAGNOSTICS_TOPIC: T_DIAG,
                  CLOCK_TOPIC: T_CLOCK, STATUS_TOPIC: T_STRING, SNAPSHOT_TOPIC: T_STRING,
                  RECORDED_TOPIC: T_HEADER, MARKERS_TOPIC: T_MARKERS, FRAMES_TOPIC: T_TRANSFORM,
                  PARAMETER_EVENTS: T_PARAMETER_EVENT, ROSOUT: T_LOG}
@@ -90,6 +91,12 @@ def node_fqn(namespace: str, name: str) -> str:
     return namespace.rstrip('/') + '/' + name
 
 
+def orchestrator_fqn(host: str | None = None, coordinator: bool = True) -> str:
+    """The FQN of a host's orchestrator node: the coordinator's (or a one-host run's) is ORCHESTRATOR, another
+    host's ORCHESTRATOR_<host> (docs/deployment.md)."""
+    return ORCHESTRATOR if coordinator or host is None else f'{ORCHESTRATOR}_{host}'
+
+
 def endpoint_fqn(info) -> str:
     """The FQN of the node of an endpoint (rclpy's TopicEndpointInfo)."""
     return node_fqn(info.node_namespace, info.node_name)
@@ -123,7 +130,7 @@ QOS = {
     'COMMAND_QOS': Qos(10),                     # (the same)
     'PUBLISHER_QOS': Qos(PUBLISHER_DEPTH),      # their publishers: the same with a deeper history
     'DIAGNOSTICS_QOS': Qos(PUBLISHER_DEPTH),    # /diagnostics, both ends
-    'LATCHED_QOS': Qos(1, durability='transient_local'),    # /formation/start and /formation/scenario
+    'LATCHED_QOS': Qos(1, durability='transient_local'),    # /formation/start, /formation/scenario, /formation/hosts
     'STATUS_QOS': Qos(10, durability='transient_local'),    # /formation/lockstep
     'CLOCK_QOS': Qos(10),                       # /clock
     'SNAPSHOT_QOS': Qos(10),                    # /formation/lockstep/snapshot, the nodes' publishers

@@ -14,13 +14,14 @@ import sys
 import time
 from pathlib import Path
 
-from .interfaces import (DIAGNOSTICS_TOPIC, ORCHESTRATOR, SCENARIO_TOPIC, SNAPSHOT_TOPIC, START_LEAD, START_TOPIC,
-                         UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, endpoint_fqn, node_fqn)
+from .interfaces import (DIAGNOSTICS_TOPIC, HOSTS_TOPIC, ORCHESTRATOR, SCENARIO_TOPIC, SNAPSHOT_TOPIC, START_LEAD,
+                         START_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, endpoint_fqn, node_fqn, orchestrator_fqn)
 from .launch_plan import NodeSpec, bag_path, expected_pairs, plan, processes
 from .lockstep_watch import RESUMABLE, LockstepWatch
 from .network import Transport, check_domain_id, child_env, pick_domain_id
 from .processes import SHUTDOWN_TIMEOUT, Child, StackError, stop_processes
 from .scenario import Scenario
+from .scenario.digest import differing, mismatch_line, scenario_digest
 
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
 MAX_RESPAWNS = 3
@@ -62,6 +63,12 @@ class Stack:
                         for s in self.specs} if host is not None else {}
         self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
         self.hosts_lost: dict[str, float] = {}    # host -> scenario time its nodes left the graph
+        # across hosts: this host's digest of the effective scenario, published on HOSTS_TOPIC, and the other
+        # hosts' as received (host -> their message); compared before the start (`digest_mismatch`)
+        self.digest = scenario_digest(scenario, compose) if host is not None else None
+        self.host_digests: dict[str, dict] = {}
+        self._coordinator_seen = False
+        self._coordinator_checked = 0.0
         self.env = child_env(self.domain_id, transport=self.transport)
         # the recorder finds its topics in the graph: a super client of a discovery server (network.py)
         self.recorder_env = child_env(self.domain_id, transport=self.transport, super_client=True)
@@ -76,6 +83,11 @@ class Stack:
             self.children.append(Child(live_view_spec(scenario, foxglove), self.out_dir / 'logs' / 'live_view.log'))
         self.bag = (bag_path(scenario, self.out_dir) if scenario.recording.enabled and self.coordinator
                     else None)
+        if self.bag is not None and host is not None:      # the bag holds every host's digest before the start
+            from .launch_plan import Pair
+            recorder = next(s.fqn for s in self.specs if s.executable == 'recorder')
+            self.pairs += [Pair(HOSTS_TOPIC, orchestrator_fqn(h, h == scenario.coordinator), recorder)
+                           for h in scenario.hosts]
         self.run_id = (f'{Path(scenario.path).stem}-{scenario.feedback}-{time.strftime("%Y%m%d-%H%M%S")}'
                        f'-{os.getpid()}-{secrets.token_hex(2)}')
         self.start_ns = None
@@ -203,8 +215,8 @@ class Stack:
         from rclpy.signals import SignalHandlerOptions
         from std_msgs.msg import Header, String
         self.transport.apply(os.environ, super_client=True)
-        if not self.coordinator:
-            node_name = f'{node_name}_{self.host}'       # the start comes from the coordinator's /orchestrator
+        if not self.coordinator:                         # the start comes from the coordinator's /orchestrator
+            node_name = orchestrator_fqn(self.host, False).lstrip('/')
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(node_name, context=self.context)
@@ -218,6 +230,11 @@ class Stack:
             def on_start(msg):
                 self.start_msg = self.start_msg or msg
             self.node.create_subscription(Header, START_TOPIC, on_start, latched)
+        if self.host is not None:
+            self._hosts_pub = self.node.create_publisher(String, HOSTS_TOPIC, latched)
+            self._hosts_pub.publish(String(data=json.dumps({'host': self.host, 'coordinator': self.coordinator,
+                                                            'scenario': str(self.scenario.path), **self.digest})))
+            self.node.create_subscription(String, HOSTS_TOPIC, self._on_host_digest, latched)
         from diagnostic_msgs.msg import DiagnosticArray
 
         self.unmatched = {}               # node FQN -> its last `unmatched_inputs` (nodes.common.ShellNode)
@@ -235,7 +252,60 @@ class Stack:
             self.lockstep = LockstepWatch(self)
         from .guard_watch import GuardWatch
         self.guards = GuardWatch(self, planned=[s.fqn for s in self.specs]
-                                 + [f'{ORCHESTRATOR}_{h}' for h in (self.scenario.hosts or {})])
+                                 + [orchestrator_fqn(h, False) for h in (self.scenario.hosts or {})])
+
+    def _on_host_digest(self, msg) -> None:
+        """Another host's /formation/hosts message: kept by host name; anything else is ignored (a message
+        that is not such JSON, this host's own, a host the scenario does not have)."""
+        try:
+            info = json.loads(msg.data)
+            host = info['host']
+            ok = isinstance(info['sha256'], str) and isinstance(info['sections'], dict)
+        except (ValueError, TypeError, KeyError):
+            return
+        if ok and host != self.host and host in (self.scenario.hosts or {}):
+            self.host_digests[host] = info
+
+    def digest_hosts(self) -> list[str]:
+        """The hosts whose digest this one compares with its own before the start: every other host on the
+        coordinator, the coordinator on the others; [] on one host."""
+        if self.host is None:
+            return []
+        if self.coordinator:
+            return [h for h in self.scenario.hosts if h != self.host]
+        return [self.scenario.coordinator]
+
+    def digests_missing(self) -> list[str]:
+        return [h for h in self.digest_hosts() if h not in self.host_digests]
+
+    def digest_mismatch(self) -> str | None:
+        """One line naming the hosts (of those heard from) whose effective scenario differs from this host's,
+        and the sections that differ (scenario.digest); None when all agree."""
+        differ = {h: differing(self.digest, self.host_digests[h]) for h in self.digest_hosts()
+                  if h in self.host_digests}
+        differ = {h: names for h, names in differ.items() if names}
+        return mismatch_line(differ, self.scenario.coordinator, self.host) if differ else None
+
+    def coordinator_gone(self) -> bool:
+        """Another host: the coordinator's orchestrator was in the graph (its HOSTS_TOPIC writer) and has left
+        it (it refused to start, or failed); looked at every 0.5 s at most."""
+        if self.host is None or self.coordinator or self.node is None:
+            return False
+        now = time.monotonic()
+        if now - self._coordinator_checked < 0.5:
+            return False
+        self._coordinator_checked = now
+        here = any(endpoint_fqn(e) == ORCHESTRATOR for e in self.node.get_publishers_info_by_topic(HOSTS_TOPIC))
+        self._coordinator_seen = self._coordinator_seen or here
+        return self._coordinator_seen and not here
+
+    def _check_hosts_before_start(self) -> None:
+        if self.coordinator_gone():
+            raise StackError(f'the coordinator (host {self.scenario.coordinator}) left before the start (its '
+                             'output says why)')
+        mismatch = self.digest_mismatch()
+        if mismatch and not self.digests_missing():
+            raise StackError(mismatch)
 
     def ros_close(self) -> None:
         import rclpy
@@ -288,12 +358,16 @@ class Stack:
                 raise StackError(self.failures[-1])
             if should_stop():
                 raise StackError('stopped before the graph was ready')
+            self._check_hosts_before_start()
             missing_nodes, missing = self.graph_status()
             unconnected = self.unconnected()
-            if not missing_nodes and not missing and not unconnected:
+            if not missing_nodes and not missing and not unconnected and not self.digests_missing():
                 return time.monotonic() - t0
             poll(0.05)
         what = []
+        mismatch = self.digest_mismatch()
+        if mismatch:
+            what.append(mismatch)
         silent = [n for n in unconnected if n not in self.unmatched]
         waiting = [f'{n} ({self.unmatched_topics.get(n) or self.unmatched[n]})'
                    for n in unconnected if n in self.unmatched]
@@ -302,6 +376,7 @@ class Stack:
         if silent:
             what.append(f'nodes that never reported on /diagnostics: {", ".join(silent)}')
         absent = self.hosts_absent(missing_nodes)
+        absent += [h for h in self.digests_missing() if h not in absent]     # its orchestrator never spoke
         if absent:
             what.append(f'hosts that never joined: {", ".join(absent)} (is `nmr-formation run --host NAME` running '
                         'there, on the same domain and discovery?)')
@@ -349,6 +424,7 @@ class Stack:
                 raise StackError(self.failures[-1])
             if should_stop():
                 raise StackError('stopped before the start')
+            self._check_hosts_before_start()
             if time.monotonic() - t0 > timeout:
                 raise StackError(f'no /formation/start from the coordinator (host {self.scenario.coordinator}) '
                                  f'within {timeout:g} s of the graph being ready')

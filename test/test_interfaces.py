@@ -51,6 +51,11 @@ def test_the_other_modules_use_these_definitions():
     assert launch_plan.DIAGNOSTICS is health.DIAGNOSTICS_TOPIC is interfaces.DIAGNOSTICS_TOPIC == '/diagnostics'
     assert common.UNMATCHED_KEY is interfaces.UNMATCHED_KEY
     assert view.MARKERS_TOPIC is interfaces.MARKERS_TOPIC and recorder.RECORDED_TOPIC is interfaces.RECORDED_TOPIC
+    from nmr_formation import stack
+    assert stack.HOSTS_TOPIC is interfaces.HOSTS_TOPIC == '/formation/hosts'
+    assert interfaces.GLOBAL_TOPICS[interfaces.HOSTS_TOPIC] == interfaces.T_STRING
+    assert interfaces.orchestrator_fqn('station', True) == interfaces.orchestrator_fqn() == interfaces.ORCHESTRATOR
+    assert interfaces.orchestrator_fqn('branch1', False) == '/orchestrator_branch1'
 
 
 def test_every_robot_topic_has_a_message_type():
