@@ -25,6 +25,7 @@ from .scenario.digest import differing, mismatch_line, scenario_digest
 
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
 MAX_RESPAWNS = 3
+COORDINATOR_GRACE = 5.0       # s after the coordinator's digest came within which the graph shows its node
 
 
 def live_view_spec(scenario: Scenario, port: int) -> NodeSpec:
@@ -67,7 +68,8 @@ class Stack:
         # hosts' as received (host -> their message); compared before the start (`digest_mismatch`)
         self.digest = scenario_digest(scenario, compose) if host is not None else None
         self.host_digests: dict[str, dict] = {}
-        self._coordinator_seen = False
+        self._coordinator_seen = False         # another host: the coordinator's orchestrator was in the graph
+        self._coordinator_heard = None         # ... monotonic time its digest came
         self._coordinator_checked = 0.0
         self.env = child_env(self.domain_id, transport=self.transport)
         # the recorder finds its topics in the graph: a super client of a discovery server (network.py)
@@ -287,8 +289,10 @@ class Stack:
         return mismatch_line(differ, self.scenario.coordinator, self.host) if differ else None
 
     def coordinator_gone(self) -> bool:
-        """Another host: the coordinator's orchestrator was in the graph (its HOSTS_TOPIC writer) and has left
-        it (it refused to start, or failed); looked at every 0.5 s at most."""
+        """Another host: the coordinator's orchestrator (its HOSTS_TOPIC writer) has left the graph (it refused
+        to start, or failed) after it was in it, or after its digest came; looked at every 0.5 s at most.  The
+        graph learns of a node apart from its data (rmw's discovery info): a digest received counts only once
+        the graph had COORDINATOR_GRACE s to show its writer."""
         if self.host is None or self.coordinator or self.node is None:
             return False
         now = time.monotonic()
@@ -296,8 +300,11 @@ class Stack:
             return False
         self._coordinator_checked = now
         here = any(endpoint_fqn(e) == ORCHESTRATOR for e in self.node.get_publishers_info_by_topic(HOSTS_TOPIC))
+        if self.scenario.coordinator in self.host_digests and self._coordinator_heard is None:
+            self._coordinator_heard = now
         self._coordinator_seen = self._coordinator_seen or here
-        return self._coordinator_seen and not here
+        heard_long_ago = self._coordinator_heard is not None and now - self._coordinator_heard > COORDINATOR_GRACE
+        return not here and (self._coordinator_seen or heard_long_ago)
 
     def _check_hosts_before_start(self) -> None:
         if self.coordinator_gone():

@@ -97,12 +97,14 @@ def netns_reason() -> str | None:
     return None
 
 
-def start_hosts(fleet: Fleet, scenario: Path, out: Path, extra=(), server_on: str | None = None) -> dict:
+def start_hosts(fleet: Fleet, scenario, out: Path, extra=(), server_on: str | None = None) -> dict:
+    """`run --host H` in each host's namespace; `scenario` is the file of every host, or {host: its file}."""
     domain = str(pick_domain_id())
     procs = {}
     env = dict(os.environ, PYTHONUNBUFFERED='1')
     for h in fleet.hosts:
-        args = ['ip', 'netns', 'exec', fleet.ns[h], sys.executable, '-m', 'nmr_formation.cli', 'run', str(scenario),
+        path = scenario[h] if isinstance(scenario, dict) else scenario
+        args = ['ip', 'netns', 'exec', fleet.ns[h], sys.executable, '-m', 'nmr_formation.cli', 'run', str(path),
                 '--host', h, '--out', str(out / h), '--domain-id', domain, '--no-progress', *extra]
         if server_on == h:
             args.append('--start-discovery-server')

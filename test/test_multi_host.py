@@ -210,3 +210,131 @@ def test_host_lost_other_branch_keeps_formation(fleet, tmp_path):
     summary = summary_from_bag(run['bag'])
     for name in ('f2', 'f4'):
         assert summary['followers'][name]['final_error_m'] < 0.01, summary['followers'][name]
+
+
+# -- one scenario across hosts: the digests are compared before the start ------------------------------------------
+
+def _leftover(env_entries, in_cmd) -> list[str]:
+    """Processes (other than this one) with one of `env_entries` ('NAME=value') in their environment, or one
+    of the strings `in_cmd` in their command line."""
+    import os
+    found = []
+    for pid in filter(str.isdigit, os.listdir('/proc')):
+        if int(pid) == os.getpid():
+            continue
+        try:
+            cmd = Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace')
+            env = Path(f'/proc/{pid}/environ').read_bytes().decode(errors='replace').split('\0')
+        except OSError:
+            continue
+        if any(e in env for e in env_entries) or any(c in cmd for c in in_cmd):
+            found.append(f'{pid}: {cmd[:200]}')
+    return found
+
+
+def _no_start_recorded(run_json: dict) -> None:
+    """The coordinator's run never published the start: none in run.json, none in the bag (if one was written)."""
+    from nmr_formation.bag_read import BagError, bag_info
+    from nmr_formation.interfaces import START_TOPIC
+    assert run_json['start_ns'] is None and not run_json['ok'], run_json
+    try:
+        info = bag_info(run_json['bag'])
+    except BagError:
+        return                              # the recorder wrote nothing readable: nothing was started either
+    assert (info.get(START_TOPIC) or {}).get('count', 0) == 0, info
+
+
+def test_host_with_another_gain_is_refused_before_the_start(fleet, tmp_path):
+    """branch2 runs a copy of the file with one gain changed: the coordinator refuses to start, in one line naming
+    branch2 and the controller section, and exits 1 like any other ready failure; branch2 says the same of
+    itself; base and branch1 stop when the coordinator's orchestrator leaves.  No start is published, nothing
+    moves, and no process is left in any host."""
+    scenario = _scenario(tmp_path, 10.0)
+    raw = yaml.safe_load(scenario.read_text())
+    raw['controller']['switching_gain'] = raw['controller']['switching_gain'] * 2
+    changed = tmp_path / 'v_formation_hosts_branch2.yaml'
+    changed.write_text(yaml.safe_dump(raw, sort_keys=False))
+    out = tmp_path / 'out'
+    out.mkdir()
+    files = {h: changed if h == 'branch2' else scenario for h in fleet.hosts}
+    procs = start_hosts(fleet, files, out, ('--ready-timeout', '60'))
+    codes = wait(procs, 150)
+    logs = {h: text(out, h) for h in fleet.hosts}
+    assert codes == {h: 1 for h in fleet.hosts}, (codes, logs)
+    line = ('error: host branch2 runs a different scenario than the coordinator station: controller differs '
+            '(compare the files and the run options on both hosts)')
+    assert line in logs['station'].splitlines(), logs['station']
+    assert 'ready:' not in logs['station']
+    assert ('error: this host branch2 runs a different scenario than the coordinator station: controller differs'
+            in logs['branch2']), logs['branch2']
+    for h in ('base', 'branch1'):
+        assert 'the coordinator (host station) left before the start' in logs[h], logs[h]
+    for h in fleet.hosts:
+        assert 'start of run' not in logs[h], logs[h]
+    run = json.loads((out / 'station' / 'run.json').read_text())
+    assert line.removeprefix('error: ') in run['failures'], run['failures']
+    assert run['host_digests']['branch2'] != run['scenario_digest']['sha256'], run
+    assert run['host_digests']['base'] == run['scenario_digest']['sha256'], run
+    _no_start_recorded(run)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(ip('netns', 'pids', ns, check=False).stdout.split()
+                                             for ns in fleet.ns.values()):
+        time.sleep(0.2)
+    assert {h: ip('netns', 'pids', ns, check=False).stdout.split() for h, ns in fleet.ns.items()} == {
+        h: [] for h in fleet.hosts}
+
+
+def _free_udp_port() -> int:
+    import socket
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def test_host_with_another_duration_is_refused_on_one_machine(tmp_path):
+    """Without namespaces: two hosts as two `run --host` on this machine, found through a discovery server on
+    127.0.0.1 (unicast on this machine only).  The leader and the recorder on `station`, f1 on `far`, which
+    runs with `--duration` changed: both refuse before the start and name the duration, within seconds (the
+    digests are compared as they come, before the graph is ready); no process is left."""
+    import subprocess
+    import sys
+    from nmr_formation.network import pick_domain_id
+    try:
+        server_command('127.0.0.1:11811')
+    except NetworkError as err:
+        pytest.skip(str(err))
+    raw = v_raw(duration=10.0, feedback='state', hosts={'station': ['leader', 'recorder'], 'far': ['f1']})
+    raw['followers'] = [f for f in raw['followers'] if f['name'] == 'f1']
+    scenario = tmp_path / 'two_hosts.yaml'
+    scenario.write_text(yaml.safe_dump(raw, sort_keys=False))
+    domain, port = str(pick_domain_id()), _free_udp_port()
+    server = f'127.0.0.1:{port}'
+    out = tmp_path / 'out'
+    out.mkdir()
+    procs = {}
+    for host, extra in (('station', ['--start-discovery-server']), ('far', ['--duration', '12'])):
+        args = [sys.executable, '-m', 'nmr_formation.cli', 'run', str(scenario), '--host', host, '--out',
+                str(out / host), '--domain-id', domain, '--no-progress', '--ready-timeout', '60',
+                '--discovery-server', server, *extra]
+        log = open(out / f'{host}.out', 'w')
+        procs[host] = (subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=str(ROOT),
+                                        env=dict(__import__('os').environ, PYTHONUNBUFFERED='1')), log)
+    try:
+        codes = wait(procs, 120)
+    finally:
+        for p, _ in procs.values():
+            if p.poll() is None:
+                p.kill()
+    logs = {h: text(out, h) for h in procs}
+    assert codes == {'station': 1, 'far': 1}, (codes, logs)
+    assert ('error: host far runs a different scenario than the coordinator station: duration differs (compare '
+            'the files and the run options on both hosts)') in logs['station'].splitlines(), logs['station']
+    assert 'error: this host far runs a different scenario than the coordinator station: duration differs' in logs['far']
+    run = json.loads((out / 'station' / 'run.json').read_text())
+    _no_start_recorded(run)
+    assert 'start of run' not in logs['far']
+    deadline = time.monotonic() + 15
+    marks = ([f'ROS_DOMAIN_ID={domain}', f'ROS_DISCOVERY_SERVER={server}'], [str(out), f' -p {port}'])
+    while time.monotonic() < deadline and _leftover(*marks):
+        time.sleep(0.2)
+    assert not _leftover(*marks)
