@@ -86,6 +86,10 @@ def cmd_check(args) -> int:
         print('\n'.join(graph_lines(scn)))
     else:
         print(f'{args.scenario}: ok ({scn.task}, 1 robot: {scn.leader.name})')
+    if scn.hosts:
+        from .scenario.digest import scenario_digest
+        digest = scenario_digest(scn, args.compose or 'node')['sha256']
+        print(f'scenario digest {digest[:12]} with these options (`run --host` compares it across the hosts)')
     warn_infeasible(scn)
     return 0
 

@@ -185,3 +185,15 @@ def test_one_host_run_has_no_digest(tmp_path):
     stack = Stack(load_scenario(V_FORMATION), tmp_path / 'one')
     assert stack.digest is None and stack.digest_hosts() == [] and stack.digest_mismatch() is None
     assert not [p for p in stack.pairs if p.topic == '/formation/hosts']
+
+
+def test_check_prints_the_digest_of_a_hosts_scenario(tmp_path, capsys):
+    """`check` of a file with hosts: shows the digest `run --host` compares, with the options given."""
+    from nmr_formation.cli import main
+    scn = hosts_scenario(tmp_path)
+    assert main(['check', scn.path]) == 0
+    assert f'scenario digest {scenario_digest(scn)["sha256"][:12]} with these options' in capsys.readouterr().out
+    assert main(['check', scn.path, '--duration', '7']) == 0
+    assert f'digest {scenario_digest(scn.with_overrides(duration=7.0))["sha256"][:12]} ' in capsys.readouterr().out
+    assert main(['check', str(V_FORMATION)]) == 0
+    assert 'scenario digest' not in capsys.readouterr().out     # one host: nothing to compare
