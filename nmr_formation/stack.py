@@ -26,6 +26,8 @@ from .scenario.digest import differing, mismatch_line, scenario_digest
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
 MAX_RESPAWNS = 3
 COORDINATOR_GRACE = 5.0       # s after the coordinator's digest came within which the graph shows its node
+MISMATCH_LINGER = 2.0         # s another host stays after the coordinator's digest came before it refuses: the
+                              # coordinator then has its digest too and names it (no "never joined" instead)
 
 
 def live_view_spec(scenario: Scenario, port: int) -> NodeSpec:
@@ -267,6 +269,8 @@ class Stack:
             return
         if ok and host != self.host and host in (self.scenario.hosts or {}):
             self.host_digests[host] = info
+            if host == self.scenario.coordinator and self._coordinator_heard is None:
+                self._coordinator_heard = time.monotonic()
 
     def digest_hosts(self) -> list[str]:
         """The hosts whose digest this one compares with its own before the start: every other host on the
@@ -300,8 +304,6 @@ class Stack:
             return False
         self._coordinator_checked = now
         here = any(endpoint_fqn(e) == ORCHESTRATOR for e in self.node.get_publishers_info_by_topic(HOSTS_TOPIC))
-        if self.scenario.coordinator in self.host_digests and self._coordinator_heard is None:
-            self._coordinator_heard = now
         self._coordinator_seen = self._coordinator_seen or here
         heard_long_ago = self._coordinator_heard is not None and now - self._coordinator_heard > COORDINATOR_GRACE
         return not here and (self._coordinator_seen or heard_long_ago)
@@ -311,7 +313,8 @@ class Stack:
             raise StackError(f'the coordinator (host {self.scenario.coordinator}) left before the start (its '
                              'output says why)')
         mismatch = self.digest_mismatch()
-        if mismatch and not self.digests_missing():
+        if mismatch and not self.digests_missing() and (
+                self.coordinator or time.monotonic() - self._coordinator_heard >= MISMATCH_LINGER):
             raise StackError(mismatch)
 
     def ros_close(self) -> None:

@@ -178,6 +178,13 @@ def test_stack_on_another_host_compares_with_the_coordinator_only(tmp_path):
     assert stack.digest_mismatch().startswith('this host branch1 runs a different scenario than the coordinator '
                                               'station: compose differs')
     assert not [p for p in stack.pairs if p.topic == '/formation/hosts']   # only the coordinator records
+    # it refuses MISMATCH_LINGER s after the coordinator's digest came: time for its own to reach the coordinator
+    from nmr_formation.processes import StackError
+    from nmr_formation.stack import MISMATCH_LINGER
+    stack._check_hosts_before_start()
+    stack._coordinator_heard -= MISMATCH_LINGER
+    with pytest.raises(StackError, match='this host branch1 runs a different scenario'):
+        stack._check_hosts_before_start()
 
 
 def test_one_host_run_has_no_digest(tmp_path):
