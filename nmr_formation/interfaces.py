@@ -131,6 +131,9 @@ QOS = {
     'PUBLISHER_QOS': Qos(PUBLISHER_DEPTH),      # their publishers: the same with a deeper history
     'DIAGNOSTICS_QOS': Qos(PUBLISHER_DEPTH),    # /diagnostics, both ends
     'LATCHED_QOS': Qos(1, durability='transient_local'),    # /formation/start, /formation/scenario, /formation/hosts
+    # the orchestrators' reader of /formation/hosts: one sample from each host's writer; with depth 1 a sample
+    # that came before the reader was taken would replace the one before it (one instance: a keyless topic)
+    'HOSTS_READER_QOS': Qos(100, durability='transient_local'),
     'STATUS_QOS': Qos(10, durability='transient_local'),    # /formation/lockstep
     'CLOCK_QOS': Qos(10),                       # /clock
     'SNAPSHOT_QOS': Qos(10),                    # /formation/lockstep/snapshot, the nodes' publishers

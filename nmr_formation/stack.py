@@ -238,7 +238,8 @@ class Stack:
             self._hosts_pub = self.node.create_publisher(String, HOSTS_TOPIC, latched)
             self._hosts_pub.publish(String(data=json.dumps({'host': self.host, 'coordinator': self.coordinator,
                                                             'scenario': str(self.scenario.path), **self.digest})))
-            self.node.create_subscription(String, HOSTS_TOPIC, self._on_host_digest, latched)
+            from .interfaces import HOSTS_READER_QOS
+            self.node.create_subscription(String, HOSTS_TOPIC, self._on_host_digest, HOSTS_READER_QOS)
         from diagnostic_msgs.msg import DiagnosticArray
 
         self.unmatched = {}               # node FQN -> its last `unmatched_inputs` (nodes.common.ShellNode)
@@ -309,10 +310,10 @@ class Stack:
         return not here and (self._coordinator_seen or heard_long_ago)
 
     def _check_hosts_before_start(self) -> None:
-        if self.coordinator_gone():
-            raise StackError(f'the coordinator (host {self.scenario.coordinator}) left before the start (its '
-                             'output says why)')
         mismatch = self.digest_mismatch()
+        if self.coordinator_gone():              # it refused to start: over a mismatch, this host's says which
+            raise StackError(mismatch or f'the coordinator (host {self.scenario.coordinator}) left before the start '
+                             '(its output says why)')
         if mismatch and not self.digests_missing() and (
                 self.coordinator or time.monotonic() - self._coordinator_heard >= MISMATCH_LINGER):
             raise StackError(mismatch)
