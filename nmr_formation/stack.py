@@ -1,8 +1,9 @@
 """The processes of one scenario and the orchestrator's own rclpy node: `Stack`.
 
 `Stack` starts the children of `launch_plan.plan` (processes.Child), waits until the ROS graph shows every
-node and every expected publisher/subscriber pair and every node reports its subscriptions matched
-(`wait_ready`), publishes /formation/scenario and /formation/start (`start`: the start protocol of
+node and every expected publisher/subscriber pair and every node reports its subscriptions matched, and,
+across hosts, every host's orchestrator has published the same scenario digest on /formation/hosts
+(`wait_ready`; scenario.digest), publishes /formation/scenario and /formation/start (`start`: the start protocol of
 docs/interfaces.md), watches the children (respawn, lockstep resume) and stops them in launch order.
 """
 from __future__ import annotations
