@@ -25,7 +25,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'
 
 from nmr_formation.scenario import load_scenario  # noqa: E402
 from nmr_formation.batch import simulate_batch  # noqa: E402
-from nmr_formation.sim import simulate  # noqa: E402
+from nmr_formation.sim import Diverged, simulate  # noqa: E402
 
 V = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'config', 'v_formation_paper.yaml')
 LIMITED = os.path.join(os.path.dirname(V), 'v_formation.yaml')
@@ -86,9 +86,13 @@ def main() -> int:
         print(f'[limits] |v|<=1.5, |w|<=3, anti-windup, {fb:6}: {settle_row(r.summary)}  worst '
               f'{worst(r.summary):.2f} (target <= 6.5)')
     for name, scn in (('unlimited', base), ('limited', lim)):
-        r = simulate(scn.replaced(simulation__latency=0.01))
-        print(f'[latency] {name} V formation with a 10 ms pose->command delay (simulation.latency), state '
-              f'feedback: {settle_row(r.summary)}')
+        what = f'[latency] {name} V formation with a 10 ms pose->command delay (simulation.latency), state feedback'
+        try:
+            r = simulate(scn.replaced(simulation__latency=0.01))
+        except Diverged as e:           # the paper's unlimited case does (README "Which scenario runs ...")
+            print(f'{what}: {e}')
+            continue
+        print(f'{what}: {settle_row(r.summary)}')
     t0 = time.perf_counter()
     batch = [random_scenario(seed) for seed in range(args.seed, args.seed + args.batch)]
     results = [worst(r.summary) for r in simulate_batch(batch)]       # one vectorised run (nmr_formation.batch)

@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 from nmr_formation.outdir import claim_fresh  # noqa: E402
 
 PAPER = ROOT / 'config' / 'v_formation_paper.yaml'
+FLEET_FILE = ROOT / 'config' / 'v_formation.yaml'     # its limits keep the generated fleets' loops bounded
 PING_RATE = 50.0
 
 
@@ -193,8 +194,11 @@ def equality(bag: str, scenario: Path, feedback: str, duration: float) -> float:
 
 def fleet_yaml(n: int, path: Path) -> Path:
     """A V of n robots: leader, then two branches (bearing 240 deg right-rear, 120 deg left-rear), each
-    follower 1 m behind its parent, started 0.3 m off its place; the paper's leader and gains."""
+    follower 1 m behind its parent, started 0.3 m off its place; the paper's leader and gains, the fleet
+    file's limits (without them the 20-robot chain diverges in the headless reference at 0.5 s, and `run`
+    refuses it before the start)."""
     raw = yaml.safe_load(PAPER.read_text())
+    raw['limits'] = yaml.safe_load(FLEET_FILE.read_text())['limits']
     lead = raw['leader']
     x0, y0, th = lead['pose'][0], lead['pose'][1], math.radians(lead['pose'][2])
     pos = {'leader': (x0, y0)}
