@@ -214,6 +214,9 @@ def _recorder() -> list[Param]:
         Param('topics', [], 'topics to record; empty or unset = all', type=PARAMETER_STRING_ARRAY),
         Param('exclude', DEFAULT_EXCLUDE, "regex of topics not to record (searched in the name); '' = none"),
         Param('include_hidden', False, 'also record hidden topics'),
+        Param('queue_depth', 1000, 'history depth of each subscription: the messages a topic may have waiting '
+              'while the recorder is behind (10 s at 100 Hz); more are dropped, counted and reported as lost',
+              min=1),
     ]
 
 

@@ -745,6 +745,77 @@ def test_recorder_reports_lost_messages(tmp_path):
     print(f'[lost] recorded {recorded}, reported lost {lost}, of {burst}')
 
 
+DEEP_PUBLISHER = '''
+import sys, time
+import rclpy
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from std_msgs.msg import String
+
+rclpy.init()
+node = rclpy.create_node('deep_publisher')
+# reliable and deep enough to keep every sample: nothing is dropped on the writer's side, so what the
+# recording lacks was dropped by the reader's own history (depth queue_depth)
+pub = node.create_publisher(String, '/deep', QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))
+deadline = time.monotonic() + 60.0
+while pub.get_subscription_count() == 0:
+    if time.monotonic() > deadline:
+        print('no subscriber', flush=True)
+        sys.exit(1)
+    time.sleep(0.05)
+for _ in range(10):                # the recorder takes these: its count starts here
+    pub.publish(String(data='warm-up'))
+    time.sleep(0.05)
+print('matched', flush=True)
+sys.stdin.readline()               # the test froze the recorder
+for _ in range(int(sys.argv[1])):
+    pub.publish(String(data='x' * 200))
+print('published', flush=True)
+time.sleep(3.0)                    # the writer delivers what it kept
+node.destroy_node()
+rclpy.try_shutdown()
+'''
+
+
+def test_recorder_reports_what_its_own_queue_dropped(tmp_path):
+    """A recorder frozen (SIGSTOP) while a writer that keeps every sample sends 1000 more than its
+    subscription history holds (queue_depth:=50): DDS reports nothing lost (the writer dropped nothing), the
+    recorder's history drops the oldest; the recorder finds the holes in the publication sequence numbers,
+    logs them and totals them, and what it recorded plus what it reports lost is exactly what was sent."""
+    script = tmp_path / 'deep_publisher.py'
+    script.write_text(DEEP_PUBLISHER)
+    bag, burst = tmp_path / 'deep', 1000
+    recorder = subprocess.Popen([sys.executable, '-m', 'nmr_formation.nodes.recorder', '--ros-args',
+                                 '-p', f'output:={bag}', '-p', 'queue_depth:=50'], cwd=str(REPO), env=ros_env(),
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    publisher = subprocess.Popen([sys.executable, str(script), str(burst)], cwd=str(REPO), env=ros_env(),
+                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        assert publisher.stdout.readline().strip() == 'matched'
+        time.sleep(1.0)                                  # the warm-up messages are recorded
+        recorder.send_signal(signal.SIGSTOP)
+        publisher.stdin.write('go\n')
+        publisher.stdin.flush()
+        assert publisher.stdout.readline().strip() == 'published'
+        recorder.send_signal(signal.SIGCONT)
+        assert publisher.wait(timeout=30) == 0
+        code, output = stop(recorder, signal.SIGINT)
+    finally:
+        for proc in (recorder, publisher):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGCONT)
+                proc.kill()
+                proc.communicate(timeout=10)
+    assert code == 0, output
+    from nmr_formation.nodes.recorder import Recorder
+    lost_text = Recorder.lost_from_log(output)
+    assert lost_text is not None and lost_text != 'none' and '/deep: ' in lost_text, output
+    lost = int(lost_text.split()[0])
+    assert 'dropped before this recorder took them' in output, output
+    recorded = bag_count(bag, '/deep')
+    assert lost > 0 and recorded + lost == burst + 10, (recorded, lost)
+    print(f'[dropped] recorded {recorded}, reported lost {lost}, of {burst + 10}')
+
+
 def test_recorder_topic_selection(tmp_path):
     """In one process: the topics list, the default exclude and include_hidden."""
     import rclpy

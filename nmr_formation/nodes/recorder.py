@@ -23,8 +23,12 @@ time, under the same filters as a recorded topic (``exclude`` can leave them out
 published: no extra DDS traffic in the run.
 
 Messages that DDS reports lost to a subscription (a reliable writer that had to drop a sample before this
-reader acknowledged it; a best-effort gap) are counted per topic (``lost``), logged as a warning as they
-happen and totalled in the final log line, so that a recording with a hole says so.
+reader acknowledged it; a best-effort gap) are counted per topic (``lost``), and so are the messages this
+recorder's own subscription history dropped while it was behind (more than ``queue_depth`` waiting): on a
+topic with one publisher every missing message shows as a hole in the publication sequence numbers
+(``core.sequence``, ``dropped``; the total of such a topic is its holes, which include DDS's count).  Both
+are logged as a warning as they happen and totalled in the final log line, so that a recording with a hole
+says so.
 
 The bag is finalized on SIGINT / SIGTERM (both end the spin loop of ``nodes.process.run_node``, which
 then calls ``close()``: MCAP summary, then metadata.yaml) and its MCAP file stays readable up to the last
@@ -46,6 +50,7 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from nmr_formation.bag import (BagError, BagWriter, load_message_class, qos_profiles_yaml,
                                storage_path)
+from nmr_formation.core.sequence import SequenceGaps
 from nmr_formation.nodes.inputs import steady_clock, subscribe_with_info
 from nmr_formation.nodes.params import declare_parameters
 from nmr_formation.interfaces import CLOCK_TOPIC, FRAMES_TOPIC, MARKERS_TOPIC, RECORDED_TOPIC
@@ -53,7 +58,6 @@ from nmr_formation.view import ViewWriter
 
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
-QUEUE_DEPTH = 100  # subscription history depth
 LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
 PROGRESS_EVERY = 20  # /clock messages between two reports on RECORDED_TOPIC
 
@@ -66,14 +70,14 @@ def default_output() -> str:
     return datetime.datetime.now().strftime('rosbag2_%Y_%m_%d-%H_%M_%S')
 
 
-def request_qos(publishers) -> QoSProfile:
-    """Subscription QoS compatible with every publisher (rosbag2's adapt_request_to_offers)."""
+def request_qos(publishers, depth: int) -> QoSProfile:
+    """Subscription QoS compatible with every publisher (rosbag2's adapt_request_to_offers), history `depth`."""
     offers = [p.qos_profile for p in publishers]
     reliable = bool(offers) and all(q.reliability == ReliabilityPolicy.RELIABLE for q in offers)
     latched = bool(offers) and all(
         q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offers)
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=QUEUE_DEPTH,
+        history=HistoryPolicy.KEEP_LAST, depth=depth,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
 
@@ -106,6 +110,9 @@ class Recorder(Node):
         self._include_hidden = bool(self.get_parameter('include_hidden').value)
         self.counts = {}
         self.lost = {}  # topic -> messages DDS reported lost to its subscription
+        self.dropped = {}  # topic -> messages missing from its sequence numbers (covers `lost` too)
+        self._gaps = {}  # topic -> core.sequence.SequenceGaps, for topics with one publisher
+        self._queue_depth = int(self.get_parameter('queue_depth').value)
         self._recorded = {}  # topic -> subscription
         self._skipped = set()  # topics that cannot be recorded
         self._bag = self._open_bag(self.output)
@@ -176,10 +183,12 @@ class Recorder(Node):
             self.get_logger().warning(f'not recording {topic}: {err}')
             return
         self.counts[topic] = 0
+        if len(publishers) == 1:
+            self._gaps[topic] = SequenceGaps()
         events = SubscriptionEventCallbacks(message_lost=functools.partial(self._on_lost, topic))
         self._recorded[topic] = subscribe_with_info(
-            self, msg_class, topic, functools.partial(self._on_message, topic), request_qos(publishers), raw=True,
-            event_callbacks=events)
+            self, msg_class, topic, functools.partial(self._on_message, topic),
+            request_qos(publishers, self._queue_depth), raw=True, event_callbacks=events)
         self.get_logger().info(f'Subscribed to topic {topic} [{type_name}]')
 
     # -- recording
@@ -192,6 +201,14 @@ class Recorder(Node):
         publish_ns = info.get('source_timestamp') or log_ns
         self._bag.write(topic, data, log_ns, publish_ns)
         self.counts[topic] += 1
+        gaps = self._gaps.get(topic)
+        if gaps is not None:
+            missed = gaps.see(info.get('publication_sequence_number'))
+            if missed:
+                self.dropped[topic] = gaps.missed
+                self.get_logger().warning(
+                    f'{topic}: {missed} message(s) dropped before this recorder took them (more than '
+                    f'queue_depth = {self._queue_depth} waiting: the recorder fell behind)', throttle_duration_sec=5.0)
         if not self._view_failed:
             try:
                 self._view.on_message(topic, data, log_ns)
@@ -218,7 +235,9 @@ class Recorder(Node):
 
     def lost_summary(self) -> str:
         """'none' or 'N (topic: n, ...)' of the messages reported lost."""
-        lost = {t: n for t, n in sorted(self.lost.items()) if n}
+        # a sequence hole covers every message missing on the topic, those DDS reported lost included
+        lost = {t: max(self.lost.get(t, 0), self.dropped.get(t, 0)) for t in sorted(set(self.lost) | set(self.dropped))}
+        lost = {t: n for t, n in lost.items() if n}
         if not lost:
             return 'none'
         return f"{sum(lost.values())} ({', '.join(f'{t}: {n}' for t, n in lost.items())})"
