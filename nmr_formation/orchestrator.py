@@ -273,8 +273,8 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
             log(f'ready: {len(stack.specs)} nodes up and connected, {len(stack.pairs)} endpoint pairs matched in {ready_s:.2f} s'
                 + (f' ({since_cmd:.2f} s since the command)' if since_cmd is not None else ''))
             if host is not None:
-                log(f'scenario digest {stack.digest["sha256"][:12]}, the same on host'
-                    f'{"s" if len(stack.digest_hosts()) > 1 else ""} {", ".join(stack.digest_hosts())}')
+                log(f'scenario digest {stack.digests.own["sha256"][:12]}, the same on host'
+                    f'{"s" if len(stack.digests.hosts()) > 1 else ""} {", ".join(stack.digests.hosts())}')
             prog = _Progress(stack, progress and not lockstep)   # lockstep: the clock's reports instead
             if stack.coordinator:
                 stack.start()
@@ -365,8 +365,8 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     extra = {'clock': scenario.simulation.clock, 'compose': compose, 'duration': scenario.duration}
     if host is not None:
         extra.update(host=host, coordinator=scenario.coordinator, hosts_lost=stack.hosts_lost,
-                     discovery_server=stack.transport.discovery_server, scenario_digest=stack.digest,
-                     host_digests={h: m['sha256'] for h, m in stack.host_digests.items()})
+                     discovery_server=stack.transport.discovery_server, scenario_digest=stack.digests.own,
+                     host_digests={h: m['sha256'] for h, m in stack.digests.received.items()})
     if stack.guards is not None:
         for line in stack.guards.lines():
             log(line)

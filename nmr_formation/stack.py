@@ -22,13 +22,10 @@ from .lockstep_watch import RESUMABLE, LockstepWatch
 from .network import Transport, check_domain_id, child_env, pick_domain_id
 from .processes import SHUTDOWN_TIMEOUT, Child, StackError, stop_processes
 from .scenario import Scenario
-from .scenario.digest import differing, mismatch_line, scenario_digest
+from .host_check import HostDigests
 
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
 MAX_RESPAWNS = 3
-COORDINATOR_GRACE = 5.0       # s after the coordinator's digest came within which the graph shows its node
-MISMATCH_LINGER = 2.0         # s another host stays after the coordinator's digest came before it refuses: the
-                              # coordinator then has its digest too and names it (no "never joined" instead)
 
 
 def live_view_spec(scenario: Scenario, port: int) -> NodeSpec:
@@ -67,13 +64,8 @@ class Stack:
                         for s in self.specs} if host is not None else {}
         self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
         self.hosts_lost: dict[str, float] = {}    # host -> scenario time its nodes left the graph
-        # across hosts: this host's digest of the effective scenario, published on HOSTS_TOPIC, and the other
-        # hosts' as received (host -> their message); compared before the start (`digest_mismatch`)
-        self.digest = scenario_digest(scenario, compose) if host is not None else None
-        self.host_digests: dict[str, dict] = {}
-        self._coordinator_seen = False         # another host: the coordinator's orchestrator was in the graph
-        self._coordinator_heard = None         # ... monotonic time its digest came
-        self._coordinator_checked = 0.0
+        # across hosts: this host's digest of the effective scenario and the other hosts' (host_check)
+        self.digests = HostDigests(scenario, host, compose) if host is not None else None
         self.env = child_env(self.domain_id, transport=self.transport)
         # the recorder finds its topics in the graph: a super client of a discovery server (network.py)
         self.recorder_env = child_env(self.domain_id, transport=self.transport, super_client=True)
@@ -238,9 +230,9 @@ class Stack:
         if self.host is not None:
             self._hosts_pub = self.node.create_publisher(String, HOSTS_TOPIC, latched)
             self._hosts_pub.publish(String(data=json.dumps({'host': self.host, 'coordinator': self.coordinator,
-                                                            'scenario': str(self.scenario.path), **self.digest})))
+                                                            'scenario': str(self.scenario.path), **self.digests.own})))
             from .interfaces import HOSTS_READER_QOS
-            self.node.create_subscription(String, HOSTS_TOPIC, self._on_host_digest, HOSTS_READER_QOS)
+            self.node.create_subscription(String, HOSTS_TOPIC, self.digests.on_message, HOSTS_READER_QOS)
         from diagnostic_msgs.msg import DiagnosticArray
 
         self.unmatched = {}               # node FQN -> its last `unmatched_inputs` (nodes.common.ShellNode)
@@ -259,65 +251,6 @@ class Stack:
         from .guard_watch import GuardWatch
         self.guards = GuardWatch(self, planned=[s.fqn for s in self.specs]
                                  + [orchestrator_fqn(h, False) for h in (self.scenario.hosts or {})])
-
-    def _on_host_digest(self, msg) -> None:
-        """Another host's /formation/hosts message: kept by host name; anything else is ignored (a message
-        that is not such JSON, this host's own, a host the scenario does not have)."""
-        try:
-            info = json.loads(msg.data)
-            host = info['host']
-            ok = isinstance(info['sha256'], str) and isinstance(info['sections'], dict)
-        except (ValueError, TypeError, KeyError):
-            return
-        if ok and host != self.host and host in (self.scenario.hosts or {}):
-            self.host_digests[host] = info
-            if host == self.scenario.coordinator and self._coordinator_heard is None:
-                self._coordinator_heard = time.monotonic()
-
-    def digest_hosts(self) -> list[str]:
-        """The hosts whose digest this one compares with its own before the start: every other host on the
-        coordinator, the coordinator on the others; [] on one host."""
-        if self.host is None:
-            return []
-        if self.coordinator:
-            return [h for h in self.scenario.hosts if h != self.host]
-        return [self.scenario.coordinator]
-
-    def digests_missing(self) -> list[str]:
-        return [h for h in self.digest_hosts() if h not in self.host_digests]
-
-    def digest_mismatch(self) -> str | None:
-        """One line naming the hosts (of those heard from) whose effective scenario differs from this host's,
-        and the sections that differ (scenario.digest); None when all agree."""
-        differ = {h: differing(self.digest, self.host_digests[h]) for h in self.digest_hosts()
-                  if h in self.host_digests}
-        differ = {h: names for h, names in differ.items() if names}
-        return mismatch_line(differ, self.scenario.coordinator, self.host) if differ else None
-
-    def coordinator_gone(self) -> bool:
-        """Another host: the coordinator's orchestrator (its HOSTS_TOPIC writer) has left the graph (it refused
-        to start, or failed) after it was in it, or after its digest came; looked at every 0.5 s at most.  The
-        graph learns of a node apart from its data (rmw's discovery info): a digest received counts only once
-        the graph had COORDINATOR_GRACE s to show its writer."""
-        if self.host is None or self.coordinator or self.node is None:
-            return False
-        now = time.monotonic()
-        if now - self._coordinator_checked < 0.5:
-            return False
-        self._coordinator_checked = now
-        here = any(endpoint_fqn(e) == ORCHESTRATOR for e in self.node.get_publishers_info_by_topic(HOSTS_TOPIC))
-        self._coordinator_seen = self._coordinator_seen or here
-        heard_long_ago = self._coordinator_heard is not None and now - self._coordinator_heard > COORDINATOR_GRACE
-        return not here and (self._coordinator_seen or heard_long_ago)
-
-    def _check_hosts_before_start(self) -> None:
-        mismatch = self.digest_mismatch()
-        if self.coordinator_gone():              # it refused to start: over a mismatch, this host's says which
-            raise StackError(mismatch or f'the coordinator (host {self.scenario.coordinator}) left before the start '
-                             '(its output says why)')
-        if mismatch and not self.digests_missing() and (
-                self.coordinator or time.monotonic() - self._coordinator_heard >= MISMATCH_LINGER):
-            raise StackError(mismatch)
 
     def ros_close(self) -> None:
         import rclpy
@@ -370,14 +303,15 @@ class Stack:
                 raise StackError(self.failures[-1])
             if should_stop():
                 raise StackError('stopped before the graph was ready')
-            self._check_hosts_before_start()
+            if self.digests is not None:
+                self.digests.check_before_start(self.node)
             missing_nodes, missing = self.graph_status()
             unconnected = self.unconnected()
             if not missing_nodes and not missing and not unconnected and not self.digests_missing():
                 return time.monotonic() - t0
             poll(0.05)
         what = []
-        mismatch = self.digest_mismatch()
+        mismatch = self.digests.mismatch() if self.digests is not None else None
         if mismatch:
             what.append(mismatch)
         silent = [n for n in unconnected if n not in self.unmatched]
@@ -398,6 +332,10 @@ class Stack:
             shown = ', '.join(f'{p.topic} {p.publisher}->{p.subscriber}' for p in missing[:6])
             what.append(f'{len(missing)} pairs unmatched: {shown}' + (' ...' if len(missing) > 6 else ''))
         raise StackError(f'graph not ready after {timeout:g} s: ' + '; '.join(what))
+
+    def digests_missing(self) -> list[str]:
+        """The hosts whose scenario digest has not come yet (host_check.HostDigests.missing); [] on one host."""
+        return self.digests.missing() if self.digests is not None else []
 
     def hosts_absent(self, missing_nodes) -> list[str]:
         """The other hosts none of whose nodes are in `missing_nodes`' complement, i.e. all of theirs missing."""
@@ -436,7 +374,8 @@ class Stack:
                 raise StackError(self.failures[-1])
             if should_stop():
                 raise StackError('stopped before the start')
-            self._check_hosts_before_start()
+            if self.digests is not None:
+                self.digests.check_before_start(self.node)
             if time.monotonic() - t0 > timeout:
                 raise StackError(f'no /formation/start from the coordinator (host {self.scenario.coordinator}) '
                                  f'within {timeout:g} s of the graph being ready')

@@ -1,5 +1,5 @@
 """The digest of the effective scenario (nmr_formation/scenario/digest.py) and the comparison the orchestrators
-make with it across hosts before the start (stack.Stack: digest_mismatch, digests_missing).  No ROS."""
+make with it across hosts before the start (host_check.HostDigests).  No ROS."""
 from __future__ import annotations
 
 import json
@@ -128,7 +128,7 @@ def test_mismatch_lines():
     assert differing({'sha256': 'a', 'sections': {}}, {'sha256': 'b', 'sections': {}})     # never an empty "differ"
 
 
-# -- the orchestrator's side (stack.Stack, no ROS: the messages are fed to its callback) ----------------------
+# -- the orchestrator's side (stack.Stack's host_check.HostDigests, no ROS: the messages are fed to its callback) ----------------------
 
 def hosts_scenario(tmp_path, name='mh.yaml', **change):
     raw = v_raw()
@@ -147,50 +147,50 @@ def test_stack_compares_every_host_with_the_coordinator(tmp_path):
     scn = hosts_scenario(tmp_path)
     changed = hosts_scenario(tmp_path, 'changed.yaml', duration=scn.duration + 5.0)
     stack = Stack(scn, tmp_path / 'station', host='station')
-    assert stack.coordinator and stack.digest_hosts() == ['base', 'branch1', 'branch2']
-    assert stack.digests_missing() == ['base', 'branch1', 'branch2'] and stack.digest_mismatch() is None
+    assert stack.coordinator and stack.digests.hosts() == ['base', 'branch1', 'branch2']
+    assert stack.digests.missing() == ['base', 'branch1', 'branch2'] and stack.digests.mismatch() is None
     # the bag holds every orchestrator's digest: the recorder's pairs wait for them
     assert {(p.topic, p.publisher) for p in stack.pairs if p.topic == '/formation/hosts'} == {
         ('/formation/hosts', '/orchestrator'), ('/formation/hosts', '/orchestrator_base'),
         ('/formation/hosts', '/orchestrator_branch1'), ('/formation/hosts', '/orchestrator_branch2')}
-    stack._on_host_digest(host_message(scn, 'base'))
-    stack._on_host_digest(host_message(changed, 'branch2'))
+    stack.digests.on_message(host_message(scn, 'base'))
+    stack.digests.on_message(host_message(changed, 'branch2'))
     for junk in ('not json', '[]', '{"host": "branch1"}', json.dumps({'host': 'elsewhere', **scenario_digest(changed)})):
-        stack._on_host_digest(SimpleNamespace(data=junk))          # ignored
-    assert stack.digests_missing() == ['branch1']
-    line = stack.digest_mismatch()
+        stack.digests.on_message(SimpleNamespace(data=junk))          # ignored
+    assert stack.digests.missing() == ['branch1']
+    line = stack.digests.mismatch()
     assert line.startswith('host branch2 runs a different scenario than the coordinator station: duration differs'), line
-    stack._check_hosts_before_start()            # branch1 not heard from yet: no verdict before the timeout
-    stack._on_host_digest(host_message(scn, 'branch1'))
+    stack.digests.check_before_start(None)            # branch1 not heard from yet: no verdict before the timeout
+    stack.digests.on_message(host_message(scn, 'branch1'))
     from nmr_formation.processes import StackError
     with pytest.raises(StackError, match='host branch2 runs a different scenario'):
-        stack._check_hosts_before_start()
+        stack.digests.check_before_start(None)
 
 
 def test_stack_on_another_host_compares_with_the_coordinator_only(tmp_path):
     from nmr_formation.stack import Stack
     scn = hosts_scenario(tmp_path)
     stack = Stack(scn, tmp_path / 'branch1', host='branch1', compose='robot')
-    assert not stack.coordinator and stack.digest_hosts() == ['station']
-    stack._on_host_digest(host_message(scn, 'branch2'))               # another host's: not this one's business
-    assert stack.digests_missing() == ['station'] and stack.digest_mismatch() is None
-    stack._on_host_digest(host_message(scn, 'station'))               # compose node there, robot here
-    assert stack.digest_mismatch().startswith('this host branch1 runs a different scenario than the coordinator '
+    assert not stack.coordinator and stack.digests.hosts() == ['station']
+    stack.digests.on_message(host_message(scn, 'branch2'))               # another host's: not this one's business
+    assert stack.digests.missing() == ['station'] and stack.digests.mismatch() is None
+    stack.digests.on_message(host_message(scn, 'station'))               # compose node there, robot here
+    assert stack.digests.mismatch().startswith('this host branch1 runs a different scenario than the coordinator '
                                               'station: compose differs')
     assert not [p for p in stack.pairs if p.topic == '/formation/hosts']   # only the coordinator records
     # it refuses MISMATCH_LINGER s after the coordinator's digest came: time for its own to reach the coordinator
     from nmr_formation.processes import StackError
-    from nmr_formation.stack import MISMATCH_LINGER
-    stack._check_hosts_before_start()
-    stack._coordinator_heard -= MISMATCH_LINGER
+    from nmr_formation.host_check import MISMATCH_LINGER
+    stack.digests.check_before_start(None)
+    stack.digests.coordinator_heard -= MISMATCH_LINGER
     with pytest.raises(StackError, match='this host branch1 runs a different scenario'):
-        stack._check_hosts_before_start()
+        stack.digests.check_before_start(None)
 
 
 def test_one_host_run_has_no_digest(tmp_path):
     from nmr_formation.stack import Stack
     stack = Stack(load_scenario(V_FORMATION), tmp_path / 'one')
-    assert stack.digest is None and stack.digest_hosts() == [] and stack.digest_mismatch() is None
+    assert stack.digests is None and stack.digests_missing() == []
     assert not [p for p in stack.pairs if p.topic == '/formation/hosts']
 
 
