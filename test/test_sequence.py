@@ -32,3 +32,11 @@ def test_interleaved_writers_stop_the_count():
 def test_no_numbers_no_count():
     g = SequenceGaps()
     assert [g.see(None), g.see(0), g.see(None)] == [0, 0, 0] and g.missed == 0 and g.active
+
+
+def test_stop_undoes_the_last_gap():
+    g = SequenceGaps()
+    g.see(1), g.see(5)
+    gap = g.see(40)
+    g.stop(undo=gap)
+    assert g.missed == 3 and not g.active and g.see(100) == 0

@@ -41,3 +41,8 @@ class SequenceGaps:
         self.last = seq
         self.missed += gap
         return gap
+
+    def stop(self, undo: int = 0) -> None:
+        """Stop counting (the topic turned out to have several writers); `undo`: a last gap not to count."""
+        self.active = False
+        self.missed -= undo

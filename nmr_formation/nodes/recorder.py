@@ -54,12 +54,14 @@ from nmr_formation.core.sequence import SequenceGaps
 from nmr_formation.nodes.inputs import steady_clock, subscribe_with_info
 from nmr_formation.nodes.params import declare_parameters
 from nmr_formation.interfaces import CLOCK_TOPIC, FRAMES_TOPIC, MARKERS_TOPIC, RECORDED_TOPIC
+from nmr_formation.interfaces import DIAGNOSTICS_TOPIC, PARAMETER_EVENTS, ROSOUT
 from nmr_formation.view import ViewWriter
 
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
 LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
 PROGRESS_EVERY = 20  # /clock messages between two reports on RECORDED_TOPIC
+SHARED_TOPICS = (DIAGNOSTICS_TOPIC, PARAMETER_EVENTS, ROSOUT)  # every node publishes: no sequence-hole count
 
 from nmr_formation.node_params import RECORDER as PARAMS  # ROS-free, read by nmr-formation check too
 
@@ -112,6 +114,7 @@ class Recorder(Node):
         self.lost = {}  # topic -> messages DDS reported lost to its subscription
         self.dropped = {}  # topic -> messages missing from its sequence numbers (covers `lost` too)
         self._gaps = {}  # topic -> core.sequence.SequenceGaps, for topics with one publisher
+        self._publisher_counts = {}  # topic -> (monotonic time, publishers then)
         self._queue_depth = int(self.get_parameter('queue_depth').value)
         self._recorded = {}  # topic -> subscription
         self._skipped = set()  # topics that cannot be recorded
@@ -183,7 +186,7 @@ class Recorder(Node):
             self.get_logger().warning(f'not recording {topic}: {err}')
             return
         self.counts[topic] = 0
-        if len(publishers) == 1:
+        if len(publishers) == 1 and topic not in SHARED_TOPICS:
             self._gaps[topic] = SequenceGaps()
         events = SubscriptionEventCallbacks(message_lost=functools.partial(self._on_lost, topic))
         self._recorded[topic] = subscribe_with_info(
@@ -204,6 +207,9 @@ class Recorder(Node):
         gaps = self._gaps.get(topic)
         if gaps is not None:
             missed = gaps.see(info.get('publication_sequence_number'))
+            if missed and self._publisher_count(topic) > 1:
+                gaps.stop(undo=missed)           # another writer's numbers: holes mean nothing here
+                missed = 0
             if missed:
                 self.dropped[topic] = gaps.missed
                 self.get_logger().warning(
@@ -220,6 +226,14 @@ class Recorder(Node):
             self._clocks += 1
             if self._clocks % PROGRESS_EVERY == 0:
                 self._report_progress(data)
+
+    def _publisher_count(self, topic: str) -> int:
+        """How many publishers `topic` has (the graph, looked at once a second per topic at most)."""
+        now = time.monotonic()
+        seen = self._publisher_counts.get(topic)
+        if seen is None or now - seen[0] > 1.0:
+            seen = self._publisher_counts[topic] = (now, len(self.get_publishers_info_by_topic(topic)))
+        return seen[1]
 
     def _report_progress(self, clock_cdr: bytes) -> None:
         from std_msgs.msg import Header
