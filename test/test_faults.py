@@ -32,7 +32,8 @@ measured stop delay is printed (`pytest -s -k "dead or respawn" test/test_faults
 "Keeps formation" is judged like test_stack.py: p90 of |e| < 1 cm and median < 5 mm (not the maximum:
 a 20 ms stall of any process is a 2 cm transient at 1 m/s), `launch_harness.FORMATION_BAND`; in an
 interval in which the machine starved the run (the leader's recorded odometry, which no fault here touches,
-below KEEP_UP of its rate) in the wider STARVED_BAND.
+below KEEP_UP of its rate) in the wider STARVED_BAND.  Likewise a stop deadline gets STARVED_SLACK more
+when the run was starved in the second before the fault: every watchdog timer then fires late.
 """
 from __future__ import annotations
 
@@ -65,6 +66,7 @@ FAULT_AT = 3.0               # s of scenario time before the first fault (the fo
 SLACK = 0.75                 # s beyond a watchdog timeout for the stop to show (SIGSTOP cases; a stall of the
                              # domain, which SIGSTOP can cause, delays the zero commands the recorder sees)
 STOP_WITHIN = 0.5            # s: robots that depend on a SIGKILLed node stop within this (the issue's figure)
+STARVED_SLACK = 0.5          # s more for a stop in a starved run: its timers fire late (module doc)
 SLIP = 0.02                  # m/s: a stopped follower still drifts with the paper's slip disturbance (<= 0.011)
 CLI_TIMEOUT = 240.0          # s of wall time for one `nmr-formation run`
 OK, WARN, ERROR = 0, 1, 2
@@ -316,11 +318,23 @@ class Recording:
         return out
 
 
+def leader_odom(rec: Recording, a_ns: int, b_ns: int) -> int:
+    """The leader's odometry samples stamped in [a, b]: no fault here touches the leader's sim, so fewer
+    than KEEP_UP of its 100 Hz mean the machine starved the run (launch_harness.starved)."""
+    return sum(1 for m in rec.topics.get('/leader/odom', []) if a_ns <= ns_of(m.msg.header.stamp) <= b_ns)
+
+
+def starved_around(rec: Recording, fault_ns: int) -> bool:
+    """The machine starved the run in the second before `fault_ns` (leader_odom; before the fault, as one
+    fault, the fleet:2 worker's, takes the leader's sim with it)."""
+    return leader_odom(rec, fault_ns - 1_000_000_000, fault_ns) < KEEP_UP * 100 * 1.0
+
+
 def keeps_formation(rec: Recording, robots, a_ns: int, b_ns: int) -> list[str]:
     """Problems (empty = fine) of the followers' errors in [a, b] against FORMATION_BAND (STARVED_BAND when
     the leader's odometry shows that the machine starved the run in [a, b]: module doc)."""
     problems = []
-    odom = sum(1 for m in rec.topics.get('/leader/odom', []) if a_ns <= ns_of(m.msg.header.stamp) <= b_ns)
+    odom = leader_odom(rec, a_ns, b_ns)
     starved = odom < KEEP_UP * 100 * (b_ns - a_ns) * 1e-9
     err_p90, err_median = STARVED_BAND if starved else FORMATION_BAND
     for r in robots:
@@ -363,6 +377,9 @@ def stops_after(rec: 'Recording', robot: str, fault_ns: int, deadline_s: float, 
     assert rest, f'{what}: no v = w = 0 applied after the fault ({len(after)} applied commands)'
     stop_ns = rest[0][0]
     delay = (stop_ns - fault_ns) * 1e-9
+    if starved_around(rec, fault_ns):
+        deadline_s += STARVED_SLACK
+        what += ' (starved run: the leader\'s odometry below KEEP_UP of its rate before the fault)'
     print(f'[stop delay] {what}: stopped {delay:.3f} s after the fault (allowed {deadline_s:g} s)')
     assert delay <= deadline_s, f'{what}: stopped for good {delay:.3f} s after the fault, allowed {deadline_s:g} s'
     still = [x for x in series if x[0] > stop_ns + 10_000_000 and (until_ns is None or x[0] <= until_ns)]
