@@ -679,48 +679,66 @@ def test_recorder_killed_keeps_all_but_last_second(processes, tmp_path):
     assert stop(publisher, signal.SIGINT)[0] == 0
 
 
-BURST_PUBLISHER = '''
+def publisher_script(topic: str, depth: int, payload: int, warm_up: int, linger: float) -> str:
+    """A reliable publisher on `topic` with history `depth`: waits for a subscriber, publishes `warm_up`
+    messages (the recorder takes these), prints 'matched', waits for a line on stdin (the test froze the
+    recorder), publishes argv[1] messages of `payload` bytes, prints 'published' and lingers `linger` s
+    (heartbeats: the reader learns what it missed, or gets what the writer kept)."""
+    return f'''
 import sys, time
 import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from std_msgs.msg import String
 
 rclpy.init()
-node = rclpy.create_node('burst_publisher')
-# reliable with a one-sample history: a sample the reader has not acknowledged when the next one is
-# written is gone for good (DDS tells the reader with a GAP)
-pub = node.create_publisher(String, '/burst', QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE))
+node = rclpy.create_node('frozen_test_publisher')
+pub = node.create_publisher(String, '{topic}', QoSProfile(depth={depth}, reliability=ReliabilityPolicy.RELIABLE))
 deadline = time.monotonic() + 60.0
 while pub.get_subscription_count() == 0:
     if time.monotonic() > deadline:
         print('no subscriber', flush=True)
         sys.exit(1)
     time.sleep(0.05)
+for _ in range({warm_up}):
+    pub.publish(String(data='warm-up'))
+    time.sleep(0.05)
 print('matched', flush=True)
-sys.stdin.readline()               # the test froze the recorder
+sys.stdin.readline()
 for _ in range(int(sys.argv[1])):
-    pub.publish(String(data='x' * 4000))
-    time.sleep(0.0005)
+    pub.publish(String(data='x' * {payload}))
+    time.sleep(0.0005 if {payload} > 1000 else 0.0)
 print('published', flush=True)
-time.sleep(2.0)                    # heartbeats: the reader learns what it missed
+time.sleep({linger})
 node.destroy_node()
 rclpy.try_shutdown()
 '''
 
 
-def test_recorder_reports_lost_messages(tmp_path):
-    """A recorder frozen (SIGSTOP) while a reliable depth-1 writer sends 8 MB misses messages; DDS reports
-    them (message_lost) and the recorder logs each loss and totals them per topic in its final line."""
-    script = tmp_path / 'burst_publisher.py'
-    script.write_text(BURST_PUBLISHER)
-    bag, burst = tmp_path / 'burst', 2000
+# reliable with a one-sample history: a sample the reader has not acknowledged when the next one is written
+# is gone for good (DDS tells the reader with a GAP)
+BURST_PUBLISHER = publisher_script('/burst', depth=1, payload=4000, warm_up=0, linger=2.0)
+# reliable and deep enough to keep every sample: nothing is dropped on the writer's side, so what the
+# recording lacks was dropped by the reader's own history (depth queue_depth)
+DEEP_PUBLISHER = publisher_script('/deep', depth=5000, payload=200, warm_up=10, linger=3.0)
+
+
+def frozen_recorder_run(tmp_path, name: str, publisher_text: str, burst: int, settle: float = 0.0,
+                        recorder_args=()) -> tuple[str, int, str]:
+    """Run `publisher_text` (a script: prints 'matched', waits for a line, publishes `burst` messages on
+    /<name>, prints 'published') against a recorder that is SIGSTOPped for the burst (`settle` s after
+    'matched'); (the recorder's output, messages of /<name> in the bag, its lost summary); it exits 0."""
+    from nmr_formation.nodes.recorder import Recorder
+    script = tmp_path / f'{name}_publisher.py'
+    script.write_text(publisher_text)
+    bag = tmp_path / name
     recorder = subprocess.Popen([sys.executable, '-m', 'nmr_formation.nodes.recorder', '--ros-args',
-                                 '-p', f'output:={bag}'], cwd=str(REPO), env=ros_env(),
+                                 '-p', f'output:={bag}', *recorder_args], cwd=str(REPO), env=ros_env(),
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     publisher = subprocess.Popen([sys.executable, str(script), str(burst)], cwd=str(REPO), env=ros_env(),
                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         assert publisher.stdout.readline().strip() == 'matched'
+        time.sleep(settle)
         recorder.send_signal(signal.SIGSTOP)
         publisher.stdin.write('go\n')
         publisher.stdin.flush()
@@ -735,45 +753,23 @@ def test_recorder_reports_lost_messages(tmp_path):
                 proc.kill()
                 proc.communicate(timeout=10)
     assert code == 0, output
-    from nmr_formation.nodes.recorder import Recorder
     lost_text = Recorder.lost_from_log(output)
-    assert lost_text is not None and lost_text != 'none' and '/burst: ' in lost_text, output
+    assert lost_text is not None and lost_text != 'none' and f'/{name}: ' in lost_text, output
+    return output, bag_count(bag, f'/{name}'), lost_text
+
+
+def test_recorder_reports_lost_messages(tmp_path):
+    """A recorder frozen (SIGSTOP) while a reliable depth-1 writer sends 8 MB misses messages; DDS reports
+    them (message_lost) and the recorder logs each loss and totals them per topic in its final line."""
+    burst = 2000
+    output, recorded, lost_text = frozen_recorder_run(tmp_path, 'burst', BURST_PUBLISHER, burst)
     lost = int(lost_text.split()[0])
     assert 'message(s) lost before they reached the recorder' in output
-    recorded = bag_count(bag, '/burst')
     assert lost > 0 and recorded + lost <= burst, (recorded, lost)
     print(f'[lost] recorded {recorded}, reported lost {lost}, of {burst}')
 
 
-DEEP_PUBLISHER = '''
-import sys, time
-import rclpy
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from std_msgs.msg import String
 
-rclpy.init()
-node = rclpy.create_node('deep_publisher')
-# reliable and deep enough to keep every sample: nothing is dropped on the writer's side, so what the
-# recording lacks was dropped by the reader's own history (depth queue_depth)
-pub = node.create_publisher(String, '/deep', QoSProfile(depth=5000, reliability=ReliabilityPolicy.RELIABLE))
-deadline = time.monotonic() + 60.0
-while pub.get_subscription_count() == 0:
-    if time.monotonic() > deadline:
-        print('no subscriber', flush=True)
-        sys.exit(1)
-    time.sleep(0.05)
-for _ in range(10):                # the recorder takes these: its count starts here
-    pub.publish(String(data='warm-up'))
-    time.sleep(0.05)
-print('matched', flush=True)
-sys.stdin.readline()               # the test froze the recorder
-for _ in range(int(sys.argv[1])):
-    pub.publish(String(data='x' * 200))
-print('published', flush=True)
-time.sleep(3.0)                    # the writer delivers what it kept
-node.destroy_node()
-rclpy.try_shutdown()
-'''
 
 
 def test_recorder_reports_what_its_own_queue_dropped(tmp_path):
@@ -781,37 +777,11 @@ def test_recorder_reports_what_its_own_queue_dropped(tmp_path):
     subscription history holds (queue_depth:=50): DDS reports nothing lost (the writer dropped nothing), the
     recorder's history drops the oldest; the recorder finds the holes in the publication sequence numbers,
     logs them and totals them, and what it recorded plus what it reports lost is exactly what was sent."""
-    script = tmp_path / 'deep_publisher.py'
-    script.write_text(DEEP_PUBLISHER)
-    bag, burst = tmp_path / 'deep', 1000
-    recorder = subprocess.Popen([sys.executable, '-m', 'nmr_formation.nodes.recorder', '--ros-args',
-                                 '-p', f'output:={bag}', '-p', 'queue_depth:=50'], cwd=str(REPO), env=ros_env(),
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    publisher = subprocess.Popen([sys.executable, str(script), str(burst)], cwd=str(REPO), env=ros_env(),
-                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        assert publisher.stdout.readline().strip() == 'matched'
-        time.sleep(1.0)                                  # the warm-up messages are recorded
-        recorder.send_signal(signal.SIGSTOP)
-        publisher.stdin.write('go\n')
-        publisher.stdin.flush()
-        assert publisher.stdout.readline().strip() == 'published'
-        recorder.send_signal(signal.SIGCONT)
-        assert publisher.wait(timeout=30) == 0
-        code, output = stop(recorder, signal.SIGINT)
-    finally:
-        for proc in (recorder, publisher):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGCONT)
-                proc.kill()
-                proc.communicate(timeout=10)
-    assert code == 0, output
-    from nmr_formation.nodes.recorder import Recorder
-    lost_text = Recorder.lost_from_log(output)
-    assert lost_text is not None and lost_text != 'none' and '/deep: ' in lost_text, output
+    burst = 1000
+    output, recorded, lost_text = frozen_recorder_run(tmp_path, 'deep', DEEP_PUBLISHER, burst, settle=1.0,
+                                                       recorder_args=('-p', 'queue_depth:=50'))
     lost = int(lost_text.split()[0])
     assert 'dropped before this recorder took them' in output, output
-    recorded = bag_count(bag, '/deep')
     assert lost > 0 and recorded + lost == burst + 10, (recorded, lost)
     print(f'[dropped] recorded {recorded}, reported lost {lost}, of {burst + 10}')
 
