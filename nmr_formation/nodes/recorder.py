@@ -26,7 +26,7 @@ Messages that DDS reports lost to a subscription (a reliable writer that had to 
 reader acknowledged it; a best-effort gap) are counted per topic (``lost``), and so are the messages this
 recorder's own subscription history dropped while it was behind (more than ``queue_depth`` waiting): on a
 topic with one publisher every missing message shows as a hole in the publication sequence numbers
-(``core.sequence``, ``dropped``; the total of such a topic is its holes, which include DDS's count).  Both
+(``core.sequence``; the total of such a topic is its holes, which include DDS's count).  Both
 are logged as a warning as they happen and totalled in the final log line, so that a recording with a hole
 says so.
 
@@ -112,7 +112,6 @@ class Recorder(Node):
         self._include_hidden = bool(self.get_parameter('include_hidden').value)
         self.counts = {}
         self.lost = {}  # topic -> messages DDS reported lost to its subscription
-        self.dropped = {}  # topic -> messages missing from its sequence numbers (covers `lost` too)
         self._gaps = {}  # topic -> core.sequence.SequenceGaps, for topics with one publisher
         self._publisher_counts = {}  # topic -> (monotonic time, publishers then)
         self._queue_depth = int(self.get_parameter('queue_depth').value)
@@ -211,7 +210,6 @@ class Recorder(Node):
                 gaps.stop(undo=missed)           # another writer's numbers: holes mean nothing here
                 missed = 0
             if missed:
-                self.dropped[topic] = gaps.missed
                 self.get_logger().warning(
                     f'{topic}: {missed} message(s) dropped before this recorder took them (more than '
                     f'queue_depth = {self._queue_depth} waiting: the recorder fell behind)', throttle_duration_sec=5.0)
@@ -250,7 +248,8 @@ class Recorder(Node):
     def lost_summary(self) -> str:
         """'none' or 'N (topic: n, ...)' of the messages reported lost."""
         # a sequence hole covers every message missing on the topic, those DDS reported lost included
-        lost = {t: max(self.lost.get(t, 0), self.dropped.get(t, 0)) for t in sorted(set(self.lost) | set(self.dropped))}
+        dropped = {t: g.missed for t, g in self._gaps.items() if g.missed}
+        lost = {t: max(self.lost.get(t, 0), dropped.get(t, 0)) for t in sorted(set(self.lost) | set(dropped))}
         lost = {t: n for t, n in lost.items() if n}
         if not lost:
             return 'none'
