@@ -31,7 +31,7 @@ from nmr_formation.batch import simulate_batch  # noqa: E402
 from nmr_formation.core.formation import Geometry  # noqa: E402
 from nmr_formation.core.graph import FormationGraph  # noqa: E402
 from nmr_formation.scenario import Robot, load_scenario  # noqa: E402
-from nmr_formation.sim import simulate  # noqa: E402
+from nmr_formation.sim import Diverged, simulate  # noqa: E402
 
 FLEET = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'config', 'v_formation.yaml')
 
@@ -75,6 +75,15 @@ def timed(fn, repeat: int):
     return best
 
 
+def robot_loop(scn):
+    """The per-robot loop's run, or None where it diverges (the paper's unlimited law does from some of the
+    random starts; the batch reports those cases as not converged)."""
+    try:
+        return simulate(scn, engine='robot')
+    except Diverged:
+        return None
+
+
 def largest_difference(a, b) -> float:
     return max(float(np.max(np.abs(np.nan_to_num(a.columns[c] - b.columns[c])))) for c in a.columns)
 
@@ -112,12 +121,12 @@ def main() -> int:
     wall, cpu, results = timed(lambda: simulate_batch(batch), args.repeat)
     ok = [w for w in (worst(r.summary) for r in results) if math.isfinite(w)]
     k = max(1, min(args.robot_sample, len(batch)))
-    rwall, rcpu, _ = timed(lambda: [simulate(s, engine='robot') for s in batch[:k]], 1)
+    rwall, rcpu, loop = timed(lambda: [robot_loop(s) for s in batch[:k]], 1)
     scale = len(batch) / k
     print(f'[batch 200] random V formations, 30 s each, one batch: {wall:.2f} s wall (cpu {cpu:.2f} s; target '
           f'<= 2.0 s); per-robot loop {rwall * scale:.1f} s (cpu {rcpu * scale:.1f} s; {k} timed, x{scale:g}), '
           f'{rwall * scale / wall:.0f}x; converged {len(ok)}/{len(batch)}, worst {max(ok):.2f} s, median '
-          f'{np.median(ok):.2f} s')
+          f'{np.median(ok):.2f} s; the loop diverged on {sum(r is None for r in loop)} of its {k}')
 
     big = tree(1000)
     wall, cpu, fleet = timed(lambda: simulate(big), max(1, args.repeat - 1))

@@ -1,7 +1,7 @@
 """Scale of the distributed run on this machine, per process layout (`--compose`).
 
     PYTHONPATH=. .venv/bin/python bench/bench_scale.py [--compose robot fleet fleet:2] [--robots 5 10 20 30]
-        [--duration 20] [--lockstep 10 20] [--out DIR]
+        [--duration 20] [--lockstep 10 20 50 100] [--lockstep-duration 30] [--out DIR]
 
 Wall time: for each layout, generated binary trees (`fleet: {shape: tree, count: N - 1, branching: 2}` under
 config/v_formation.yaml's leader, limits and gains; state feedback, 100 Hz) of growing size, run with
@@ -11,7 +11,12 @@ watchdog (/diagnostics state `stopped` / `cmd_timeout` after the start).  The fi
 layout: the largest passing one is its figure.  Each row also gives the worst settle time against the
 headless reference's (`nmr-formation sim`), the time to ready and the load average.
 
-Lockstep: the real-time factor (run.json) of `--clock lockstep --compose fleet` for each `--lockstep` size.
+Lockstep: for each `--lockstep` size, `--clock lockstep --compose fleet`, recorded: the real-time factor
+(run.json), the memory of the run (the largest sum over its process tree of each process's proportional set
+size, /proc/PID/smaps_rollup `Pss`, so shared libraries count once; sampled every 0.5 s) and that per robot,
+every follower's 1 cm settle time, and the largest difference of the recorded poses, applied commands and
+errors to the headless reference (`nmr_formation.equality.compare_with_reference`, which is 0 when the run
+reproduces it).
 
 Wall-clock figures depend on the load: the load average (1 min) is printed before and after every run.
 """
@@ -36,6 +41,34 @@ SETTLE = 0.01          # m
 RUN_TIMEOUT = 900.0    # s of wall time for one run
 
 
+def pss_kb(pid: int) -> int:
+    try:
+        for line in open(f'/proc/{pid}/smaps_rollup'):
+            if line.startswith('Pss:'):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return 0
+
+
+def tree_pss_kb(root: int) -> int:
+    """Sum of Pss over `root` and all its descendants (read from /proc/*/stat)."""
+    children: dict = {}
+    for d in os.listdir('/proc'):
+        if d.isdigit():
+            try:
+                ppid = int(open(f'/proc/{d}/stat').read().rsplit(')', 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            children.setdefault(ppid, []).append(int(d))
+    total, todo = 0, [root]
+    while todo:
+        pid = todo.pop()
+        total += pss_kb(pid)
+        todo.extend(children.get(pid, ()))
+    return total
+
+
 def loadavg() -> float:
     return float(open('/proc/loadavg').read().split()[0])
 
@@ -49,11 +82,30 @@ def tree_scenario(directory: Path, robots: int) -> Path:
     return path
 
 
-def cli(*args) -> subprocess.CompletedProcess:
+def _env() -> dict:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
     env.pop('ROS_DOMAIN_ID', None)
-    return subprocess.run([sys.executable, '-m', 'nmr_formation.cli', *map(str, args)], cwd=ROOT, env=env,
+    return env
+
+
+def cli(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, '-m', 'nmr_formation.cli', *map(str, args)], cwd=ROOT, env=_env(),
                           capture_output=True, text=True, timeout=RUN_TIMEOUT)
+
+
+def cli_with_memory(*args) -> tuple:
+    """(returncode, largest Pss sum of the command's process tree [kB]) of one `nmr-formation` command."""
+    with open(os.devnull, 'w') as devnull:
+        proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', *map(str, args)], cwd=ROOT,
+                                env=_env(), stdout=devnull, stderr=subprocess.STDOUT)
+        peak, deadline = 0, time.monotonic() + RUN_TIMEOUT
+        while proc.poll() is None:
+            if time.monotonic() > deadline:
+                proc.kill()
+                break
+            peak = max(peak, tree_pss_kb(proc.pid))
+            time.sleep(0.5)
+        return proc.wait(), peak
 
 
 def watchdog_stops(bag: Path, start_ns: int) -> list[str]:
@@ -107,13 +159,36 @@ def wall_row(scn: Path, out: Path, compose: str, duration: float, ref: dict) -> 
     return row
 
 
+def lockstep_row(scn: Path, d: Path, robots: int, duration: float) -> dict:
+    from nmr_formation.equality import compare_with_reference
+    from nmr_formation.scenario import load_scenario
+    load0, t0 = loadavg(), time.monotonic()
+    rc, peak_kb = cli_with_memory('run', scn, '--feedback', 'state', '--clock', 'lockstep', '--compose', 'fleet',
+                                  '--duration', duration, '--out', d / 'run', '--no-progress')
+    wall = round(time.monotonic() - t0, 1)
+    info = json.loads((d / 'run' / 'run.json').read_text()) if (d / 'run' / 'run.json').exists() else {}
+    row = {'lockstep_robots': robots, 'rc': rc, 'rtf': info.get('real_time_factor'), 'ready_s': info.get('ready_s'),
+           'wall_s': wall, 'load': (load0, loadavg()), 'memory_mb': round(peak_kb / 1024, 1),
+           'memory_per_robot_mb': round(peak_kb / 1024 / robots, 2), 'lost': info.get('recording_lost')}
+    if (d / 'run' / 'summary.json').exists():
+        summary = json.loads((d / 'run' / 'summary.json').read_text())
+        row['settle'], row['worst'] = worst_settle(summary)
+        row['final_max_m'] = max(r['final_error_m'] for r in summary['followers'].values())
+    if info.get('bag'):
+        scenario = load_scenario(scn).with_overrides(feedback='state', duration=duration, clock='lockstep')
+        got = compare_with_reference(Path(info['bag']), scenario)
+        row['vs_reference'] = {q: got[q] for q in ('pose', 'command', 'error')}
+        row['missing_samples'] = len(got['missing'])
+    return row
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--compose', nargs='+', default=['robot', 'fleet', 'fleet:2'])
     ap.add_argument('--robots', nargs='+', type=int, default=[5, 10, 20, 30])
     ap.add_argument('--duration', type=float, default=20.0)
-    ap.add_argument('--lockstep', nargs='*', type=int, default=[10, 20])
-    ap.add_argument('--lockstep-duration', type=float, default=10.0)
+    ap.add_argument('--lockstep', nargs='*', type=int, default=[10, 20, 50, 100])
+    ap.add_argument('--lockstep-duration', type=float, default=30.0)
     ap.add_argument('--out', default=None, help='a new directory (default out/bench_scale, or the first free -N)')
     args = ap.parse_args(argv)
     fresh = claim_fresh(args.out or ROOT / 'out' / 'bench_scale', 'bench', 'bench_scale.py')  # earlier ones stay
@@ -137,15 +212,8 @@ def main(argv=None) -> int:
     for n in args.lockstep:
         d = out / f'lockstep_{n}'
         d.mkdir()
-        scn = tree_scenario(d, n)
-        load0, t0 = loadavg(), time.monotonic()
-        proc = cli('run', scn, '--feedback', 'state', '--clock', 'lockstep', '--compose', 'fleet',
-                   '--duration', args.lockstep_duration, '--out', d / 'run', '--no-progress')
-        info = json.loads((d / 'run' / 'run.json').read_text()) if (d / 'run' / 'run.json').exists() else {}
-        row = {'lockstep_robots': n, 'rc': proc.returncode, 'rtf': info.get('real_time_factor'),
-               'ready_s': info.get('ready_s'), 'wall_s': round(time.monotonic() - t0, 1), 'load': (load0, loadavg())}
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+        rows.append(lockstep_row(tree_scenario(d, n), d, n, args.lockstep_duration))
+        print(json.dumps(rows[-1]), flush=True)
     print('largest passing fleet (robots) per layout:', json.dumps({c: largest.get(c) for c in args.compose}))
     (out / 'bench_scale.json').write_text(json.dumps({'rows': rows, 'largest': largest}, indent=1) + '\n')
     print(f'wrote {out / "bench_scale.json"}')

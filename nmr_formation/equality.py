@@ -21,16 +21,13 @@ import math
 import numpy as np
 
 from .bag import read_bag
+from .core.alignment import yaw_of
 from .lockstep import period_ns, step_of
 from .interfaces import DIAGNOSTICS_TOPIC, PARAMETER_EVENTS, ROSOUT, SCENARIO_TOPIC, START_TOPIC, VIEW_TOPICS
 from .interfaces import CMD_VEL_OUT, FORMATION_ERROR, ODOM, robot_topic
 
 RUN_SPECIFIC = (START_TOPIC, SCENARIO_TOPIC, DIAGNOSTICS_TOPIC, ROSOUT, PARAMETER_EVENTS,
                 *VIEW_TOPICS)
-
-
-def _yaw(q) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
 def _wrap(a):
@@ -56,7 +53,8 @@ def read_samples(bag, scenario) -> dict:
             continue
         if kind == 'odom':
             p = m.msg.pose.pose
-            vals = {'x': p.position.x, 'y': p.position.y, 'theta': _yaw(p.orientation)}
+            q = p.orientation
+            vals = {'x': p.position.x, 'y': p.position.y, 'theta': yaw_of(q.x, q.y, q.z, q.w)}
         elif kind == 'applied':
             vals = {'v': m.msg.twist.linear.x, 'w': m.msg.twist.angular.z}
         else:

@@ -41,7 +41,8 @@ from .analysis import AnalysisError, bag_extent, describe_extent
 from .bag import BagError, load_message_class, open_bag, read_bag
 from .qos_yaml import qos_from_yaml
 from .interfaces import CLOCK_TOPIC, FRAMES_TOPIC, MARKERS_TOPIC, ODOM, POSE, T_MARKERS, T_ODOM, T_POSE2D
-from .view import TRAIL_MAX_POINTS, TRAIL_PERIOD_NS
+from .view import PALETTE, TRAIL_MAX_POINTS, TRAIL_PERIOD_NS
+from .core.alignment import yaw_of
 
 DEFAULT_DELAY = 0.5          # s before the first message (discovery)
 DEFAULT_CLOCK_HZ = 100.0
@@ -125,7 +126,7 @@ def _poses(path: str, info: dict, robots: List[str]) -> Dict[str, np.ndarray]:
         msg = deserialize_message(m.msg, cls)
         if m.type_name == T_ODOM:
             p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            th = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+            th = yaw_of(q.x, q.y, q.z, q.w)
             rows[wanted[m.topic]].append((m.log_time_ns, p.x, p.y, th))
         else:
             rows[wanted[m.topic]].append((m.log_time_ns, msg.x, msg.y, msg.theta))
@@ -184,10 +185,6 @@ def load_plan(bag_path, topics: Optional[Sequence[str]] = None, start_offset: fl
 
 # --------------------------------------------------------------------------------------------- markers
 
-_PALETTE = [(0.12, 0.47, 0.71), (1.0, 0.5, 0.05), (0.17, 0.63, 0.17), (0.84, 0.15, 0.16), (0.58, 0.4, 0.74),
-            (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.5, 0.5, 0.5), (0.74, 0.74, 0.13), (0.09, 0.75, 0.81)]
-
-
 class _MarkerBuilder:
     def __init__(self, plan: _Plan):
         self.plan = plan
@@ -219,7 +216,7 @@ class _MarkerBuilder:
             rows = self.plan.poses[r]
             _, x, y, th = rows[k]
             current[r] = (x, y)
-            color = _PALETTE[i % len(_PALETTE)]
+            color = PALETTE[i % len(PALETTE)]
             arrow = marker('robots', i, Marker.ARROW, color)
             arrow.pose.position.x, arrow.pose.position.y = float(x), float(y)
             arrow.pose.orientation.z, arrow.pose.orientation.w = math.sin(th / 2), math.cos(th / 2)

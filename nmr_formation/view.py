@@ -23,11 +23,13 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from collections import deque
 from typing import Dict, List, Optional, Tuple
 
 from .interfaces import FRAMES_TOPIC, MARKERS_TOPIC, SCENARIO_TOPIC, T_MARKERS, T_TRANSFORM, WORLD_FRAME
 from .interfaces import ODOM, robot_topic
+from .core.alignment import yaw_of
 
 VIEW_HZ = 10.0
 VIEW_PERIOD_NS = int(1e9 / VIEW_HZ)
@@ -110,14 +112,34 @@ def triangle(pose: Pose, length: float = ROBOT_LENGTH, width: float = ROBOT_WIDT
     return [(x + c * u - s * v, y + s * u + c * v) for u, v in local]
 
 
+# plain CDR (XCDR1, what rmw_fastrtps writes): encapsulation id -> struct byte order
+_PLAIN_CDR = {b'\x00\x00': '>', b'\x00\x01': '<'}
+
+
 def odom_pose(cdr: bytes) -> Tuple[int, Pose]:
-    """(stamp_ns, (x, y, heading)) of a serialized nav_msgs/Odometry."""
+    """(stamp_ns, (x, y, heading)) of a serialized nav_msgs/Odometry.
+
+    Read in place: the header stamp, the two frame-id strings skipped by their lengths, then the position and
+    the orientation at the next 8-byte boundary (CDR aligns to the start of the data, after the 4-byte
+    encapsulation), so the recorder does not build a message (covariances, twist) per odometry sample; any
+    other encapsulation is deserialized.  A buffer too short for what it declares raises struct.error."""
+    order = _PLAIN_CDR.get(bytes(cdr[:2]))
+    if order is None:
+        return _odom_pose_deserialized(cdr)
+    sec, nsec, n = struct.unpack_from(order + 'iII', cdr, 4)
+    at = (12 + n + 3) & ~3                          # after frame_id, aligned for child_frame_id's length
+    (m,) = struct.unpack_from(order + 'I', cdr, 4 + at)
+    at = (at + 4 + m + 7) & ~7                       # after child_frame_id, aligned for the float64s
+    x, y, _z, qx, qy, qz, qw = struct.unpack_from(order + '7d', cdr, 4 + at)
+    return sec * 1_000_000_000 + nsec, (x, y, yaw_of(qx, qy, qz, qw))
+
+
+def _odom_pose_deserialized(cdr: bytes) -> Tuple[int, Pose]:
     from nav_msgs.msg import Odometry
     from rclpy.serialization import deserialize_message
     msg = deserialize_message(cdr, Odometry)
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
-    th = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
-    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, (p.x, p.y, th)
+    return msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec, (p.x, p.y, yaw_of(q.x, q.y, q.z, q.w))
 
 
 def _time(ns: int):

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import bagfactory
@@ -115,6 +116,30 @@ def test_layout_is_the_generated_one_and_names_recorded_topics(tmp_path):
     recorded = {m.topic for m in read_bag(made.path, raw=True)} | {view.MARKERS_TOPIC, view.FRAMES_TOPIC}
     assert refs and refs <= recorded, sorted(refs - recorded)
     assert any('/formation/error' in r for r in refs) and any(r.endswith('/cmd_vel') for r in refs)
+
+
+def test_odom_pose_reads_the_serialized_message_as_deserializing_does():
+    """The view reads each odometry sample in place (no message built): stamp, position and heading equal,
+    bit for bit, what deserializing gives, for frame ids of every length modulo the 4- and 8-byte CDR
+    alignments; a buffer cut short raises instead of returning garbage."""
+    from nav_msgs.msg import Odometry
+    from rclpy.serialization import serialize_message
+    rng = np.random.default_rng(7)
+    for n in range(10):
+        for m in range(10):
+            msg = Odometry()
+            msg.header.frame_id, msg.child_frame_id = 'w' * n, 'c' * m
+            msg.header.stamp.sec, msg.header.stamp.nanosec = int(rng.integers(0, 2**31)), int(rng.integers(0, 10**9))
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            p.x, p.y, p.z = rng.normal(size=3) * 100
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            q.z, q.w = math.sin(yaw / 2), math.cos(yaw / 2)
+            msg.pose.covariance = list(rng.normal(size=36))
+            msg.twist.twist.linear.x = float(rng.normal())
+            cdr = serialize_message(msg)
+            assert view.odom_pose(cdr) == view._odom_pose_deserialized(cdr), (n, m)
+    with pytest.raises(struct.error):
+        view.odom_pose(cdr[:40])
 
 
 def test_view_writer_draws_every_robot_its_slot_and_frames(tmp_path):

@@ -7,7 +7,6 @@ the latency (log time - header stamp).  Anything unreadable raises `AnalysisErro
 """
 from __future__ import annotations
 
-import math
 import struct
 from typing import Any, Dict, List, Optional
 
@@ -15,6 +14,7 @@ from ..bag import BagError, load_message_class, open_bag
 
 from ..interfaces import T_DIAG, T_HEADER, T_ODOM, T_POSE2D, T_STRING, T_TWIST, T_TWIST_ST, T_VEC  # noqa: F401
 from ..interfaces import REFERENCE_POSE
+from ..core.alignment import yaw_of
 
 
 class AnalysisError(Exception):
@@ -28,7 +28,7 @@ def stamp_ns(stamp) -> int:
 
 
 def _yaw(q) -> float:
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+    return yaw_of(q.x, q.y, q.z, q.w)
 
 
 def _x_odom(m):
