@@ -348,11 +348,13 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
             print(f'replay: {text}', file=sys.stderr, flush=True)
 
     context = rclpy.Context()
-    previous_term = None
+    previous = {}
     if threading.current_thread() is threading.main_thread():
         def on_term(signum, frame):
             raise KeyboardInterrupt
-        previous_term = signal.signal(signal.SIGTERM, on_term)
+        # SIGINT too: a replay started from a script in the background inherits SIGINT ignored, and Ctrl-C
+        # or `kill -INT` must still stop it (as `run` does)
+        previous = {sig: signal.signal(sig, on_term) for sig in (signal.SIGTERM, signal.SIGINT)}
     node = sink = None
     published = 0
     lateness = LatenessStats()                   # s, publish() return time - scheduled time; bounded
@@ -455,8 +457,8 @@ def replay(bag_path, rate: float = 1.0, topics: Optional[Sequence[str]] = None, 
         gc.unfreeze()
         if sink is not None:
             sink.close()
-        if previous_term is not None:
-            signal.signal(signal.SIGTERM, previous_term)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         try:
             if node is not None:
                 node.destroy_node()

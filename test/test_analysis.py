@@ -437,13 +437,18 @@ def test_replay_delivers_in_order_with_timing(tmp_path):
     assert len(edges.points) == 2 * len(made.scenario.followers)
 
 
-def test_replay_ctrl_c_exits_0(tmp_path):
+@pytest.mark.parametrize('inherited', ['default', 'ignored'])
+def test_replay_ctrl_c_exits_0(tmp_path, inherited):
+    """SIGINT stops a looping replay with exit 0; also one started with SIGINT ignored, as a background job
+    of a shell script is."""
+    preexec = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if inherited == 'ignored' else None
     made = bagfactory.write_bag(tmp_path / 'loop', duration=1.0)
     dom, listener = _listener({'/leader/odom': ('nav_msgs/msg/Odometry', False)}, 2)
     try:
         proc = subprocess.Popen([PY, '-m', 'nmr_formation.cli', 'replay', made.path, '--domain-id', str(dom),
                                  '--loop', '--rate', '2', '--start-offset', '0.5', '--delay', '1.0'],
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(dom))
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(dom),
+                                preexec_fn=preexec)
         n_pass = made.counts['/leader/odom']
         assert listener.spin_while(proc, 60, until=lambda: len(listener.received['/leader/odom']) > n_pass), \
             'the loop did not come around'
