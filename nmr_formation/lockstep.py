@@ -17,7 +17,6 @@ no stamp) to step (DDS publication sequence number - 1): a sim publishes exactly
 from __future__ import annotations
 
 import json
-import struct
 from dataclasses import dataclass, field
 
 CLOCK_MODES = ('wall', 'lockstep')
@@ -37,14 +36,6 @@ def step_of(ns: int, period: int) -> int | None:
     """The sample a stamp [ns] names, or None when it is not on the grid (a misdated message)."""
     k = (ns + period // 2) // period
     return k if k >= 0 and abs(ns - k * period) <= 1 else None
-
-
-def header_stamp_ns(cdr: bytes) -> int:
-    """The header stamp [ns] of a serialized std_msgs/Header-first message (TwistStamped, Odometry, ...):
-    the 4-byte CDR encapsulation, then int32 sec, uint32 nanosec."""
-    little = cdr[1] == 1
-    sec, nsec = struct.unpack_from('<iI' if little else '>iI', cdr, 4)
-    return sec * 1_000_000_000 + nsec
 
 
 class StepBarrier:

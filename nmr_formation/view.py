@@ -23,12 +23,12 @@ from __future__ import annotations
 
 import json
 import math
-import struct
 from collections import deque
 from typing import Dict, List, Optional, Tuple
 
-from .interfaces import FRAMES_TOPIC, MARKERS_TOPIC, SCENARIO_TOPIC, T_MARKERS, T_TRANSFORM, WORLD_FRAME
+from .interfaces import FRAMES_TOPIC, MARKERS_TOPIC, SCENARIO_TOPIC, T_MARKERS, T_ODOM, T_TRANSFORM, WORLD_FRAME
 from .interfaces import ODOM, robot_topic
+from .cdr import read as read_cdr
 from .core.alignment import yaw_of
 
 VIEW_HZ = 10.0
@@ -112,26 +112,14 @@ def triangle(pose: Pose, length: float = ROBOT_LENGTH, width: float = ROBOT_WIDT
     return [(x + c * u - s * v, y + s * u + c * v) for u, v in local]
 
 
-# plain CDR (XCDR1, what rmw_fastrtps writes): encapsulation id -> struct byte order
-_PLAIN_CDR = {b'\x00\x00': '>', b'\x00\x01': '<'}
-
-
 def odom_pose(cdr: bytes) -> Tuple[int, Pose]:
-    """(stamp_ns, (x, y, heading)) of a serialized nav_msgs/Odometry.
-
-    Read in place: the header stamp, the two frame-id strings skipped by their lengths, then the position and
-    the orientation at the next 8-byte boundary (CDR aligns to the start of the data, after the 4-byte
-    encapsulation), so the recorder does not build a message (covariances, twist) per odometry sample; any
-    other encapsulation is deserialized.  A buffer too short for what it declares raises struct.error."""
-    order = _PLAIN_CDR.get(bytes(cdr[:2]))
-    if order is None:
+    """(stamp_ns, (x, y, heading)) of a serialized nav_msgs/Odometry, read in place (`nmr_formation.cdr`):
+    the recorder sees every odometry sample, and building each message costs 30 times more."""
+    got = read_cdr(T_ODOM, cdr)
+    if got is None:
         return _odom_pose_deserialized(cdr)
-    sec, nsec, n = struct.unpack_from(order + 'iII', cdr, 4)
-    at = (12 + n + 3) & ~3                          # after frame_id, aligned for child_frame_id's length
-    (m,) = struct.unpack_from(order + 'I', cdr, 4 + at)
-    at = (at + 4 + m + 7) & ~7                       # after child_frame_id, aligned for the float64s
-    x, y, _z, qx, qy, qz, qw = struct.unpack_from(order + '7d', cdr, 4 + at)
-    return sec * 1_000_000_000 + nsec, (x, y, yaw_of(qx, qy, qz, qw))
+    stamp, (x, y, th, _v, _w) = got
+    return stamp, (x, y, th)
 
 
 def _odom_pose_deserialized(cdr: bytes) -> Tuple[int, Pose]:

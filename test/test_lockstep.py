@@ -3,7 +3,8 @@ import struct
 
 import pytest
 
-from nmr_formation.lockstep import SampleBuffer, SeqCounter, StepBarrier, header_stamp_ns, period_ns, stamp_ns, step_of
+from nmr_formation.cdr import header_stamp_ns
+from nmr_formation.lockstep import SampleBuffer, SeqCounter, StepBarrier, period_ns, stamp_ns, step_of
 from nmr_formation.scenario import ScenarioError, load_scenario, parse_scenario
 
 

@@ -1,9 +1,10 @@
 """Reading a recording: one pass over the bag into per-topic records of what the analysis uses.
 
-`read_topics(path, notes)` goes through `nmr_formation.bag.open_bag` (CDR bytes deserialized by rclpy) and
-keeps, per topic, the message count, the first and last log time, and for the types in EXTRACTORS each
+`read_topics(path, notes)` goes through `nmr_formation.bag.open_bag` and keeps, per topic, the message count, the first and last log time, and for the types in EXTRACTORS each
 message's log time, header stamp (None for unstamped types) and extracted row; for every stamped type also
-the latency (log time - header stamp).  Anything unreadable raises `AnalysisError` with one line.
+the latency (log time - header stamp).  The fixed-layout types (`nmr_formation.cdr.READERS`: odometry, poses,
+commands, errors) and the header stamps are read in place from the CDR bytes; the rest (diagnostics, strings)
+is deserialized by rclpy.  Anything unreadable raises `AnalysisError` with one line.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import struct
 from typing import Any, Dict, List, Optional
 
 from ..bag import BagError, load_message_class, open_bag
+from ..cdr import PLAIN_CDR, READERS as RAW_READERS, header_stamp_ns, read as read_cdr
 
 from ..interfaces import T_DIAG, T_HEADER, T_ODOM, T_POSE2D, T_STRING, T_TWIST, T_TWIST_ST, T_VEC  # noqa: F401
 from ..interfaces import REFERENCE_POSE
@@ -76,6 +78,9 @@ EXTRACTORS = {T_ODOM: _x_odom, T_POSE2D: _x_pose2d, T_TWIST: _x_twist, T_TWIST_S
               T_VEC: _x_vec, T_DIAG: _x_diag, T_STRING: _x_string, T_HEADER: _x_header}
 
 
+PLAIN_HEADERS = tuple(PLAIN_CDR)
+
+
 class TopicRecord:
     """What one pass over the bag collected for a topic."""
 
@@ -95,12 +100,13 @@ def first_line(err: Exception) -> str:
 
 
 def read_topics(path: str, notes: List[str]):
-    """One pass over the bag: deserialize what the analysis uses (and every stamped type, for latency).
+    """One pass over the bag: read what the analysis uses (and every stamped type's stamp, for latency).
     Returns ({topic: TopicRecord}, the bag's BagStatus)."""
     from rclpy.serialization import deserialize_message
     topics: Dict[str, TopicRecord] = {}
     classes: Dict[str, Any] = {}
     wanted: Dict[str, bool] = {}
+    header_first: Dict[str, bool] = {}     # type -> its first field is a std_msgs/Header (stamp read in place)
 
     def plan(topic: str, type_name: str) -> bool:
         """Load the class; deserialize when there is an extractor or a header (latency)."""
@@ -118,9 +124,11 @@ def read_topics(path: str, notes: List[str]):
         if type_name in EXTRACTORS:
             return True
         try:
-            return 'header' in cls.get_fields_and_field_types()
+            fields = cls.get_fields_and_field_types()
         except Exception:  # noqa: BLE001 - a generated class without the usual API
             return False
+        header_first[type_name] = next(iter(fields.items()), None) == ('header', 'std_msgs/Header')
+        return 'header' in fields
 
     try:
         bag = open_bag(path)
@@ -134,16 +142,19 @@ def read_topics(path: str, notes: List[str]):
             tp.last_log = m.log_time_ns
             if not wanted[m.topic]:
                 continue
+            extract = EXTRACTORS.get(m.type_name)
             try:
-                msg = deserialize_message(m.msg, classes[m.type_name])
-            except Exception as err:  # noqa: BLE001 - rclpy raises several types
+                got = read_cdr(m.type_name, m.msg) if m.type_name in RAW_READERS else None
+                if got is not None:
+                    stamp, row = got
+                elif extract is None and header_first[m.type_name] and bytes(m.msg[:2]) in PLAIN_HEADERS:
+                    stamp, row = header_stamp_ns(m.msg), None
+                else:
+                    msg = deserialize_message(m.msg, classes[m.type_name])
+                    stamp, row = extract(msg) if extract is not None else (stamp_ns(msg.header.stamp), None)
+            except Exception as err:  # noqa: BLE001 - rclpy raises several types, a short buffer struct.error
                 raise AnalysisError(f'{path}: cannot deserialize a {m.type_name} message on {m.topic} '
                                     f'({first_line(err)})') from None
-            extract = EXTRACTORS.get(m.type_name)
-            if extract is not None:
-                stamp, row = extract(msg)
-            else:
-                stamp, row = stamp_ns(msg.header.stamp), None
             if stamp is not None:
                 tp.latency_ns.append(m.log_time_ns - stamp)
             if extract is not None:

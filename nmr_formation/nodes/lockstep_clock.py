@@ -3,7 +3,7 @@
 Publishes /clock (rosgraph_msgs/Clock).  Sample 0 is the start (/formation/start); afterwards it publishes
 t_{k+1} = (k + 1) T as soon as every robot's sim has acknowledged sample k, i.e. published its
 `cmd_vel_out` stamped t_k (the command of sample k applied), and stops after the last sample, `steps` - 1.
-The acknowledgements are read raw: only their header stamp is decoded (`lockstep.header_stamp_ns`).
+The acknowledgements are read raw: only their header stamp is decoded (`cdr.header_stamp_ns`).
 
 With `recorder_lag` > 0 the clock also holds t_{k+1} while the recorder's last report on
 /formation/recorded (nodes/recorder.py, every 20 samples) is more than `recorder_lag` samples behind, and
@@ -31,8 +31,8 @@ from std_msgs.msg import String
 
 from nmr_formation.interfaces import (CLOCK_QOS, CLOCK_TOPIC, RECORDED_TOPIC, SNAPSHOT_READER_QOS, SNAPSHOT_TOPIC, STATUS_QOS,
                                       STATUS_TOPIC)
-from nmr_formation.lockstep import (StepBarrier, header_stamp_ns, parse_snapshot,
-                                    period_ns, snapshot_key, stamp_ns, step_of)
+from nmr_formation.cdr import header_stamp_ns
+from nmr_formation.lockstep import StepBarrier, parse_snapshot, period_ns, snapshot_key, stamp_ns, step_of
 from nmr_formation.nodes.common import ShellNode
 from nmr_formation.nodes.health import ERROR, OK
 from nmr_formation.nodes.inputs import steady_clock

@@ -235,7 +235,7 @@ class Recorder(Node):
 
     def _report_progress(self, clock_cdr: bytes) -> None:
         from std_msgs.msg import Header
-        from nmr_formation.lockstep import header_stamp_ns
+        from nmr_formation.cdr import header_stamp_ns
         msg = Header(frame_id='recorded')
         msg.stamp.sec, msg.stamp.nanosec = divmod(header_stamp_ns(clock_cdr), 1_000_000_000)
         self._progress_pub.publish(msg)
