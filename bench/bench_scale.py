@@ -73,10 +73,15 @@ def loadavg() -> float:
     return float(open('/proc/loadavg').read().split()[0])
 
 
-def tree_scenario(directory: Path, robots: int) -> Path:
+def tree_scenario(directory: Path, robots: int, line: bool = False) -> Path:
+    """The binary tree of `robots` under config/v_formation.yaml's leader; `line`: the leader on a straight
+    line at 1 m/s instead of the file's sine, which a 20-robot tree cannot follow under the limits beyond
+    18.6 s (`nmr-formation check` says so), for the 30 s lockstep runs."""
     raw = yaml.safe_load(BASE.read_text())
     raw.pop('followers', None)
     raw['fleet'] = {'shape': 'tree', 'count': robots - 1, 'branching': 2}
+    if line:
+        raw['leader']['trajectory'] = {'type': 'line', 'v': 1.0}
     path = directory / f'tree{robots}.yaml'
     path.write_text(yaml.safe_dump(raw, sort_keys=False))
     return path
@@ -159,12 +164,13 @@ def wall_row(scn: Path, out: Path, compose: str, duration: float, ref: dict) -> 
     return row
 
 
-def lockstep_row(scn: Path, d: Path, robots: int, duration: float) -> dict:
+def lockstep_row(scn: Path, d: Path, robots: int, duration: float, ready_timeout: float) -> dict:
     from nmr_formation.equality import compare_with_reference
     from nmr_formation.scenario import load_scenario
     load0, t0 = loadavg(), time.monotonic()
     rc, peak_kb = cli_with_memory('run', scn, '--feedback', 'state', '--clock', 'lockstep', '--compose', 'fleet',
-                                  '--duration', duration, '--out', d / 'run', '--no-progress')
+                                  '--duration', duration, '--out', d / 'run', '--no-progress',
+                                  '--ready-timeout', ready_timeout)
     wall = round(time.monotonic() - t0, 1)
     info = json.loads((d / 'run' / 'run.json').read_text()) if (d / 'run' / 'run.json').exists() else {}
     row = {'lockstep_robots': robots, 'rc': rc, 'rtf': info.get('real_time_factor'), 'ready_s': info.get('ready_s'),
@@ -189,6 +195,8 @@ def main(argv=None) -> int:
     ap.add_argument('--duration', type=float, default=20.0)
     ap.add_argument('--lockstep', nargs='*', type=int, default=[10, 20, 50, 100])
     ap.add_argument('--lockstep-duration', type=float, default=30.0)
+    ap.add_argument('--ready-timeout', type=float, default=600.0,
+                    help='run --ready-timeout of the lockstep runs [s]: 100 robots take minutes to discover')
     ap.add_argument('--out', default=None, help='a new directory (default out/bench_scale, or the first free -N)')
     args = ap.parse_args(argv)
     fresh = claim_fresh(args.out or ROOT / 'out' / 'bench_scale', 'bench', 'bench_scale.py')  # earlier ones stay
@@ -212,7 +220,7 @@ def main(argv=None) -> int:
     for n in args.lockstep:
         d = out / f'lockstep_{n}'
         d.mkdir()
-        rows.append(lockstep_row(tree_scenario(d, n), d, n, args.lockstep_duration))
+        rows.append(lockstep_row(tree_scenario(d, n, line=True), d, n, args.lockstep_duration, args.ready_timeout))
         print(json.dumps(rows[-1]), flush=True)
     print('largest passing fleet (robots) per layout:', json.dumps({c: largest.get(c) for c in args.compose}))
     (out / 'bench_scale.json').write_text(json.dumps({'rows': rows, 'largest': largest}, indent=1) + '\n')

@@ -136,18 +136,18 @@ class ShellNode(Node):
         processes have discovered each other, and samples published before they have are never delivered,
         so a node could miss its first inputs after the start.
 
-        Once 0, the report is repeated every MATCH_REPORT_PERIOD s of steady time until the start instant
-        is known: a report published before this node's diagnostics writer has matched the orchestrator's
-        reader is lost (the topic is volatile), and under lockstep the Health's own 1 Hz timer runs on
-        simulation time, which stands still until the start, so it would not send the report again."""
+        The report is repeated every MATCH_REPORT_PERIOD s of steady time until the start instant is known,
+        matched or not: a report published before this node's diagnostics writer has matched the
+        orchestrator's reader is lost (the topic is volatile), and under lockstep the Health's own 1 Hz
+        timer runs on simulation time, which stands still until the start, so it would not send the report
+        again; a node still waiting for a publisher whose count does not change would otherwise say nothing
+        after a lost first report, and the orchestrator could not name what it waits for."""
         if self.gate.start_time is not None:
             self._match_timer.cancel()
             return
         unmatched = [sub.topic_name for sub in self.subscriptions if sub.get_publisher_count() == 0]
         self.health.set_value(UNMATCHED_TOPICS_KEY, ' '.join(unmatched))
         self.health.set_value(UNMATCHED_KEY, len(unmatched))
-        if unmatched:
-            return
         now = time.monotonic()
         if now - self._match_reported >= MATCH_REPORT_PERIOD:
             self._match_reported = now
