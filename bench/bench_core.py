@@ -37,6 +37,15 @@ def settle_row(summary) -> str:
                     for n in f)
 
 
+def batch_outcome(results) -> tuple[list, int]:
+    """(settle times of the converged cases, number diverged) by the sweep's definition
+    (`nmr_formation.sweep.case_row`: every follower within 1 cm from its settle time on, and no error
+    beyond sim.DIVERGED_M on the way; the unlimited law's transient passes 10^6 m from some starts)."""
+    from nmr_formation.sweep import case_row
+    rows = [case_row(i, {}, 0, r) for i, r in enumerate(results)]
+    return [r['settle_s'] for r in rows if r['converged']], sum(r['diverged'] for r in rows)
+
+
 def worst(summary) -> float:
     vals = [f['settle_1cm_s'] for f in summary['followers'].values()]
     return math.inf if any(v is None for v in vals) else max(vals)
@@ -95,12 +104,12 @@ def main() -> int:
         print(f'{what}: {settle_row(r.summary)}')
     t0 = time.perf_counter()
     batch = [random_scenario(seed) for seed in range(args.seed, args.seed + args.batch)]
-    results = [worst(r.summary) for r in simulate_batch(batch)]       # one vectorised run (nmr_formation.batch)
+    results = simulate_batch(batch)                                   # one vectorised run (nmr_formation.batch)
     wall = time.perf_counter() - t0
-    ok = [w for w in results if math.isfinite(w)]
+    ok, diverged = batch_outcome(results)
     print(f'[batch] {args.batch} randomised V formations (positions +-2 m, headings +-180 deg, 30 s, state '
           f'feedback), one batch: {wall:.1f} s wall (target <= 2 s); converged to 1 cm: {len(ok)}/{args.batch} '
-          f'({100.0 * len(ok) / args.batch:.1f} %); worst settle {max(ok) if ok else float("nan"):.2f} s; '
+          f'({100.0 * len(ok) / args.batch:.1f} %), {diverged} diverged; worst settle {max(ok) if ok else float("nan"):.2f} s; '
           f'median {np.median(ok) if ok else float("nan"):.2f} s')
     return 0
 

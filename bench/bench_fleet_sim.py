@@ -26,7 +26,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from bench_core import random_scenario, worst  # noqa: E402
+from bench_core import batch_outcome, random_scenario  # noqa: E402
 from nmr_formation.batch import simulate_batch  # noqa: E402
 from nmr_formation.core.formation import Geometry  # noqa: E402
 from nmr_formation.core.graph import FormationGraph  # noqa: E402
@@ -100,6 +100,11 @@ def load() -> str:
     return 'load average %.1f %.1f %.1f' % os.getloadavg()
 
 
+# 30 s of the 1000-robot tree is 3.0 M robot-samples, above the default bound a simulation may allocate
+# (nmr_formation.limits, max_sim_samples = 2 M): raised here as a user would, through the environment
+os.environ.setdefault('NMR_FORMATION_MAX_SIM_SAMPLES', '4000000')
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument('--repeat', type=int, default=3, help='best of N for the vectorised runs')
@@ -119,13 +124,13 @@ def main() -> int:
 
     batch = [random_scenario(seed) for seed in range(1, 201)]
     wall, cpu, results = timed(lambda: simulate_batch(batch), args.repeat)
-    ok = [w for w in (worst(r.summary) for r in results) if math.isfinite(w)]
+    ok, diverged = batch_outcome(results)
     k = max(1, min(args.robot_sample, len(batch)))
     rwall, rcpu, loop = timed(lambda: [robot_loop(s) for s in batch[:k]], 1)
     scale = len(batch) / k
     print(f'[batch 200] random V formations, 30 s each, one batch: {wall:.2f} s wall (cpu {cpu:.2f} s; target '
           f'<= 2.0 s); per-robot loop {rwall * scale:.1f} s (cpu {rcpu * scale:.1f} s; {k} timed, x{scale:g}), '
-          f'{rwall * scale / wall:.0f}x; converged {len(ok)}/{len(batch)}, worst {max(ok):.2f} s, median '
+          f'{rwall * scale / wall:.0f}x; converged {len(ok)}/{len(batch)}, diverged {diverged}, worst {max(ok):.2f} s, median '
           f'{np.median(ok):.2f} s; the loop diverged on {sum(r is None for r in loop)} of its {k}')
 
     big = tree(1000)

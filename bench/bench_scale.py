@@ -190,8 +190,8 @@ def lockstep_row(scn: Path, d: Path, robots: int, duration: float, ready_timeout
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    ap.add_argument('--compose', nargs='+', default=['robot', 'fleet', 'fleet:2'])
-    ap.add_argument('--robots', nargs='+', type=int, default=[5, 10, 20, 30])
+    ap.add_argument('--compose', nargs='*', default=['robot', 'fleet', 'fleet:2'])
+    ap.add_argument('--robots', nargs='*', type=int, default=[5, 10, 20, 30], help='wall-time sizes (none: skip)')
     ap.add_argument('--duration', type=float, default=20.0)
     ap.add_argument('--lockstep', nargs='*', type=int, default=[10, 20, 50, 100])
     ap.add_argument('--lockstep-duration', type=float, default=30.0)
