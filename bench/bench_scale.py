@@ -188,6 +188,44 @@ def lockstep_row(scn: Path, d: Path, robots: int, duration: float, ready_timeout
     return row
 
 
+def plot(rows: list, path: Path) -> Path | None:
+    """scaling.png: per robot count, the lockstep real-time factor and memory per robot, and the wall-time
+    runs' worst settle time against the headless one (failed sizes marked)."""
+    lock = sorted((r for r in rows if 'lockstep_robots' in r and r.get('rtf')), key=lambda r: r['lockstep_robots'])
+    wall = [r for r in rows if 'compose' in r]
+    if not lock and not wall:
+        return None
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
+    n = [r['lockstep_robots'] for r in lock]
+    axes[0].plot(n, [r['rtf'] for r in lock], 'o-')
+    axes[0].set(xlabel='robots', ylabel='real-time factor', title='lockstep, --compose fleet', xscale='log',
+                yscale='log')
+    axes[1].plot(n, [r['memory_mb'] for r in lock], 'o-')
+    for r in lock:
+        axes[1].annotate(f" {r['memory_per_robot_mb']:.1f} MB/robot", (r['lockstep_robots'], r['memory_mb']),
+                         fontsize=7, va='top')
+    axes[1].set(xlabel='robots', ylabel='MB (Pss, whole run)', title='lockstep memory')
+    for compose in dict.fromkeys(r['compose'] for r in wall):
+        rs = [r for r in wall if r['compose'] == compose]
+        ratio = [(r['settle'] / r['settle_ref']) if r.get('settle') else None for r in rs]
+        axes[2].plot([r['robots'] for r, q in zip(rs, ratio) if q], [q for q in ratio if q], 'o-', label=compose)
+        axes[2].plot([r['robots'] for r, q in zip(rs, ratio) if not q], [2.0 for q in ratio if not q], 'x',
+                     color=axes[2].lines[-1].get_color(), ms=9)
+    axes[2].axhline(1.2, color='#b00', ls=':', lw=1)
+    axes[2].set(xlabel='robots', ylabel='settle / headless settle', title='wall time, 100 Hz (x: never)',
+                ylim=(0.9, 2.1))
+    axes[2].legend(fontsize=7)
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--compose', nargs='*', default=['robot', 'fleet', 'fleet:2'])
@@ -224,7 +262,7 @@ def main(argv=None) -> int:
         print(json.dumps(rows[-1]), flush=True)
     print('largest passing fleet (robots) per layout:', json.dumps({c: largest.get(c) for c in args.compose}))
     (out / 'bench_scale.json').write_text(json.dumps({'rows': rows, 'largest': largest}, indent=1) + '\n')
-    print(f'wrote {out / "bench_scale.json"}')
+    print(f'wrote {out / "bench_scale.json"}' + (', scaling.png' if plot(rows, out / 'scaling.png') else ''))
     return 0
 
 

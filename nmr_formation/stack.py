@@ -297,6 +297,7 @@ class Stack:
         t0 = time.monotonic()
         poll = poll or time.sleep
         missing_nodes, missing, unconnected = [s.fqn for s in self.specs], self.pairs, []
+        queried = False
         while time.monotonic() - t0 < timeout:
             self.check_children()
             if self.any_dead():
@@ -305,11 +306,22 @@ class Stack:
                 raise StackError('stopped before the graph was ready')
             if self.digests is not None:
                 self.digests.check_before_start(self.node)
-            missing_nodes, missing = self.graph_status()
+            # the nodes' own reports first: the graph's pairs are queried only once every node reports its
+            # subscriptions matched, and then at most a fifth of the time, since a query costs two graph
+            # calls per topic (~1 s for the 700 topics of 50 robots), CPU the starting nodes need
             unconnected = self.unconnected()
-            if not missing_nodes and not missing and not unconnected and not self.digests_missing():
+            if unconnected or self.digests_missing():
+                queried = False
+                poll(0.05)
+                continue
+            began = time.monotonic()
+            missing_nodes, missing = self.graph_status()
+            queried = True
+            if not missing_nodes and not missing:
                 return time.monotonic() - t0
-            poll(0.05)
+            poll(max(0.05, 4.0 * (time.monotonic() - began)))
+        if not queried:
+            missing_nodes, missing = self.graph_status()
         what = []
         mismatch = self.digests.mismatch() if self.digests is not None else None
         if mismatch:
