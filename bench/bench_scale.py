@@ -38,7 +38,8 @@ from nmr_formation.outdir import claim_fresh  # noqa: E402
 
 BASE = ROOT / 'config' / 'v_formation.yaml'
 SETTLE = 0.01          # m
-RUN_TIMEOUT = 900.0    # s of wall time for one run
+RUN_TIMEOUT = 900.0    # s of wall time for one wall-clock run
+LOCKSTEP_TIMEOUT = 3600.0   # s for one lockstep run (100 robots: ~20 min here, and its analysis)
 
 
 def pss_kb(pid: int) -> int:
@@ -98,12 +99,12 @@ def cli(*args) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=RUN_TIMEOUT)
 
 
-def cli_with_memory(*args) -> tuple:
+def cli_with_memory(*args, timeout: float = LOCKSTEP_TIMEOUT) -> tuple:
     """(returncode, largest Pss sum of the command's process tree [kB]) of one `nmr-formation` command."""
     with open(os.devnull, 'w') as devnull:
         proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', *map(str, args)], cwd=ROOT,
                                 env=_env(), stdout=devnull, stderr=subprocess.STDOUT)
-        peak, deadline = 0, time.monotonic() + RUN_TIMEOUT
+        peak, deadline = 0, time.monotonic() + timeout
         while proc.poll() is None:
             if time.monotonic() > deadline:
                 proc.kill()
