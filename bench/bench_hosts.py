@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
 import tempfile
 import time
@@ -31,6 +33,17 @@ sys.path.insert(0, str(ROOT / 'test'))
 
 from netns_harness import (SERVER_PORT, Fleet, netns_reason, ready_s, start_hosts, text,  # noqa: E402
                            until_ready, wait)
+from nmr_formation.outdir import OutDirError, claim  # noqa: E402
+
+TAIL = 25                    # lines of the coordinator's and of each failed host's output printed on a failure
+
+
+def loadavg() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def tail(log: str, lines: int) -> str:
+    return '\n'.join(log.rstrip().splitlines()[-lines:])
 
 
 def scenario(tmp: Path, n: int, duration: float) -> tuple[Path, dict]:
@@ -48,47 +61,82 @@ def scenario(tmp: Path, n: int, duration: float) -> tuple[Path, dict]:
     return path, hosts
 
 
-def one(n: int, duration: float, discovery: str, ready_timeout: float) -> dict:
+def one(n: int, duration: float, discovery: str, ready_timeout: float, keep: Path | None) -> dict:
+    """One run of n hosts in keep/hosts<n> (or a temporary directory: removed if the run succeeded, kept if
+    it failed); its figures, or {'failed': exit codes, 'logs': every host's output, 'kept': the directory}."""
+    if keep is None:
+        work = Path(tempfile.mkdtemp(prefix=f'nmr_hosts{n}_'))
+    else:
+        work = next(d for k in range(1, 100) if not (d := keep / (f'hosts{n}' + (f'-{k}' if k > 1 else ''))).exists())
+        work.mkdir()
+    r = measure(work, n, duration, discovery, ready_timeout)
+    if 'failed' in r or keep is not None:
+        r['kept'] = str(work)
+    else:
+        shutil.rmtree(work, ignore_errors=True)
+    return r
+
+
+def measure(tmp: Path, n: int, duration: float, discovery: str, ready_timeout: float) -> dict:
     from nmr_formation.analysis import summary_from_bag
     from nmr_formation.scenario import load_scenario
     from nmr_formation.sim import simulate
-    with tempfile.TemporaryDirectory(prefix=f'nmr_hosts{n}_') as tmp:
-        tmp = Path(tmp)
-        path, hosts = scenario(tmp, n, duration)
-        fleet = Fleet(hosts)
-        out = tmp / 'out'
-        out.mkdir()
-        try:
-            fleet.up()
-            extra, server_on = (('--ready-timeout', f'{ready_timeout:g}'), None)
-            if discovery == 'server':
-                extra, server_on = ((*extra, '--discovery-server', f"{fleet.addr['h0']}:{SERVER_PORT}"), 'h0')
-            before = {h: fleet.tx_bytes(h) for h in fleet.hosts}
-            t0 = time.monotonic()
-            procs = start_hosts(fleet, path, out, extra, server_on)
-            sent_until_ready = until_ready(fleet, procs, out, before, ready_timeout + 30)
-            ready_wall = time.monotonic() - t0
-            codes = wait(procs, ready_timeout + 120 + 3 * duration)
-            after = {h: fleet.tx_bytes(h) for h in fleet.hosts}
-            logs = {h: text(out, h) for h in fleet.hosts}
-        finally:
-            fleet.down()
-        if not sent_until_ready or any(codes.values()):
-            bad = {h: logs[h][-600:] for h, c in codes.items() if c}
-            return {'n': n, 'failed': codes, 'logs': bad}
-        run = json.loads((out / 'h0' / 'run.json').read_text())
-        summary = summary_from_bag(run['bag'])
-        ref = simulate(load_scenario(path)).summary
-        whole = {h: after[h] - before[h] for h in fleet.hosts}
-        robot_hosts = [h for h in fleet.hosts if h != 'h0']
-        return {'n': n, 'ready_s': {h: ready_s(logs[h]) for h in fleet.hosts}, 'ready_wall_s': ready_wall,
-                'discovery_bytes': sum(sent_until_ready.values()),
-                'bytes_per_robot_s': (sum(whole[h] - sent_until_ready[h] for h in robot_hosts)
-                                      / len(robot_hosts) / duration),
-                'leader_host_bytes_s': (whole['h0'] - sent_until_ready['h0']) / duration,
-                'recording_lost': run['recording_lost'],
-                'settle_5pct_s': {r: (f['settle_5pct_s'], ref['followers'][r]['settle_5pct_s'])
-                                  for r, f in summary['followers'].items()}}
+    load0 = loadavg()
+    path, hosts = scenario(tmp, n, duration)
+    fleet = Fleet(hosts)
+    out = tmp / 'out'
+    out.mkdir()
+    try:
+        fleet.up()
+        extra, server_on = (('--ready-timeout', f'{ready_timeout:g}'), None)
+        if discovery == 'server':
+            extra, server_on = ((*extra, '--discovery-server', f"{fleet.addr['h0']}:{SERVER_PORT}"), 'h0')
+        before = {h: fleet.tx_bytes(h) for h in fleet.hosts}
+        t0 = time.monotonic()
+        procs = start_hosts(fleet, path, out, extra, server_on)
+        sent_until_ready = until_ready(fleet, procs, out, before, ready_timeout + 30)
+        ready_wall = time.monotonic() - t0
+        codes = wait(procs, ready_timeout + 120 + 3 * duration)
+        after = {h: fleet.tx_bytes(h) for h in fleet.hosts}
+        udp = {h: fleet.udp_stats(h) for h in fleet.hosts}
+        logs = {h: text(out, h) for h in fleet.hosts}
+    finally:
+        fleet.down()
+    load = (load0, loadavg())
+    # datagrams each host's sockets dropped for a full receive buffer (its processes did not read in time)
+    dropped = {h: u.get('RcvbufErrors') for h, u in udp.items()}
+    if not sent_until_ready or any(codes.values()):
+        return {'n': n, 'failed': codes, 'logs': logs, 'load': load, 'udp_rcvbuf_errors': dropped}
+    run = json.loads((out / 'h0' / 'run.json').read_text())
+    summary = summary_from_bag(run['bag'])
+    ref = simulate(load_scenario(path)).summary
+    whole = {h: after[h] - before[h] for h in fleet.hosts}
+    robot_hosts = [h for h in fleet.hosts if h != 'h0']
+    return {'n': n, 'ready_s': {h: ready_s(logs[h]) for h in fleet.hosts}, 'ready_wall_s': ready_wall,
+            'discovery_bytes': sum(sent_until_ready.values()),
+            'bytes_per_robot_s': (sum(whole[h] - sent_until_ready[h] for h in robot_hosts)
+                                  / len(robot_hosts) / duration),
+            'leader_host_bytes_s': (whole['h0'] - sent_until_ready['h0']) / duration,
+            'recording_lost': run['recording_lost'], 'load': load, 'udp_rcvbuf_errors': dropped,
+            'settle_5pct_s': {r: (f['settle_5pct_s'], ref['followers'][r]['settle_5pct_s'])
+                              for r, f in summary['followers'].items()}}
+
+
+def failure_text(r: dict) -> str:
+    """What a failed run said: every host's exit code and last line, the coordinator's and each failed
+    host's last TAIL lines, where the rest is kept."""
+    codes, logs = r['failed'], r['logs']
+    lines = [f'{r["n"]} hosts: FAILED (load {r["load"][0]:g} -> {r["load"][1]:g}); exit codes {codes}; UDP datagrams '
+             f'dropped for a full receive buffer: {r["udp_rcvbuf_errors"]}']
+    for h, log in logs.items():
+        ready = next((ln for ln in log.splitlines() if ln.startswith('ready:')), 'never ready')
+        last = log.rstrip().splitlines()[-1] if log.strip() else '(no output)'
+        lines.append(f'  {h}: exit {codes.get(h)}; {ready.split(" in ")[-1] if ready.startswith("ready:") else ready};'
+                     f' last: {last}')
+    for h in dict.fromkeys(['h0', *[h for h, c in codes.items() if c]]):
+        lines.append(f'--- {h} (last {TAIL} lines)\n{tail(logs.get(h, ""), TAIL)}')
+    lines.append(f'every host\'s output and logs: {r["kept"]}')
+    return '\n'.join(lines)
 
 
 def main() -> int:
@@ -97,6 +145,7 @@ def main() -> int:
     ap.add_argument('--duration', type=float, default=10.0)
     ap.add_argument('--discovery', choices=['multicast', 'server'], default='multicast')
     ap.add_argument('--ready-timeout', type=float, default=180.0, help='run --ready-timeout of every host [s]')
+    ap.add_argument('--keep', help='a new directory to keep every run in (default: only failed runs are kept)')
     args = ap.parse_args()
     reason = netns_reason()
     if reason:
@@ -105,10 +154,20 @@ def main() -> int:
     if any(not 2 <= n <= 40 for n in args.hosts):
         print('bench_hosts: --hosts: each count must be 2..40 (one namespace per robot)', file=sys.stderr)
         return 2
+    held = None
+    if args.keep:
+        try:
+            held = claim(args.keep, 'bench', 'bench_hosts.py', '--keep')      # never into an earlier result
+        except OutDirError as err:
+            print(f'bench_hosts: {err}', file=sys.stderr)
+            return 2
+    results = []
     for n in args.hosts:
-        r = one(n, args.duration, args.discovery, args.ready_timeout)
+        print(f'{n} hosts: starting (load {loadavg():g}, {time.strftime("%Y-%m-%d %H:%M:%S")})', flush=True)
+        r = one(n, args.duration, args.discovery, args.ready_timeout, Path(args.keep) if held else None)
+        results.append({k: v for k, v in r.items() if k != 'logs'})
         if 'failed' in r:
-            print(f'{n} hosts: FAILED {r["failed"]}\n' + '\n'.join(f'--- {h}\n{t}' for h, t in r['logs'].items()))
+            print(failure_text(r), flush=True)
             continue
         ready = sorted(r['ready_s'].values())
         off = [abs(a - b) / b for a, b in r['settle_5pct_s'].values() if a is not None and b]
@@ -120,8 +179,12 @@ def main() -> int:
               f"{r['discovery_bytes'] / 1e6:.2f} MB on the bridge until all were ready; "
               f"{r['bytes_per_robot_s'] / 1e3:.1f} kB/s sent per robot host "
               f"(leader + recorder host {r['leader_host_bytes_s'] / 1e3:.1f} kB/s); recording lost: "
-              f"{r['recording_lost']}; {settle}")
-        print('  ' + json.dumps(r))
+              f"{r['recording_lost']}; {settle}; load {r['load'][0]:g} -> {r['load'][1]:g}")
+        print('  ' + json.dumps(r), flush=True)
+    if held is not None:
+        (Path(args.keep) / 'bench_hosts.json').write_text(json.dumps(results, indent=1) + '\n')
+        held.finish('done' if all('failed' not in r for r in results) else 'failed')
+        print(f'every run kept in {args.keep}')
     return 0
 
 

@@ -72,6 +72,13 @@ class Fleet:
         info = json.loads(ip('-n', self.ns[host], '-s', '-j', 'link', 'show', 'eth0').stdout)
         return int(info[0]['stats64']['tx']['bytes'])
 
+    def udp_stats(self, host: str) -> dict:
+        """The host's UDP counters (/proc/net/snmp of its namespace: InDatagrams, RcvbufErrors -- datagrams
+        dropped because a socket's receive buffer was full --, ...)."""
+        lines = [ln.split()[1:] for ln in ip('netns', 'exec', self.ns[host], 'cat', '/proc/net/snmp').stdout.splitlines()
+                 if ln.startswith('Udp:')]
+        return dict(zip(lines[0], map(int, lines[1]))) if len(lines) >= 2 else {}
+
     def down(self) -> None:
         for ns in reversed(self.created):
             kill_netns_pids(ns)
