@@ -57,13 +57,15 @@ class GuardWatch:
             return []
         self._next = now + GRAPH_CHECK_PERIOD
         node = self.stack.node
+        names = getattr(self.stack, 'names', None)      # graph_names.EndpointNames: forgotten names too
+        fqn = names.fqn if names is not None else lambda info, *_: endpoint_fqn(info)
         new = []
         try:
             for topic, _ in node.get_topic_names_and_types():
                 if topic in IGNORED_TOPICS:
                     continue
                 for info in node.get_publishers_info_by_topic(topic):
-                    who = endpoint_fqn(info)
+                    who = fqn(info, topic, 'pub')
                     if who not in self.planned and (topic, who) not in self.foreign:
                         self.foreign[(topic, who)] = round(self.stack.elapsed(), 3)
                         new.append((topic, who))

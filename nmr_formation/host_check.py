@@ -23,11 +23,16 @@ MISMATCH_LINGER = 2.0         # s another host stays after the coordinator's dig
 GRAPH_CHECK_PERIOD = 0.5      # s between two looks at the graph for the coordinator's orchestrator
 
 
+class CoordinatorGone(StackError):
+    """Another host: the coordinator's orchestrator left the graph before this host had the start."""
+
+
 class HostDigests:
     """This host's digest (`own`) and the other hosts' messages (`received`: host -> message)."""
 
-    def __init__(self, scenario: Scenario, host: str, compose: str):
+    def __init__(self, scenario: Scenario, host: str, compose: str, names=None):
         self.scenario, self.host = scenario, host
+        self.names = names                    # graph_names.EndpointNames of the orchestrator, if any
         self.coordinator = host == scenario.coordinator
         self.own = scenario_digest(scenario, compose)
         self.received: dict[str, dict] = {}
@@ -77,7 +82,8 @@ class HostDigests:
         if now - self._checked < GRAPH_CHECK_PERIOD:
             return False
         self._checked = now
-        here = any(endpoint_fqn(e) == ORCHESTRATOR for e in node.get_publishers_info_by_topic(HOSTS_TOPIC))
+        fqn = self.names.fqn if self.names is not None else lambda e, *_: endpoint_fqn(e)
+        here = any(fqn(e, HOSTS_TOPIC, 'pub') == ORCHESTRATOR for e in node.get_publishers_info_by_topic(HOSTS_TOPIC))
         self.coordinator_seen = self.coordinator_seen or here
         heard_long_ago = self.coordinator_heard is not None and now - self.coordinator_heard > COORDINATOR_GRACE
         return not here and (self.coordinator_seen or heard_long_ago)
@@ -87,8 +93,10 @@ class HostDigests:
         MISMATCH_LINGER s have passed since the coordinator's), or the coordinator gone."""
         mismatch = self.mismatch()
         if self.coordinator_gone(node):           # it refused to start: over a mismatch, this host's says which
-            raise StackError(mismatch or f'the coordinator (host {self.scenario.coordinator}) left before the start '
-                             '(its output says why)')
+            if mismatch:
+                raise StackError(mismatch)
+            raise CoordinatorGone(f'the coordinator (host {self.scenario.coordinator}) left before the start '
+                                  '(its output says why)')
         if mismatch and not self.missing() and (
                 self.coordinator or time.monotonic() - self.coordinator_heard >= MISMATCH_LINGER):
             raise StackError(mismatch)

@@ -16,13 +16,14 @@ import time
 from pathlib import Path
 
 from .interfaces import (DIAGNOSTICS_TOPIC, HOSTS_TOPIC, ORCHESTRATOR, SCENARIO_TOPIC, SNAPSHOT_TOPIC, START_LEAD,
-                         START_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, endpoint_fqn, node_fqn, orchestrator_fqn)
+                         START_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, node_fqn, orchestrator_fqn)
 from .launch_plan import NodeSpec, bag_path, expected_pairs, plan, processes
 from .lockstep_watch import RESUMABLE, LockstepWatch
 from .network import Transport, check_domain_id, child_env, pick_domain_id
 from .processes import SHUTDOWN_TIMEOUT, Child, StackError, stop_processes
 from .scenario import Scenario
-from .host_check import HostDigests
+from .graph_names import EndpointNames
+from .host_check import CoordinatorGone, HostDigests
 
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
 MAX_RESPAWNS = 3
@@ -65,7 +66,9 @@ class Stack:
         self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
         self.hosts_lost: dict[str, float] = {}    # host -> scenario time its nodes left the graph
         # across hosts: this host's digest of the effective scenario and the other hosts' (host_check)
-        self.digests = HostDigests(scenario, host, compose) if host is not None else None
+        # the node of each endpoint, also after the graph forgot it (a participant dropped by lease, found again)
+        self.names = EndpointNames()
+        self.digests = HostDigests(scenario, host, compose, self.names) if host is not None else None
         self.env = child_env(self.domain_id, transport=self.transport)
         # the recorder finds its topics in the graph: a super client of a discovery server (network.py)
         self.recorder_env = child_env(self.domain_id, transport=self.transport, super_client=True)
@@ -273,16 +276,19 @@ class Stack:
                 endpoints[p.topic] = (self.node.get_publishers_info_by_topic(p.topic),
                                       self.node.get_subscriptions_info_by_topic(p.topic))
             pubs, subs = endpoints[p.topic]
-            pubs = [e for e in pubs if endpoint_fqn(e) == p.publisher]
-            subs = [e for e in subs if endpoint_fqn(e) == p.subscriber]
+            pubs = [e for e in pubs if self.names.fqn(e, p.topic, 'pub') == p.publisher]
+            subs = [e for e in subs if self.names.fqn(e, p.topic, 'sub') == p.subscriber]
             if not any(qos_check_compatible(a.qos_profile, b.qos_profile)[0] != QoSCompatibility.ERROR
                        for a in pubs for b in subs):
                 missing.append(p)
         return missing_nodes, missing
 
     def graph_nodes(self) -> set[str]:
-        """The FQNs of the nodes in the graph, as the orchestrator's node sees it."""
-        return {node_fqn(ns, n) for n, ns in self.node.get_node_names_and_namespaces()}
+        """The FQNs of the nodes in the graph, as the orchestrator's node sees it, with those whose names the
+        graph forgot but whose endpoints are in it (graph_names)."""
+        named = {node_fqn(ns, n) for n, ns in self.node.get_node_names_and_namespaces()}
+        return self.names.nodes(named, lambda topic, kind: (self.node.get_publishers_info_by_topic(topic) if kind == 'pub'
+                                                            else self.node.get_subscriptions_info_by_topic(topic)))
 
     def unconnected(self) -> list[str]:
         """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription: the
@@ -304,12 +310,22 @@ class Stack:
             if should_stop():
                 raise StackError('stopped before the graph was ready')
             if self.digests is not None:
-                self.digests.check_before_start(self.node)
+                try:
+                    self.digests.check_before_start(self.node)
+                except CoordinatorGone as exc:        # what this host still lacked says why it was not ready
+                    raise StackError(f'{exc}; after {time.monotonic() - t0:.1f} s this host was not ready: '
+                                     + '; '.join(self.not_ready(missing_nodes, missing, unconnected))) from None
             missing_nodes, missing = self.graph_status()
             unconnected = self.unconnected()
             if not missing_nodes and not missing and not unconnected and not self.digests_missing():
                 return time.monotonic() - t0
             poll(0.05)
+        raise StackError(f'graph not ready after {timeout:g} s: '
+                         + '; '.join(self.not_ready(missing_nodes, missing, unconnected)))
+
+    def not_ready(self, missing_nodes, missing, unconnected) -> list[str]:
+        """What keeps the graph from being ready, one phrase each: a digest mismatch, nodes without a matched
+        publisher, hosts that never joined, nodes not in the graph, pairs unmatched."""
         what = []
         mismatch = self.digests.mismatch() if self.digests is not None else None
         if mismatch:
@@ -331,7 +347,7 @@ class Stack:
         if missing:
             shown = ', '.join(f'{p.topic} {p.publisher}->{p.subscriber}' for p in missing[:6])
             what.append(f'{len(missing)} pairs unmatched: {shown}' + (' ...' if len(missing) > 6 else ''))
-        raise StackError(f'graph not ready after {timeout:g} s: ' + '; '.join(what))
+        return what
 
     def digests_missing(self) -> list[str]:
         """The hosts whose scenario digest has not come yet (host_check.HostDigests.missing); [] on one host."""

@@ -19,7 +19,7 @@ import yaml
 
 from nmr_formation.cli import main
 from nmr_formation.network import LAN_PROFILE, NetworkError, Transport, parse_server, server_command
-from nmr_formation.network import FASTDDS_PROFILE, child_env
+from nmr_formation.network import FASTDDS_PROFILE, child_env, pick_domain_id
 from nmr_formation.scenario import ScenarioError, parse_scenario
 from netns_harness import (SERVER_PORT, SUBNET, Fleet, ip, kill_netns_pids, netns_reason, ready_s, start_hosts,
                            text, until_ready, wait)
@@ -338,3 +338,86 @@ def test_host_with_another_duration_is_refused_on_one_machine(tmp_path):
     while time.monotonic() < deadline and _leftover(*marks):
         time.sleep(0.2)
     assert not _leftover(*marks)
+
+
+# -- a host silent for longer than the lease comes back: its node names do not (graph_names) --------------------
+
+SILENT_OBSERVER = r'''
+import json, sys, time
+import rclpy
+from nmr_formation.graph_names import EndpointNames
+from nmr_formation.interfaces import node_fqn
+rclpy.init()
+node = rclpy.create_node('observer')
+names = EndpointNames()
+deadline = time.monotonic() + float(sys.argv[1])
+while time.monotonic() < deadline:
+    rclpy.spin_once(node, timeout_sec=0.1)
+    named = {node_fqn(ns, n) for n, ns in node.get_node_names_and_namespaces()}
+    pubs = node.get_publishers_info_by_topic('/probe')
+    owners = [names.fqn(e, '/probe', 'pub') for e in pubs]
+    healed = names.nodes(named, lambda t, k: node.get_publishers_info_by_topic(t))
+    print(json.dumps({'named': '/talker' in named, 'healed': '/talker' in healed, 'owners': owners}), flush=True)
+    time.sleep(0.2)
+'''
+SILENT_TALKER = r'''
+import rclpy
+from std_msgs.msg import String
+rclpy.init()
+node = rclpy.create_node('talker')
+pub = node.create_publisher(String, '/probe', 10)
+node.create_timer(0.1, lambda: pub.publish(String(data='x')))
+rclpy.spin(node)
+'''
+
+
+def test_host_silent_longer_than_the_lease_is_named_again(tmp_path):
+    """Two namespace hosts, the LAN profile (5 s lease).  `talker`'s host goes off the bridge for 8 s and comes
+    back: the observer finds its publisher again, but the ROS graph no longer names its node (Fast DDS drops
+    the resent ros_discovery_info sample: graph_names' doc); EndpointNames names it from memory, so the
+    orchestrator's readiness, hosts lost and foreign publishers see the same node as before."""
+    import subprocess
+    import sys
+    reason = netns_reason()
+    if reason:
+        pytest.skip(reason)
+    fleet = Fleet(['obs', 'talk'])
+    procs = []
+    try:
+        fleet.up()
+        env = child_env(pick_domain_id(), transport=Transport(lan=True))
+        log = tmp_path / 'observer.jsonl'
+        with open(log, 'w') as fh:
+            for h, code, args in (('talk', SILENT_TALKER, []), ('obs', SILENT_OBSERVER, ['150'])):
+                procs.append(subprocess.Popen(['ip', 'netns', 'exec', fleet.ns[h], sys.executable, '-c', code, *args],
+                                              env=env, cwd=str(ROOT), stdout=fh if h == 'obs' else subprocess.DEVNULL,
+                                              stderr=subprocess.STDOUT))
+
+        def lines():
+            return [json.loads(ln) for ln in log.read_text().splitlines() if ln.startswith('{')]
+
+        def wait_for(pred, timeout):
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline:
+                if any(pred(r) for r in lines()[seen:]):
+                    return True
+                time.sleep(0.2)
+            return False
+        seen = 0
+        assert wait_for(lambda r: r['named'] and r['owners'] == ['/talker'], 60), log.read_text()[-2000:]
+        ip('-n', fleet.ns['talk'], 'link', 'set', 'eth0', 'down')
+        seen = len(lines())
+        assert wait_for(lambda r: not r['owners'], 30), 'the lease never expired'
+        time.sleep(2.0)
+        ip('-n', fleet.ns['talk'], 'link', 'set', 'eth0', 'up')
+        ip('-n', fleet.ns['talk'], 'route', 'replace', '224.0.0.0/4', 'dev', 'eth0')
+        seen = len(lines())
+        assert wait_for(lambda r: r['owners'], 60), 'the publisher was never found again'
+        time.sleep(3.0)
+        last = lines()[-1]
+        assert last['owners'] == ['/talker'] and last['healed'], last
+        print('after the rediscovery the graph names the talker:', last['named'])
+    finally:
+        for p in procs:
+            p.kill()
+        fleet.down()
