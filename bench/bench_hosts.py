@@ -17,6 +17,7 @@ wall-clock figures are the machine's, the byte counts are the protocol's.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -99,6 +100,10 @@ def measure(tmp: Path, n: int, duration: float, discovery: str, ready_timeout: f
         codes = wait(procs, ready_timeout + 120 + 3 * duration)
         after = {h: fleet.tx_bytes(h) for h in fleet.hosts}
         udp = {h: fleet.udp_stats(h) for h in fleet.hosts}
+        recovered = {}                 # host -> the nodes its orchestrator named from memory (graph_names)
+        for h in fleet.hosts:
+            with contextlib.suppress(OSError, ValueError):
+                recovered[h] = json.loads((out / h / 'run.json').read_text()).get('names_recovered')
         logs = {h: text(out, h) for h in fleet.hosts}
     finally:
         fleet.down()
@@ -106,7 +111,8 @@ def measure(tmp: Path, n: int, duration: float, discovery: str, ready_timeout: f
     # datagrams each host's sockets dropped for a full receive buffer (its processes did not read in time)
     dropped = {h: u.get('RcvbufErrors') for h, u in udp.items()}
     if not sent_until_ready or any(codes.values()):
-        return {'n': n, 'failed': codes, 'logs': logs, 'load': load, 'udp_rcvbuf_errors': dropped}
+        return {'n': n, 'failed': codes, 'logs': logs, 'load': load, 'udp_rcvbuf_errors': dropped,
+                'names_recovered': recovered}
     run = json.loads((out / 'h0' / 'run.json').read_text())
     summary = summary_from_bag(run['bag'])
     ref = simulate(load_scenario(path)).summary
@@ -118,6 +124,7 @@ def measure(tmp: Path, n: int, duration: float, discovery: str, ready_timeout: f
                                   / len(robot_hosts) / duration),
             'leader_host_bytes_s': (whole['h0'] - sent_until_ready['h0']) / duration,
             'recording_lost': run['recording_lost'], 'load': load, 'udp_rcvbuf_errors': dropped,
+            'names_recovered': recovered,
             'settle_5pct_s': {r: (f['settle_5pct_s'], ref['followers'][r]['settle_5pct_s'])
                               for r, f in summary['followers'].items()}}
 
@@ -135,6 +142,7 @@ def failure_text(r: dict) -> str:
                      f' last: {last}')
     for h in dict.fromkeys(['h0', *[h for h, c in codes.items() if c]]):
         lines.append(f'--- {h} (last {TAIL} lines)\n{tail(logs.get(h, ""), TAIL)}')
+    lines.append(f'nodes named from memory after a lease drop (graph_names), per host: {r["names_recovered"]}')
     lines.append(f'every host\'s output and logs: {r["kept"]}')
     return '\n'.join(lines)
 
@@ -179,7 +187,10 @@ def main() -> int:
               f"{r['discovery_bytes'] / 1e6:.2f} MB on the bridge until all were ready; "
               f"{r['bytes_per_robot_s'] / 1e3:.1f} kB/s sent per robot host "
               f"(leader + recorder host {r['leader_host_bytes_s'] / 1e3:.1f} kB/s); recording lost: "
-              f"{r['recording_lost']}; {settle}; load {r['load'][0]:g} -> {r['load'][1]:g}")
+              f"{r['recording_lost']}; {settle}; load {r['load'][0]:g} -> {r['load'][1]:g}; UDP datagrams "
+              f"dropped for a full receive buffer: {sum(v or 0 for v in r['udp_rcvbuf_errors'].values())}; "
+              f"hosts that named forgotten nodes from memory: "
+              f"{sorted(h for h, v in r['names_recovered'].items() if v) or 'none'}")
         print('  ' + json.dumps(r), flush=True)
     if held is not None:
         (Path(args.keep) / 'bench_hosts.json').write_text(json.dumps(results, indent=1) + '\n')

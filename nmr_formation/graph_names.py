@@ -24,6 +24,8 @@ from .interfaces import endpoint_fqn
 
 UNKNOWN_NODE = '_NODE_NAME_UNKNOWN_'            # rmw_dds_common's names of an endpoint whose node is unknown
 UNKNOWN_NAMESPACE = '_NODE_NAMESPACE_UNKNOWN_'
+UNKNOWN_FQN = f'{UNKNOWN_NAMESPACE}/{UNKNOWN_NODE}'
+PARTICIPANT_PREFIX = 12                         # bytes of an endpoint GID that name its participant (RTPS GUID prefix)
 
 
 class EndpointNames:

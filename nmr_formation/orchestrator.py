@@ -270,8 +270,15 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
                              poll=lambda s: executor.spin_once(timeout_sec=s))
             ready_s = time.monotonic() - t0
             since_cmd = None if age0 is None else age0 + ready_s
-            log(f'ready: {len(stack.specs)} nodes up and connected, {len(stack.pairs)} endpoint pairs matched in {ready_s:.2f} s'
-                + (f' ({since_cmd:.2f} s since the command)' if since_cmd is not None else ''))
+            since = f' ({since_cmd:.2f} s since the command)' if since_cmd is not None else ''
+            if stack.ready_behind:
+                log(f'warning: the start came from host {scenario.coordinator} before this host saw the whole graph; '
+                    'it follows the coordinator, which saw every node ready; this host lacked: '
+                    + '; '.join(stack.ready_behind))
+                log(f'ready: started by the coordinator (host {scenario.coordinator}) in {ready_s:.2f} s{since}')
+            else:
+                log(f'ready: {len(stack.specs)} nodes up and connected, {len(stack.pairs)} endpoint pairs matched in '
+                    f'{ready_s:.2f} s{since}')
             if host is not None:
                 log(f'scenario digest {stack.digests.own["sha256"][:12]}, the same on host'
                     f'{"s" if len(stack.digests.hosts()) > 1 else ""} {", ".join(stack.digests.hosts())}')
@@ -366,7 +373,9 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     if host is not None:
         extra.update(host=host, coordinator=scenario.coordinator, hosts_lost=stack.hosts_lost,
                      discovery_server=stack.transport.discovery_server, scenario_digest=stack.digests.own,
-                     host_digests={h: m['sha256'] for h, m in stack.digests.received.items()})
+                     host_digests={h: m['sha256'] for h, m in stack.digests.received.items()},
+                     names_recovered=sorted(stack.names.recovered),   # nodes the graph forgot (graph_names)
+                     ready_behind=stack.ready_behind)
     if stack.guards is not None:
         for line in stack.guards.lines():
             log(line)

@@ -22,7 +22,7 @@ from .lockstep_watch import RESUMABLE, LockstepWatch
 from .network import Transport, check_domain_id, child_env, pick_domain_id
 from .processes import SHUTDOWN_TIMEOUT, Child, StackError, stop_processes
 from .scenario import Scenario
-from .graph_names import EndpointNames
+from .graph_names import PARTICIPANT_PREFIX, UNKNOWN_FQN, EndpointNames
 from .host_check import CoordinatorGone, HostDigests
 
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
@@ -68,6 +68,10 @@ class Stack:
         # across hosts: this host's digest of the effective scenario and the other hosts' (host_check)
         # the node of each endpoint, also after the graph forgot it (a participant dropped by lease, found again)
         self.names = EndpointNames()
+        self.graph_unnamed: set[bytes] = set()       # endpoint GIDs there with no node name (graph_status)
+        self.graph_participants = (0, 0)             # participants there with node names, without
+        self.graph_nodes_last: set[str] = set()
+        self.ready_behind: list[str] = []            # another host: what its graph lacked when the start came
         self.digests = HostDigests(scenario, host, compose, self.names) if host is not None else None
         self.env = child_env(self.domain_id, transport=self.transport)
         # the recorder finds its topics in the graph: a super client of a discovery server (network.py)
@@ -281,14 +285,20 @@ class Stack:
             if not any(qos_check_compatible(a.qos_profile, b.qos_profile)[0] != QoSCompatibility.ERROR
                        for a in pubs for b in subs):
                 missing.append(p)
+        named = {bytes(e.endpoint_gid)[:PARTICIPANT_PREFIX] for pubs, subs in endpoints.values() for e in (*pubs, *subs)
+                 if self.names.fqn(e) in self.graph_nodes_last}
+        self.graph_unnamed = {bytes(e.endpoint_gid) for pubs, subs in endpoints.values() for e in (*pubs, *subs)
+                              if self.names.fqn(e) == UNKNOWN_FQN}
+        self.graph_participants = (len(named), len({g[:PARTICIPANT_PREFIX] for g in self.graph_unnamed} - named))
         return missing_nodes, missing
 
     def graph_nodes(self) -> set[str]:
         """The FQNs of the nodes in the graph, as the orchestrator's node sees it, with those whose names the
         graph forgot but whose endpoints are in it (graph_names)."""
         named = {node_fqn(ns, n) for n, ns in self.node.get_node_names_and_namespaces()}
-        return self.names.nodes(named, lambda topic, kind: (self.node.get_publishers_info_by_topic(topic) if kind == 'pub'
+        self.graph_nodes_last = named = self.names.nodes(named, lambda topic, kind: (self.node.get_publishers_info_by_topic(topic) if kind == 'pub'
                                                             else self.node.get_subscriptions_info_by_topic(topic)))
+        return named
 
     def unconnected(self) -> list[str]:
         """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription: the
@@ -319,6 +329,13 @@ class Stack:
             unconnected = self.unconnected()
             if not missing_nodes and not missing and not unconnected and not self.digests_missing():
                 return time.monotonic() - t0
+            if not self.coordinator and getattr(self, 'start_msg', None) is not None:
+                # another host, and the coordinator has started: it saw every node of every host with its inputs
+                # matched and every host's digest equal to its own, this host's nodes have the start too, and
+                # this host's own view of the graph is behind (a participant it has not found again, names the
+                # graph forgot: graph_names).  Holding back would only fail a host whose robots are running.
+                self.ready_behind = self.not_ready(missing_nodes, missing, unconnected)
+                return time.monotonic() - t0
             poll(0.05)
         raise StackError(f'graph not ready after {timeout:g} s: '
                          + '; '.join(self.not_ready(missing_nodes, missing, unconnected)))
@@ -347,6 +364,10 @@ class Stack:
         if missing:
             shown = ', '.join(f'{p.topic} {p.publisher}->{p.subscriber}' for p in missing[:6])
             what.append(f'{len(missing)} pairs unmatched: {shown}' + (' ...' if len(missing) > 6 else ''))
+        named, unnamed = self.graph_participants
+        if missing_nodes or missing:      # whether DDS found the others' participants, or only rmw lost their names
+            what.append(f'endpoints on those topics from {named} participants with node names and {unnamed} without '
+                        f'({len(self.graph_unnamed)} endpoints without a node name, never seen with one: graph_names)')
         return what
 
     def digests_missing(self) -> list[str]:

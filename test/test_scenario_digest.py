@@ -204,3 +204,29 @@ def test_check_prints_the_digest_of_a_hosts_scenario(tmp_path, capsys):
     assert f'digest {scenario_digest(scn.with_overrides(duration=7.0))["sha256"][:12]} ' in capsys.readouterr().out
     assert main(['check', str(V_FORMATION)]) == 0
     assert 'scenario digest' not in capsys.readouterr().out     # one host: nothing to compare
+
+
+def test_another_host_follows_the_coordinators_start_when_its_own_view_is_behind(tmp_path):
+    """A host's orchestrator that has the coordinator's /formation/start goes on even though its own graph
+    still lacks nodes (the coordinator saw them all ready; this host's nodes have the start too), and keeps
+    what it lacked (the run logs it as a warning); without the start it waits, and times out naming them."""
+    from nmr_formation.processes import StackError
+    from nmr_formation.stack import Stack
+    scn = hosts_scenario(tmp_path)
+    stack = Stack(scn, tmp_path / 'branch1', host='branch1')
+    stack.graph_status = lambda: (['/f2/sim'], [])           # a node of another host this host has not seen
+    stack.unconnected = lambda: []
+    stack.digests.check_before_start = lambda node: None
+    stack.start_msg = None
+    with pytest.raises(StackError, match='nodes not in the graph: /f2/sim'):
+        stack.wait_ready(0.3)
+    assert stack.ready_behind == []
+    stack.start_msg = object()
+    assert stack.wait_ready(30.0) < 5.0
+    assert any('nodes not in the graph: /f2/sim' in line for line in stack.ready_behind), stack.ready_behind
+    coordinator = Stack(scn, tmp_path / 'station', host='station')   # the coordinator never follows anyone
+    coordinator.graph_status, coordinator.unconnected = stack.graph_status, stack.unconnected
+    coordinator.digests.check_before_start = lambda node: None
+    coordinator.start_msg = object()
+    with pytest.raises(StackError, match='nodes not in the graph: /f2/sim'):
+        coordinator.wait_ready(0.3)
