@@ -296,9 +296,12 @@ class Stack:
         """The FQNs of the nodes in the graph, as the orchestrator's node sees it, with those whose names the
         graph forgot but whose endpoints are in it (graph_names)."""
         named = {node_fqn(ns, n) for n, ns in self.node.get_node_names_and_namespaces()}
-        self.graph_nodes_last = named = self.names.nodes(named, lambda topic, kind: (self.node.get_publishers_info_by_topic(topic) if kind == 'pub'
-                                                            else self.node.get_subscriptions_info_by_topic(topic)))
-        return named
+        self.graph_nodes_last = self.names.nodes(named, self._endpoints)
+        return self.graph_nodes_last
+
+    def _endpoints(self, topic: str, kind: str) -> list:
+        return (self.node.get_publishers_info_by_topic(topic) if kind == 'pub'
+                else self.node.get_subscriptions_info_by_topic(topic))
 
     def unconnected(self) -> list[str]:
         """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription: the
