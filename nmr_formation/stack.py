@@ -65,6 +65,7 @@ class Stack:
                         for s in self.specs} if host is not None else {}
         self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
         self.hosts_lost: dict[str, float] = {}    # host -> scenario time its nodes left the graph
+        self.hosts_seen: set[str] = set()         # other hosts with a node seen in this host's graph (watch_hosts)
         # across hosts: this host's digest of the effective scenario and the other hosts' (host_check)
         # the node of each endpoint, also after the graph forgot it (a participant dropped by lease, found again)
         self.names = EndpointNames()
@@ -331,6 +332,7 @@ class Stack:
             missing_nodes, missing = self.graph_status()
             unconnected = self.unconnected()
             if not missing_nodes and not missing and not unconnected and not self.digests_missing():
+                self.hosts_seen.update(h for h in self.scenario.hosts or {} if h != self.host)
                 return time.monotonic() - t0
             if not self.coordinator and getattr(self, 'start_msg', None) is not None:
                 # another host, and the coordinator has started: it saw every node of every host with its inputs
@@ -400,7 +402,10 @@ class Stack:
                 continue
             theirs = [fqn for fqn, on in self.host_of.items() if on == h]
             gone = [fqn for fqn in theirs if fqn not in nodes]
-            if theirs and len(gone) == len(theirs):
+            if len(gone) < len(theirs):
+                self.hosts_seen.add(h)
+            # a host this one never saw (it followed the coordinator's start with its view behind) has not left
+            if theirs and len(gone) == len(theirs) and h in self.hosts_seen:
                 self.hosts_lost[h] = round(self.elapsed(), 2)
                 line = f'host {h} left the run at t = {self.elapsed():.2f} s: its nodes {", ".join(gone)} are gone'
                 self.fail(line, log)

@@ -230,3 +230,21 @@ def test_another_host_follows_the_coordinators_start_when_its_own_view_is_behind
     coordinator.start_msg = object()
     with pytest.raises(StackError, match='nodes not in the graph: /f2/sim'):
         coordinator.wait_ready(0.3)
+
+
+def test_a_host_never_seen_is_not_reported_as_left(tmp_path):
+    """After following the start with its view behind, a host does not name as lost a host whose nodes it
+    never saw; a host it saw and whose nodes all left the graph it names once."""
+    from nmr_formation.stack import Stack
+    scn = hosts_scenario(tmp_path)
+    stack = Stack(scn, tmp_path / 'branch1', host='branch1')
+    base = {fqn for fqn, on in stack.host_of.items() if on == 'base'}
+    others = {fqn for fqn, on in stack.host_of.items() if on not in ('base', 'branch1')}
+    views = iter([others, others | base, others])       # base: never seen, then seen, then gone
+    stack.graph_nodes = lambda: next(views)
+    lines = []
+    for _ in range(3):
+        stack._hosts_checked = 0.0
+        stack.watch_hosts(lines.append)
+        assert ('base' in stack.hosts_lost) == (_ == 2), (_, stack.hosts_lost, lines)
+    assert len(lines) == 1 and lines[0].startswith('error: host base left the run'), lines
