@@ -57,7 +57,7 @@ class EndpointNames:
         the graph now; `endpoints(topic, kind)` lists the graph's TopicEndpointInfo of a topic."""
         found = set(named)
         cache = {}
-        for name, places in self.where.items():
+        for name, places in list(self.where.items()):     # fqn() below may remember more
             if name in found:
                 continue
             for topic, kind in sorted(places):

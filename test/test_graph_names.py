@@ -34,3 +34,12 @@ def test_nodes_adds_forgotten_nodes_whose_endpoints_are_in_the_graph():
     graph = {('/f1/pose', 'pub'): [forgotten(1)], ('/f1/cmd_vel', 'sub'): [forgotten(2)]}   # names forgotten
     assert names.nodes(set(), lambda t, k: graph.get((t, k), [])) == {'/f1/sim'}
     assert names.nodes(set(), lambda t, k: []) == set()               # endpoints gone too: the node left
+
+
+def test_nodes_while_the_graph_names_a_new_node():
+    """Looking for a forgotten node's endpoints can meet a node never seen before (remembered on the way)."""
+    names = EndpointNames()
+    names.fqn(info(1), '/t', 'pub')
+    graph = {('/t', 'pub'): [info(3, '/f2', 'sim'), forgotten(1)]}
+    assert names.nodes(set(), lambda t, k: graph.get((t, k), [])) == {'/f1/sim'}
+    assert names.fqn(forgotten(3)) == '/f2/sim'
