@@ -16,13 +16,14 @@ import time
 from pathlib import Path
 
 from .interfaces import (DIAGNOSTICS_TOPIC, HOSTS_TOPIC, ORCHESTRATOR, SCENARIO_TOPIC, SNAPSHOT_TOPIC, START_LEAD,
-                         START_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, endpoint_fqn, node_fqn, orchestrator_fqn)
+                         START_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, node_fqn, orchestrator_fqn)
 from .launch_plan import NodeSpec, bag_path, expected_pairs, plan, processes
 from .lockstep_watch import RESUMABLE, LockstepWatch
 from .network import Transport, check_domain_id, child_env, pick_domain_id
 from .processes import SHUTDOWN_TIMEOUT, Child, StackError, stop_processes
 from .scenario import Scenario
-from .host_check import HostDigests
+from .graph_names import PARTICIPANT_PREFIX, UNKNOWN_FQN, EndpointNames
+from .host_check import CoordinatorGone, HostDigests
 
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
 MAX_RESPAWNS = 3
@@ -64,8 +65,15 @@ class Stack:
                         for s in self.specs} if host is not None else {}
         self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
         self.hosts_lost: dict[str, float] = {}    # host -> scenario time its nodes left the graph
+        self.hosts_seen: set[str] = set()         # other hosts with a node seen in this host's graph (watch_hosts)
         # across hosts: this host's digest of the effective scenario and the other hosts' (host_check)
-        self.digests = HostDigests(scenario, host, compose) if host is not None else None
+        # the node of each endpoint, also after the graph forgot it (a participant dropped by lease, found again)
+        self.names = EndpointNames()
+        self.graph_unnamed: set[bytes] = set()       # endpoint GIDs there with no node name (graph_status)
+        self.graph_participants = (0, 0)             # participants there with node names, without
+        self.graph_nodes_last: set[str] = set()
+        self.ready_behind: list[str] = []            # another host: what its graph lacked when the start came
+        self.digests = HostDigests(scenario, host, compose, self.names) if host is not None else None
         self.env = child_env(self.domain_id, transport=self.transport)
         # the recorder finds its topics in the graph: a super client of a discovery server (network.py)
         self.recorder_env = child_env(self.domain_id, transport=self.transport, super_client=True)
@@ -273,16 +281,28 @@ class Stack:
                 endpoints[p.topic] = (self.node.get_publishers_info_by_topic(p.topic),
                                       self.node.get_subscriptions_info_by_topic(p.topic))
             pubs, subs = endpoints[p.topic]
-            pubs = [e for e in pubs if endpoint_fqn(e) == p.publisher]
-            subs = [e for e in subs if endpoint_fqn(e) == p.subscriber]
+            pubs = [e for e in pubs if self.names.fqn(e, p.topic, 'pub') == p.publisher]
+            subs = [e for e in subs if self.names.fqn(e, p.topic, 'sub') == p.subscriber]
             if not any(qos_check_compatible(a.qos_profile, b.qos_profile)[0] != QoSCompatibility.ERROR
                        for a in pubs for b in subs):
                 missing.append(p)
+        named = {bytes(e.endpoint_gid)[:PARTICIPANT_PREFIX] for pubs, subs in endpoints.values() for e in (*pubs, *subs)
+                 if self.names.fqn(e) in self.graph_nodes_last}
+        self.graph_unnamed = {bytes(e.endpoint_gid) for pubs, subs in endpoints.values() for e in (*pubs, *subs)
+                              if self.names.fqn(e) == UNKNOWN_FQN}
+        self.graph_participants = (len(named), len({g[:PARTICIPANT_PREFIX] for g in self.graph_unnamed} - named))
         return missing_nodes, missing
 
     def graph_nodes(self) -> set[str]:
-        """The FQNs of the nodes in the graph, as the orchestrator's node sees it."""
-        return {node_fqn(ns, n) for n, ns in self.node.get_node_names_and_namespaces()}
+        """The FQNs of the nodes in the graph, as the orchestrator's node sees it, with those whose names the
+        graph forgot but whose endpoints are in it (graph_names)."""
+        named = {node_fqn(ns, n) for n, ns in self.node.get_node_names_and_namespaces()}
+        self.graph_nodes_last = self.names.nodes(named, self._endpoints)
+        return self.graph_nodes_last
+
+    def _endpoints(self, topic: str, kind: str) -> list:
+        return (self.node.get_publishers_info_by_topic(topic) if kind == 'pub'
+                else self.node.get_subscriptions_info_by_topic(topic))
 
     def unconnected(self) -> list[str]:
         """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription: the
@@ -305,23 +325,44 @@ class Stack:
             if should_stop():
                 raise StackError('stopped before the graph was ready')
             if self.digests is not None:
-                self.digests.check_before_start(self.node)
+                try:
+                    self.digests.check_before_start(self.node)
+                except CoordinatorGone as exc:        # what this host still lacked says why it was not ready
+                    if not queried:
+                        missing_nodes, missing = self.graph_status()
+                    raise StackError(f'{exc}; after {time.monotonic() - t0:.1f} s this host was not ready: '
+                                     + '; '.join(self.not_ready(missing_nodes, missing, unconnected))) from None
             # the nodes' own reports first: the graph's pairs are queried only once every node reports its
             # subscriptions matched, and then at most a fifth of the time, since a query costs two graph
             # calls per topic (~1 s for the 700 topics of 50 robots), CPU the starting nodes need
             unconnected = self.unconnected()
-            if unconnected or self.digests_missing():
-                queried = False
-                poll(0.05)
-                continue
-            began = time.monotonic()
-            missing_nodes, missing = self.graph_status()
-            queried = True
-            if not missing_nodes and not missing:
+            queried, wait = False, 0.05
+            if not unconnected and not self.digests_missing():
+                began = time.monotonic()
+                missing_nodes, missing = self.graph_status()
+                queried = True
+                if not missing_nodes and not missing:
+                    self.hosts_seen.update(h for h in self.scenario.hosts or {} if h != self.host)
+                    return time.monotonic() - t0
+                wait = max(0.05, 4.0 * (time.monotonic() - began))
+            if not self.coordinator and getattr(self, 'start_msg', None) is not None:
+                # another host, and the coordinator has started: it saw every node of every host with its inputs
+                # matched and every host's digest equal to its own, this host's nodes have the start too, and
+                # this host's own view of the graph is behind (a participant it has not found again, names the
+                # graph forgot: graph_names).  Holding back would only fail a host whose robots are running.
+                if not queried:
+                    missing_nodes, missing = self.graph_status()
+                self.ready_behind = self.not_ready(missing_nodes, missing, unconnected)
                 return time.monotonic() - t0
-            poll(max(0.05, 4.0 * (time.monotonic() - began)))
+            poll(wait)
         if not queried:
             missing_nodes, missing = self.graph_status()
+        raise StackError(f'graph not ready after {timeout:g} s: '
+                         + '; '.join(self.not_ready(missing_nodes, missing, unconnected)))
+
+    def not_ready(self, missing_nodes, missing, unconnected) -> list[str]:
+        """What keeps the graph from being ready, one phrase each: a digest mismatch, nodes without a matched
+        publisher, hosts that never joined, nodes not in the graph, pairs unmatched."""
         what = []
         mismatch = self.digests.mismatch() if self.digests is not None else None
         if mismatch:
@@ -343,7 +384,11 @@ class Stack:
         if missing:
             shown = ', '.join(f'{p.topic} {p.publisher}->{p.subscriber}' for p in missing[:6])
             what.append(f'{len(missing)} pairs unmatched: {shown}' + (' ...' if len(missing) > 6 else ''))
-        raise StackError(f'graph not ready after {timeout:g} s: ' + '; '.join(what))
+        named, unnamed = self.graph_participants
+        if missing_nodes or missing:      # whether DDS found the others' participants, or only rmw lost their names
+            what.append(f'endpoints on those topics from {named} participants with node names and {unnamed} without '
+                        f'({len(self.graph_unnamed)} endpoints without a node name, never seen with one: graph_names)')
+        return what
 
     def digests_missing(self) -> list[str]:
         """The hosts whose scenario digest has not come yet (host_check.HostDigests.missing); [] on one host."""
@@ -372,7 +417,10 @@ class Stack:
                 continue
             theirs = [fqn for fqn, on in self.host_of.items() if on == h]
             gone = [fqn for fqn in theirs if fqn not in nodes]
-            if theirs and len(gone) == len(theirs):
+            if len(gone) < len(theirs):
+                self.hosts_seen.add(h)
+            # a host this one never saw (it followed the coordinator's start with its view behind) has not left
+            if theirs and len(gone) == len(theirs) and h in self.hosts_seen:
                 self.hosts_lost[h] = round(self.elapsed(), 2)
                 line = f'host {h} left the run at t = {self.elapsed():.2f} s: its nodes {", ".join(gone)} are gone'
                 self.fail(line, log)
