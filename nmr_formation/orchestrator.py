@@ -56,7 +56,8 @@ from .lockstep_watch import RESUME_TIMEOUT, await_stall
 from .network import SAFE_DOMAIN_IDS, SAFE_DOMAIN_TEXT, child_env, pick_domain_id, use_fleet_transport
 from .processes import POLL, SHUTDOWN_TIMEOUT, ServerChild, StackError, process_age, stop_processes
 from .scenario import Scenario
-from .stack import MAX_RESPAWNS, READY_TIMEOUT, Stack
+from .readiness import READY_TIMEOUT
+from .stack import MAX_RESPAWNS, Stack
 
 END_MARGIN = 0.25             # s run past `duration` so the bag covers the sample at t = duration
 
