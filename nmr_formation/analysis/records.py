@@ -78,9 +78,6 @@ EXTRACTORS = {T_ODOM: _x_odom, T_POSE2D: _x_pose2d, T_TWIST: _x_twist, T_TWIST_S
               T_VEC: _x_vec, T_DIAG: _x_diag, T_STRING: _x_string, T_HEADER: _x_header}
 
 
-PLAIN_HEADERS = tuple(PLAIN_CDR)
-
-
 class TopicRecord:
     """What one pass over the bag collected for a topic."""
 
@@ -147,7 +144,7 @@ def read_topics(path: str, notes: List[str]):
                 got = read_cdr(m.type_name, m.msg) if m.type_name in RAW_READERS else None
                 if got is not None:
                     stamp, row = got
-                elif extract is None and header_first[m.type_name] and bytes(m.msg[:2]) in PLAIN_HEADERS:
+                elif extract is None and header_first[m.type_name] and bytes(m.msg[:2]) in PLAIN_CDR:
                     stamp, row = header_stamp_ns(m.msg), None
                 else:
                     msg = deserialize_message(m.msg, classes[m.type_name])
