@@ -34,6 +34,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from nmr_formation.analysis import load_run, watchdog_stops  # noqa: E402
 from nmr_formation.outdir import claim_fresh  # noqa: E402
 
 BASE = ROOT / 'config' / 'v_formation.yaml'
@@ -114,21 +115,6 @@ def cli_with_memory(*args, timeout: float = LOCKSTEP_TIMEOUT) -> tuple:
         return proc.wait(), peak
 
 
-def watchdog_stops(bag: Path, start_ns: int) -> list[str]:
-    """Nodes that reported a watchdog stop (state stopped / cmd_timeout) after the start."""
-    from nmr_formation.bag import read_bag
-    bad = set()
-    for m in read_bag(bag, topics=['/diagnostics']):
-        stamp = m.msg.header.stamp.sec * 1_000_000_000 + m.msg.header.stamp.nanosec
-        if stamp < start_ns:
-            continue
-        for st in m.msg.status:
-            state = {kv.key: kv.value for kv in st.values}.get('state')
-            if state in ('stopped', 'cmd_timeout'):
-                bad.add(st.name)
-    return sorted(bad)
-
-
 def worst_settle(summary: dict) -> tuple:
     vals = {n: r['settle_1cm_s'] for n, r in summary['followers'].items()}
     if any(v is None for v in vals.values()):
@@ -157,7 +143,7 @@ def wall_row(scn: Path, out: Path, compose: str, duration: float, ref: dict) -> 
         row['settle'], row['worst'] = worst_settle(summary)
         row['settle_ref'] = max(r['settle_1cm_s'] for r in ref['followers'].values())
         row['final_max_m'] = max(r['final_error_m'] for r in summary['followers'].values())
-        row['watchdog'] = watchdog_stops(Path(info['bag']), info['start_ns'])
+        row['watchdog'] = sorted(watchdog_stops(load_run(info['bag'])))
     row['pass'] = (proc.returncode == 0 and row.get('settle') is not None and not row.get('watchdog')
                    and row.get('final_max_m', 1.0) < SETTLE)
     if row['rc'] not in (0, 1):

@@ -14,7 +14,7 @@ import pytest
 import bagfactory
 from nmr_formation import cli
 from nmr_formation.analysis import (CLAIM_OF, CLAIM_RECOVERS, CLAIM_SF, AnalysisError, analyze, load_run,
-                                    summary_from_bag)
+                                    summary_from_bag, watchdog_stops)
 from nmr_formation.replay import qos_from_yaml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -113,6 +113,20 @@ def test_load_run_series(bags):
     assert '/f1/cmd_vel' not in run.latencies            # Twist has no header
     assert {d['name'] for d in run.diagnostics} >= {'/leader/sim', '/f1/controller', '/f1/observer'}
     assert not run.notes and run.complete
+    assert watchdog_stops(run) == {}
+
+
+def test_watchdog_stops_are_the_first_stop_of_each_node_after_the_start():
+    from types import SimpleNamespace
+
+    def status(name, robot, t, state):
+        return {'name': name, 'hardware_id': robot, 't': t, 'values': {'state': state, 'timeouts': '0'}}
+    run = SimpleNamespace(diagnostics=[
+        status('/f1/controller', 'f1', -0.5, 'stopped'),          # before the start: not a stop of the run
+        status('/f1/controller', 'f1', 1.0, 'running'),
+        status('/f1/controller', 'f1', 2.0, 'stopped'), status('/f1/controller', 'f1', 3.0, 'stopped'),
+        status('/f2/sim', 'f2', 2.5, 'cmd_timeout'), status('/f3/observer', 'f3', 2.5, 'waiting_for_inputs')])
+    assert watchdog_stops(run) == {'/f1/controller': ('f1', 2.0), '/f2/sim': ('f2', 2.5)}
 
 
 def test_extended_observer_error(tmp_path):

@@ -31,6 +31,7 @@ import yaml
 from ..bag import BagError, locate_bag
 from ..core.formation import Geometry, offset_point_error, parent_term
 from ..core.kinematics import wrap
+from ..core.watchdog import STOP_STATES
 from ..interfaces import (CMD_VEL, FORMATION_ERROR, FORMATION_SLIDING, OBSERVER_DISTURBANCE, OBSERVER_PARENT_VELOCITY,
                           ODOM, POSE, REFERENCE, REFERENCE_POSE, STABILIZER_ERROR, TRACKING_ERROR, TRACKING_SLIDING,
                           robot_topic)
@@ -450,3 +451,12 @@ def load_run(bag_path) -> RunData:
                    refused=refused, recording=recording)
 
 
+def watchdog_stops(run: RunData) -> Dict[str, tuple]:
+    """Node -> (its robot, the first instant [s after the start] at which it reported a watchdog stop in
+    /diagnostics): `core.watchdog.STOP_STATES`, a controller or observer on a stale input, a sim without a
+    command."""
+    stops: Dict[str, tuple] = {}
+    for d in run.diagnostics:
+        if d['t'] >= 0 and d['values'].get('state') in STOP_STATES:
+            stops.setdefault(d['name'], (d['hardware_id'], d['t']))
+    return stops

@@ -21,6 +21,8 @@ RESET_AFTER_STOP = 1.0   # s: a law stopped longer than this re-initialises its 
 WAIT = 'waiting_for_inputs'   # right after the start: the first messages are on the way
 STOP = 'stopped'              # an input is stale: stop the robot
 RUN = 'running'               # every input is fresh
+CMD_TIMEOUT = 'cmd_timeout'   # a sim without a fresh command: it holds v = w = 0
+STOP_STATES = (STOP, CMD_TIMEOUT)   # the health states (`state` in /diagnostics) of a watchdog stop
 
 
 def fresh(age: Optional[float], timeout: float) -> bool:

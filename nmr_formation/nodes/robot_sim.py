@@ -48,6 +48,7 @@ from nmr_formation.core.plausibility import over_limit
 from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
                                            wrap)
 from nmr_formation.core.alignment import sample_period_ns
+from nmr_formation.core.watchdog import CMD_TIMEOUT
 from nmr_formation.nodes.common import OVER_LIMIT_COUNTER, ShellNode
 from nmr_formation.nodes.health import OK, WARN
 from nmr_formation.nodes.inputs import is_finite_twist, quaternion_from_yaw
@@ -134,7 +135,7 @@ class RobotSim(SimLockstep, ShellNode, name='sim', params=PARAMS):
         self.timed_out = True
         self.health.count('timeouts')
         what = 'no cmd_vel received' if self.last_cmd_time is None else 'no cmd_vel'
-        self.health.set(WARN, 'cmd_timeout',
+        self.health.set(WARN, CMD_TIMEOUT,
                         f'{what} for {self.cmd_timeout:g} s: holding v = w = 0')
 
     def _on_cmd(self, msg: Twist) -> None:
