@@ -61,6 +61,15 @@ class Readiness:
         not report; its pairs are the graph's."""
         return [s.fqn for s in self.specs if s.executable != 'recorder' and self.unmatched.get(s.fqn) != 0]
 
+    def check_waiting(self, should_stop, what: str) -> None:
+        """One look while waiting until `what` (the graph ready, the start): a dead child or a stop request
+        (`should_stop()`) ends the wait with StackError."""
+        self.check_children()
+        if self.any_dead():
+            raise StackError(self.failures[-1])
+        if should_stop():
+            raise StackError(f'stopped before {what}')
+
     def wait_ready(self, timeout: float = READY_TIMEOUT, should_stop=lambda: False, poll=None) -> float:
         """Block until every node is up, every pair is in the graph and every node reports its subscriptions
         matched; seconds waited.  StackError on failure.  `poll(seconds)` spins the orchestrator's node
@@ -70,11 +79,7 @@ class Readiness:
         missing_nodes, missing, unconnected = [s.fqn for s in self.specs], self.pairs, []
         queried = False
         while time.monotonic() - t0 < timeout:
-            self.check_children()
-            if self.any_dead():
-                raise StackError(self.failures[-1])
-            if should_stop():
-                raise StackError('stopped before the graph was ready')
+            self.check_waiting(should_stop, 'the graph was ready')
             if self.digests is not None:
                 try:
                     self.digests.check_before_start(self.node)

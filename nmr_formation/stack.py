@@ -296,11 +296,7 @@ class Stack(Readiness):
         """A host other than the coordinator: wait for the coordinator's /formation/start; the start ns."""
         t0 = time.monotonic()
         while self.start_msg is None:
-            self.check_children()
-            if self.any_dead():
-                raise StackError(self.failures[-1])
-            if should_stop():
-                raise StackError('stopped before the start')
+            self.check_waiting(should_stop, 'the start')
             if self.digests is not None:
                 self.digests.check_before_start(self.node)
             if time.monotonic() - t0 > timeout:
