@@ -72,6 +72,20 @@ def starved(busy: float, achieved: float, configured: float) -> bool:
     return busy >= SATURATED and achieved < KEEP_UP * configured
 
 
+def starvation(busy: float, bag, scn: Scenario) -> str | None:
+    """Why the recorded wall-clock run `bag` of `scn` was starved, in words for the test's output; None if
+    it got its cycles.  Starved: the cores were saturated over the run (`busy`, a CpuMeter's) and the
+    slowest robot's recorded odometry fell below KEEP_UP of the publish rate (`starved`)."""
+    from nmr_formation.bag import bag_info
+    info = bag_info(bag)
+    rate = scn.simulation.publish_rate
+    per_s = {r.name: info.get(f'/{r.name}/odom', {}).get('count', 0) / scn.duration for r in scn.robots}
+    slowest = min(per_s, key=per_s.get)
+    if not starved(busy, per_s[slowest], rate):
+        return None
+    return f'starved: cores {100 * busy:.0f} % busy, {slowest}\'s odometry at {per_s[slowest]:.0f} of {rate:g} Hz'
+
+
 def as_scenario(scenario, out_dir, feedback=None, duration=None) -> Scenario:
     """A Scenario from a path (relative to the repo if not found), a dict (written to out_dir), or a Scenario."""
     if isinstance(scenario, Scenario):

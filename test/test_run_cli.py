@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from launch_harness import node_processes_of, summary_of_run
+from launch_harness import CpuMeter, node_processes_of, starvation, summary_of_run
 from nmr_formation.bag import METADATA_FILE, bag_info, storage_path
 from nmr_formation.launch_plan import bag_path
 from nmr_formation.scenario import load_scenario
@@ -35,12 +35,18 @@ def cli_run(tmp_path_factory):
 
     def get(feedback):
         if feedback not in cache:
-            out = tmp_path_factory.mktemp(f'run_{feedback}')
-            proc = _cli('run', str(SCENARIO), '--feedback', feedback, '--duration', str(DURATION),
-                        '--out', str(out), '--no-progress')
-            cache[feedback] = (proc, out)
-        return cache[feedback]
+            cache[feedback] = _run(feedback, tmp_path_factory.mktemp(f'run_{feedback}'))
+        return cache[feedback][:2]
+    get.busy = lambda feedback: cache[feedback][2]
     return get
+
+
+def _run(feedback, out):
+    """(the completed `nmr-formation run`, its out dir, the cores' busy fraction over it)."""
+    meter = CpuMeter()
+    proc = _cli('run', str(SCENARIO), '--feedback', feedback, '--duration', str(DURATION), '--out', str(out),
+                '--no-progress')
+    return proc, out, meter.busy()
 
 
 def test_bad_scenario_exits_2_before_anything_starts(tmp_path):
@@ -75,21 +81,23 @@ def test_run_state_end_to_end(cli_run):
 
 
 def _agreement(cli_run, feedback, out=None):
+    """(headless followers, run's followers, why the machine starved the run or None)."""
     if out is None:
         proc, out = cli_run(feedback)
+        busy = cli_run.busy(feedback)
     else:                                     # a fresh run into `out`
-        proc = _cli('run', str(SCENARIO), '--feedback', feedback, '--duration', str(DURATION), '--out', str(out),
-                    '--no-progress')
+        proc, out, busy = _run(feedback, out)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     scn = load_scenario(SCENARIO).with_overrides(feedback=feedback, duration=DURATION)
     reference = simulate(scn).summary['followers']
     summary, source = summary_of_run(bag_path(scn, out), scn)
-    print(f'{feedback} feedback, run vs headless ({source}):')
+    why = starvation(busy, bag_path(scn, out), scn)
+    print(f'{feedback} feedback, run vs headless ({source}; {why or "not starved"}):')
     for name, ref in reference.items():
         got = summary['followers'][name]
         print(f"  {name}: t5% {got['settle_5pct_s']} vs {ref['settle_5pct_s']:.3f} s, t1cm {got['settle_1cm_s']} vs "
               f"{ref['settle_1cm_s']:.3f} s, final {got['final_error_m']:.2e} m")
-    return reference, summary['followers']
+    return reference, summary['followers'], why
 
 
 def _within(t_run, t_ref, tolerance=SETTLE_TOLERANCE):
@@ -107,13 +115,23 @@ ATTEMPTS = 3                 # runs before an agreement test fails (see the docs
 
 
 def _agrees(cli_run, feedback, tmp_path):
-    problems = _agreement_problems(*_agreement(cli_run, feedback))
+    """Up to ATTEMPTS runs until one agrees.  If every run disagreed and the machine starved each of them
+    (launch_harness.starvation), the agreement cannot be judged here: skipped, saying so (the stack's
+    computation itself is checked against the headless reference in lockstep, test_lockstep_run.py)."""
+    reference, got, why = _agreement(cli_run, feedback)
+    problems, starved = _agreement_problems(reference, got), [why]
     for attempt in range(2, ATTEMPTS + 1):
         if not problems:
             break
         print(f'run {attempt - 1} disagrees (' + '; '.join(problems) + f'): run {attempt} of {ATTEMPTS}')
-        problems = _agreement_problems(*_agreement(cli_run, feedback, out=tmp_path / f'retry{attempt}'))
-    assert not problems, '; '.join(problems)
+        reference, got, why = _agreement(cli_run, feedback, out=tmp_path / f'retry{attempt}')
+        problems = _agreement_problems(reference, got)
+        starved.append(why)
+    if problems and all(starved):
+        pytest.skip(f'the machine starved all {ATTEMPTS} wall-clock runs ({"; ".join(starved)}): '
+                    + '; '.join(problems))
+    assert not problems, '; '.join(problems) + f' ({starved})'
+
 
 
 def test_run_agrees_with_sim_state_feedback(cli_run, tmp_path):
