@@ -3,7 +3,8 @@
 `simulate_batch(scenarios)` returns what `sim.simulate` returns for each scenario, in order.  Scenarios that
 share a time grid, a law and a feedback mode (`grid_key`) are stacked into one population: their robots are
 rows of the same arrays, each scenario's leader driven by its own trajectory (computed once per distinct
-trajectory and limits), each robot with its own gains, limits, observer, noise stream and disturbance flag.
+trajectory and limits), each robot with its own gains, limits, observer, noise stream, disturbance flag and
+disturbance amplitude (so a sweep over `disturbance.amplitude` is one population).
 Since nothing couples robots of different scenarios, each result equals the scenario run alone
 (test/test_fleet_sim.py).  A group is run in chunks of at most `max_robots` robots (one scenario is never
 split), which bounds the arrays of one run; the single-robot tasks run on `sim.simulate` as they are.
@@ -16,7 +17,7 @@ from typing import Iterable, Iterator
 import numpy as np
 
 from .core.fleet import ESTIMATE_COLUMNS, FOLLOWER_COLUMNS, ROBOT_COLUMNS, FleetSpec, run_fleet
-from .core.kinematics import DISTURBANCES
+from .core.kinematics import make_disturbance
 from .core.step import robot_noise
 from .core.trajectories import make_trajectory
 from .scenario import Scenario
@@ -29,7 +30,7 @@ def grid_key(scn: Scenario) -> tuple:
     from .sim import _time_grid
     T, n = _time_grid(scn)
     observer = scn.observer.type if scn.feedback == 'output' else None
-    disturbance = scn.disturbance.type if scn.disturbance.type != 'none' and scn.disturbance.robots else None
+    disturbance = scn.disturbance.type if scn.disturbance.eta is not None and scn.disturbance.robots else None
     return (T, n, scn.simulation.plant_dt, scn.simulation.latency, scn.controller.type, observer, disturbance)
 
 
@@ -55,13 +56,13 @@ def fleet_spec(scenarios: list[Scenario], cache: dict | None = None) -> FleetSpe
     T, n = _time_grid(first)
     key = grid_key(first)
     cache = {} if cache is None else cache
-    poses, disturbed, noises, leader_cmd = [], [], [], []
+    poses, disturbed, noises, leader_cmd, amplitude = [], [], [], [], []
     fpar: dict = {name: [] for name in ('parent', 'separation', 'bearing', 'offset', 'k1', 'k2', 'a',
                                         'boundary_layer', 'reaching', 'damping', 'anti_windup_tau',
                                         'desai_k1', 'desai_k2', 'v_max', 'w_max', 'observer_eps', 'v_bound',
                                         'w_bound', 's_bound')}
     S = len(scenarios)
-    fposes, fdist, fnoise = [], [], []
+    fposes, fdist, fnoise, famp = [], [], [], []
     row = S
     for s_index, scn in enumerate(scenarios):
         if grid_key(scn) != key:
@@ -72,15 +73,17 @@ def fleet_spec(scenarios: list[Scenario], cache: dict | None = None) -> FleetSpe
             row += 1
         for i, r in enumerate(scn.robots):
             noise = robot_noise(scn.noise.position_std, scn.noise.heading_std, scn.noise.seed, i)
-            dist = scn.disturbance.type != 'none' and r.name in scn.disturbance.robots
+            dist = scn.disturbance.eta is not None and r.name in scn.disturbance.robots
             if i == 0:
                 poses.append(r.pose)
                 disturbed.append(dist)
                 noises.append(noise)
+                amplitude.append(scn.disturbance.amplitude)
                 continue
             fposes.append(r.pose)
             fdist.append(dist)
             fnoise.append(noise)
+            famp.append(scn.disturbance.amplitude)
             g, lim = scn.controller.gains, scn.limits
             v_b, w_b, s_b = observer_bounds(scn.observer, scn.limits)
             for name, value in (('parent', rows[r.parent]), ('separation', r.geometry.separation),
@@ -94,12 +97,13 @@ def fleet_spec(scenarios: list[Scenario], cache: dict | None = None) -> FleetSpe
                 fpar[name].append(value)
         leader_cmd.append(_leader_commands(scn, T, n, cache))
     params = {name: np.array(values, dtype=int if name == 'parent' else float) for name, values in fpar.items()}
-    disturbance = DISTURBANCES[key[6]] if key[6] is not None else None
+    disturbance = make_disturbance(key[6]) if key[6] is not None else None     # at amplitude 1: `amplitude`
     return FleetSpec(T=T, n=n, plant_dt=first.simulation.plant_dt, latency=first.simulation.latency, law=first.controller.type,
                      observer=key[5], disturbance=disturbance,
                      pose=np.array(poses + fposes, dtype=float).reshape(-1, 3),
                      disturbed=np.array(disturbed + fdist, dtype=bool), noise=noises + fnoise,
-                     leader_cmd=np.stack(leader_cmd, axis=1), **params)
+                     leader_cmd=np.stack(leader_cmd, axis=1), amplitude=np.array(amplitude + famp, dtype=float),
+                     **params)
 
 
 def _columns(scenarios: list[Scenario], spec: FleetSpec, out: dict) -> Iterator[dict]:

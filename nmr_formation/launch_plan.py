@@ -136,6 +136,7 @@ def _sim(scn: Scenario, index: int, robot) -> NodeSpec:
     disturbed = scn.disturbance.type != 'none' and robot.name in scn.disturbance.robots
     params = {**_common(robot.name), 'initial_pose': ros_value(robot.pose), **ros_parameters(scn.simulation),
               **_limits(scn), 'disturbance': scn.disturbance.type if disturbed else 'none',
+              **ros_parameters(scn.disturbance),
               **ros_parameters(scn.noise), **ros_parameters(scn.watchdog, 'cmd_timeout')}
     params['noise_seed'] = int(scn.noise.seed) + index       # independent noise per robot
     return NodeSpec('robot_sim', 'sim', ns, robot.name, params,

@@ -14,8 +14,8 @@ from typing import Any, Optional
 
 from dataclasses import fields
 
-from .core.config import (FEEDBACKS, RATE, RATE_RANGE, NoiseConfig, SimulationConfig, WatchdogConfig, ros_name,
-                          ros_value, section_field)
+from .core.config import (FEEDBACKS, RATE, RATE_RANGE, DisturbanceConfig, NoiseConfig, SimulationConfig,
+                          WatchdogConfig, ros_name, ros_value, section_field)
 from .core.formation import ControllerConfig
 from .core.kinematics import DISTURBANCES, Limits
 from .core.observer import ObserverConfig, observer_bounds
@@ -135,6 +135,7 @@ ROBOT_SIM = [
     *section_params(SimulationConfig),
     *limit_params(),
     Param('disturbance', 'none', 'slip disturbance acting on this robot', choices=tuple(DISTURBANCES)),
+    *section_params(DisturbanceConfig),
     *section_params(NoiseConfig),
     param(WatchdogConfig, 'cmd_timeout'),
 ]

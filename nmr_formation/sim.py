@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .core.formation import FormationController
-from .core.kinematics import DISTURBANCES, MeasurementNoise, integrate_held
+from .core.kinematics import MeasurementNoise, integrate_held
 from .core.step import controller_step, observer_step, plant_step, robot_noise
 from .core.metrics import build_summary
 from .core.observer import ExtendedErrorObserver, ParentVelocityObserver, observer_bounds
@@ -143,7 +143,7 @@ def _simulate_formation(scn: Scenario) -> SimResult:
     followers = scn.followers
     output = scn.feedback == 'output'
     traj = make_trajectory(scn.trajectory)
-    disturbance = DISTURBANCES[scn.disturbance.type] if scn.disturbance.type != 'none' else None
+    disturbance = scn.disturbance.eta              # amplitude x eta(t), None when zero
     disturbed = [name in scn.disturbance.robots for name in names]
     # one noise stream per robot (core.step.robot_noise), as each robot's sim draws its own
     noises = [robot_noise(scn.noise.position_std, scn.noise.heading_std, scn.noise.seed, i)
@@ -215,7 +215,7 @@ def _simulate_single(scn: Scenario) -> SimResult:
     T, n = _time_grid(scn)
     robot = scn.robots[0]
     tracking = scn.task == 'tracking'
-    disturbance = DISTURBANCES[scn.disturbance.type] if scn.disturbance.type != 'none' else None
+    disturbance = scn.disturbance.eta
     noise = MeasurementNoise(scn.noise.position_std, scn.noise.heading_std, scn.noise.seed)
     names = [robot.name] + (['reference'] if tracking else [])
     cols = ['t'] + [f'{nm}.{q}' for nm in names for q in ('x', 'y', 'theta', 'v', 'w')]

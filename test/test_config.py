@@ -29,7 +29,7 @@ CHANGED = {'controller.type': 'ism_world', 'observer.type': 'parent_velocity', '
 # section -> the nodes it configures
 NODES = {'controller': ['formation_controller'], 'observer': ['formation_controller', 'hgo_observer'],
          'stabilizer': ['stabilizer'], 'tracker': ['tracker'], 'simulation': ['robot_sim'], 'noise': ['robot_sim'],
-         'watchdog': ['robot_sim', 'formation_controller', 'hgo_observer']}
+         'watchdog': ['robot_sim', 'formation_controller', 'hgo_observer'], 'disturbance': ['robot_sim']}
 
 
 def _doc(stem: str) -> dict:
@@ -143,3 +143,23 @@ def test_replaced_changes_a_section_field_and_leaves_the_original():
     assert r.noise.position_std == scn.noise.position_std and (scn.noise, scn.controller, scn.duration) == before
     with pytest.raises(TypeError):
         scn.replaced(noise__sead=3)
+
+
+def test_the_sims_get_the_disturbance_amplitude_and_the_jump_check_allows_for_it():
+    """disturbance.amplitude reaches every robot_sim as disturbance_amplitude (the disturbed ones apply it,
+    kinematics.make_disturbance), and the nodes' jump check widens by the scaled slip speed."""
+    from nmr_formation.core.kinematics import DISTURBANCE_SPEED
+    doc = _doc('v_formation')
+    speeds = []
+    for amplitude in (1.0, 3.0, 0.0):
+        doc['disturbance'] = {'type': 'paper', 'robots': ['f2'], 'amplitude': amplitude}
+        specs_ = node_specs(parse_scenario(doc), 'out/x')
+        sims = {s.robot: s.parameters for s in specs_ if s.executable == 'robot_sim'}
+        assert {r: (p['disturbance'], p['disturbance_amplitude']) for r, p in sims.items()} == {
+            r: ('paper' if r == 'f2' else 'none', amplitude) for r in ('leader', 'f1', 'f2', 'f3', 'f4')}
+        assert all(check_parameters('robot_sim', p) == [] for p in sims.values())
+        speeds.append(next(s.parameters['jump_speed'] for s in specs_ if s.executable == 'formation_controller'))
+    assert speeds[1] - speeds[2] == pytest.approx(3.0 * DISTURBANCE_SPEED['paper'], abs=1e-12)
+    assert speeds[0] - speeds[2] == pytest.approx(DISTURBANCE_SPEED['paper'], abs=1e-12)
+    assert check_parameters('robot_sim', {'disturbance_amplitude': -1.0}) == [('disturbance_amplitude',
+                                                                               'must be >= 0')]

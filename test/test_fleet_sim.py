@@ -199,3 +199,42 @@ def test_guard_sees_every_sample_and_can_stop_the_run():
     e0 = max(math.hypot(ref.columns[f'{f.name}.e_x'][0], ref.columns[f'{f.name}.e_y'][0]) for f in scn.followers)
     assert seen[0][1] == e0
     assert spec.recorded_floats() == 101 * (5 * 5 + 5 * 4)
+
+
+@pytest.mark.parametrize('amplitude', [0.37, 2.5, 40.0])
+@pytest.mark.parametrize('feedback,observer', MODES)
+def test_fleet_equals_per_robot_with_a_disturbance_amplitude(amplitude, feedback, observer):
+    """disturbance.amplitude != 1: the vectorised engine (one amplitude per robot row) is the per-robot loop
+    (kinematics.ScaledDisturbance), and the amplitude changes the run."""
+    scn = _noisy(load_scenario(ROOT / 'config/v_formation_paper.yaml'), feedback=feedback, observer__type=observer)
+    ref, _ = _both(scn.replaced(disturbance__amplitude=amplitude))
+    one = simulate(scn)
+    assert np.abs(ref.columns['f1.x'] - one.columns['f1.x']).max() > 1e-6
+
+
+@pytest.mark.parametrize('path', ['v_formation_paper.yaml', 'stabilization.yaml', 'tracking_circle.yaml'])
+def test_amplitude_zero_is_an_undisturbed_run(path):
+    """The same bits as disturbance.type none, on both engines and in the single-robot tasks."""
+    scn = load_scenario(ROOT / 'config' / path)
+    scn = scn.replaced(duration=2.0, disturbance__type='paper', disturbance__robots=tuple(r.name for r in scn.robots))
+    none = scn.replaced(disturbance__type='none', disturbance__robots=())
+    engines = ('fleet', 'robot') if scn.task == 'formation' else ('fleet',)
+    for engine in engines:
+        ref = simulate(none, engine=engine)
+        assert_same(ref, simulate(scn.replaced(disturbance__amplitude=0.0), engine=engine), tol=0.0)
+        disturbed = simulate(scn, engine=engine)
+        assert max(np.abs(disturbed.columns[c] - ref.columns[c]).max() for c in ref.columns if c != 't') > 1e-6
+
+
+def test_a_batch_of_amplitudes_is_one_population_equal_to_each_alone():
+    """A sweep over the amplitude stays one vectorised run (the amplitude is per robot, not in grid_key);
+    each result is the scenario run alone, to the bit."""
+    from nmr_formation.batch import grid_key
+    v = _noisy(load_scenario(ROOT / 'config/v_formation.yaml'), duration=2.0)
+    batch = [v.replaced(disturbance__amplitude=a, noise__seed=k) for k, a in enumerate((1.0, 0.5, 3.0, 12.0))]
+    batch.append(v.replaced(disturbance__amplitude=0.0))               # undisturbed: the no-disturbance group
+    assert len({grid_key(s) for s in batch[:4]}) == 1
+    spec = fleet_spec(batch[:4])
+    assert spec.amplitude.tolist() == [1.0, 0.5, 3.0, 12.0] + [1.0] * 4 + [0.5] * 4 + [3.0] * 4 + [12.0] * 4
+    for a, b in zip(batch, simulate_batch(batch)):
+        assert_same(simulate(a, engine='robot'), b, tol=0.0)

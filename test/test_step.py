@@ -2,7 +2,12 @@
 
 import numpy as np
 
-from nmr_formation.core.kinematics import integrate_held, paper_disturbance
+import math
+
+import pytest
+
+from nmr_formation.core.kinematics import (DISTURBANCE_SPEED, DISTURBANCES, ScaledDisturbance, disturbance_speed,
+                                           integrate_held, make_disturbance, paper_disturbance)
 from nmr_formation.core.step import integrate_one, plant_step, robot_noise
 from nmr_formation.scenario import load_scenario
 from nmr_formation.sim import simulate
@@ -61,3 +66,30 @@ def test_headless_noise_uses_the_per_robot_streams():
     e = offset_point_error(own, first, f1.geometry)
     assert math.isclose(r.columns['f1.e_x'][0], e[0], abs_tol=0) and math.isclose(r.columns['f1.e_y'][0], e[1],
                                                                                  abs_tol=0)
+
+
+def test_make_disturbance_is_the_amplitude_times_eta():
+    """The factor's one definition: amplitude 1 is DISTURBANCES[kind] itself (today's runs, bit for bit), 0 or
+    kind none is no disturbance, anything else amplitude x eta(t) to the bit, in integrate_held and in
+    core.step (the sims' and the lockstep nodes' plant) alike; a bad amplitude is refused."""
+    assert make_disturbance('paper') is make_disturbance('paper', 1.0) is DISTURBANCES['paper']
+    assert make_disturbance('paper', 0.0) is None and make_disturbance('none', 3.0) is None
+    eta = make_disturbance('paper', 2.5)
+    assert eta == ScaledDisturbance('paper', 2.5) and hash(eta) == hash(ScaledDisturbance('paper', 2.5))
+    t = np.linspace(0.0, 30.0, 301)
+    assert np.array_equal(eta(t), 2.5 * paper_disturbance(t))
+    hand = (lambda tt: 2.5 * paper_disturbance(tt))
+    pose = (0.3, -0.4, 0.7)
+    for t0 in (0.0, 1.23):
+        held = integrate_held(np.array([pose]), np.array([0.8]), np.array([-0.3]), t0, 0.01, 0.001, eta,
+                              np.array([True]))
+        assert np.array_equal(held, integrate_held(np.array([pose]), np.array([0.8]), np.array([-0.3]), t0, 0.01,
+                                                   0.001, hand, np.array([True])))
+        assert plant_step(pose, (0, 0), (0.8, -0.3), t0, 0.01, 0.001, 0.0, eta, True) == \
+            integrate_one(pose, 0.8, -0.3, t0, 0.01, 0.001, hand, True)
+    assert disturbance_speed('paper', 2.5) == 2.5 * DISTURBANCE_SPEED['paper']
+    for bad in (-0.1, math.inf, math.nan):
+        with pytest.raises(ValueError, match='amplitude'):
+            make_disturbance('paper', bad)
+    with pytest.raises(ValueError, match='windy'):
+        make_disturbance('windy', 1.0)

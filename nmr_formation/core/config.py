@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields
 
-from .kinematics import DISTURBANCES
+from .kinematics import DISTURBANCES, make_disturbance
 
 FEEDBACKS = ('state', 'output')         # feedback: odometry of both robots, or poses and an observer estimate
 CLOCKS = ('wall', 'lockstep')           # simulation.clock: wall-clock time, or lockstep simulation time on /clock
@@ -86,9 +86,17 @@ class SimulationConfig:
 
 @dataclass(frozen=True)
 class DisturbanceConfig:
-    """disturbance: the slip disturbance and the robots it acts on (`robots` typed to their names)."""
+    """disturbance: the slip disturbance, its amplitude and the robots it acts on (`robots` typed to their
+    names).  The slip of a disturbed robot is `amplitude` x eta(t) of `type` (kinematics.make_disturbance)."""
     type: str = setting('paper', 'slip disturbance', ros=None, choices=tuple(DISTURBANCES))
     robots: tuple | str = setting('followers', 'followers, all, none or a list of robot names', ros=None)
+    amplitude: float = setting(1.0, 'factor on the slip disturbance eta(t) (dimensionless; 1 = as defined, '
+                               '0 = undisturbed)', ros='disturbance_amplitude', min=0.0)
+
+    @property
+    def eta(self):
+        """eta(t) of a disturbed robot (kinematics.make_disturbance), None when it is zero."""
+        return make_disturbance(self.type, self.amplitude)
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .kinematics import TWO_PI, wrap
+from .kinematics import TWO_PI, scaled, wrap
 from .observer import DiscreteHGO, hgo_step
 from .step import _eta, _grid, held_sum
 
@@ -52,7 +52,7 @@ class FleetSpec:
     latency: float              # pose -> command delay [s] (core.step.plant_step)
     law: str                    # 'ism', 'ism_world' or 'desai' (core.formation.LAWS)
     observer: str | None        # None (state feedback), 'extended' or 'parent_velocity'
-    disturbance: object         # eta(t) (core.kinematics.DISTURBANCES) or None
+    disturbance: object         # eta(t) at amplitude 1 (core.kinematics.make_disturbance) or None
     pose: np.ndarray            # (R, 3) initial (x, y, theta)
     disturbed: np.ndarray       # (R,) bool
     noise: list                 # R MeasurementNoise (core.step.robot_noise)
@@ -76,6 +76,7 @@ class FleetSpec:
     v_bound: np.ndarray
     w_bound: np.ndarray
     s_bound: np.ndarray
+    amplitude: np.ndarray | None = None     # (R,) each robot's factor on eta (kinematics.scaled); None = 1
 
     @property
     def leaders(self) -> int:
@@ -183,6 +184,11 @@ class _Plant:
     def __init__(self, spec: FleetSpec):
         self.dt, self.latency, self.dist = spec.plant_dt, spec.latency, spec.disturbance
         self.dis = _rows(spec.disturbed) if spec.disturbance is not None else None
+        self.amp = None             # (1, disturbed robots) amplitudes, None when all are 1 (eta as it is)
+        if self.dis is not None and spec.amplitude is not None:
+            amp = np.asarray(spec.amplitude, dtype=float)[self.dis]
+            if not np.all(amp == 1.0):
+                self.amp = amp[None, :]
 
     def _integrate(self, state, v, w, t0: float, interval: float):
         tau, weights = _grid(interval, self.dt)
@@ -194,6 +200,8 @@ class _Plant:
         if self.dis is not None:
             ex, ey = _eta(self.dist, t0, interval, self.dt, tau)
             ex, ey, d = ex[:, None], ey[:, None], self.dis
+            if self.amp is not None:        # ScaledDisturbance's product, one amplitude per robot
+                ex, ey = scaled(self.amp, ex), scaled(self.amp, ey)
             cd, sd = c[:, d], s[:, d]
             fx[:, d] = fx[:, d] - (cd * ex - sd * ey)
             fy[:, d] = fy[:, d] - (sd * ex + cd * ey)

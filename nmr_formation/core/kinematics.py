@@ -59,8 +59,45 @@ def no_disturbance(t):
 
 DISTURBANCES = {'paper': paper_disturbance, 'none': no_disturbance}
 # sup over t >= 0 of |eta(t)| [m/s]: the speed a disturbance adds to a robot's (paper: |eta_1| <= 0.005,
-# |eta_2| < 0.01); the jump check of core.plausibility allows for it
+# |eta_2| < 0.01) at amplitude 1; the jump check of core.plausibility allows for it (`disturbance_speed`)
 DISTURBANCE_SPEED = {'paper': math.hypot(0.005, 0.01), 'none': 0.0}
+
+
+def scaled(amplitude, eta):
+    """The slip of a robot at `amplitude` (disturbance.amplitude, dimensionless) from eta(t) at amplitude 1:
+    `amplitude * eta`, elementwise.  The one definition of the factor: `ScaledDisturbance` applies it for one
+    robot, core.fleet for an array of robots (each with its own amplitude), the same product bit for bit."""
+    return amplitude * eta
+
+
+@dataclass(frozen=True)
+class ScaledDisturbance:
+    """eta(t) of DISTURBANCES[kind] times `amplitude`; compared and hashed by value (core.step caches the
+    stage values of a disturbance function)."""
+    kind: str
+    amplitude: float
+
+    def __call__(self, t):
+        return scaled(self.amplitude, DISTURBANCES[self.kind](t))
+
+
+def make_disturbance(kind: str, amplitude: float = 1.0):
+    """The slip disturbance eta(t) of a robot: DISTURBANCES[kind] scaled by `amplitude` (>= 0), or None when
+    it is zero (kind 'none' or amplitude 0: an undisturbed robot).  At amplitude 1 it is DISTURBANCES[kind]
+    itself.  What every simulator applies: sim (both engines, batch), robot_sim, the lockstep sims."""
+    amplitude = float(amplitude)
+    if kind not in DISTURBANCES:
+        raise ValueError(f"disturbance '{kind}' is not one of {', '.join(DISTURBANCES)}")
+    if not (math.isfinite(amplitude) and amplitude >= 0.0):
+        raise ValueError(f'disturbance amplitude must be finite and >= 0, got {amplitude!r}')
+    if kind == 'none' or amplitude == 0.0:
+        return None
+    return DISTURBANCES[kind] if amplitude == 1.0 else ScaledDisturbance(kind, amplitude)
+
+
+def disturbance_speed(kind: str, amplitude: float = 1.0) -> float:
+    """sup over t >= 0 of |eta(t)| [m/s] of `make_disturbance(kind, amplitude)`."""
+    return float(amplitude) * DISTURBANCE_SPEED[kind]
 
 
 def unicycle_rhs(state, v, w, eta=(0.0, 0.0)):

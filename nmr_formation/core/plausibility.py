@@ -172,7 +172,9 @@ def over_limit(v: float, w: float, v_max: float, w_max: float,
 
 def scenario_bounds(scn) -> JumpBounds:
     """The JumpBounds of a validated scenario's robots (duck-typed `nmr_formation.scenario.Scenario`): its
-    limits, plus the slip disturbance's speed when any robot is disturbed, and its measurement noise."""
-    from .kinematics import DISTURBANCE_SPEED
-    slip = DISTURBANCE_SPEED.get(scn.disturbance.type, 0.0) if scn.disturbance.robots else 0.0
+    limits, plus the slip disturbance's speed (at its amplitude) when any robot is disturbed, and its
+    measurement noise."""
+    from .kinematics import disturbance_speed
+    d = scn.disturbance
+    slip = disturbance_speed(d.type, d.amplitude) if d.robots else 0.0
     return jump_bounds(scn.limits.v_max, scn.limits.w_max, slip, scn.noise.position_std, scn.noise.heading_std)

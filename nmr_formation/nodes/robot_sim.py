@@ -45,7 +45,7 @@ from nav_msgs.msg import Odometry
 from rclpy.time import Duration, Time
 
 from nmr_formation.core.plausibility import over_limit
-from nmr_formation.core.kinematics import (DISTURBANCES, MeasurementNoise, integrate_held, steps_per_period,
+from nmr_formation.core.kinematics import (MeasurementNoise, integrate_held, make_disturbance, steps_per_period,
                                            wrap)
 from nmr_formation.core.alignment import sample_period_ns
 from nmr_formation.nodes.common import OVER_LIMIT_COUNTER, ShellNode
@@ -69,7 +69,7 @@ class RobotSim(SimLockstep, ShellNode, name='sim', params=PARAMS):
         p = self.p
         self.plant_dt = p.plant_dt
         self.limits = limits_from(p.v_max, p.w_max)
-        self.disturbance = None if p.disturbance == 'none' else DISTURBANCES[p.disturbance]
+        self.disturbance = make_disturbance(p.disturbance, p.disturbance_amplitude)   # None: undisturbed
         self.noise = MeasurementNoise(p.noise_position_std, p.noise_heading_std, p.noise_seed)
         self.cmd_timeout = p.cmd_timeout
         self.state = np.array([p.initial_pose], dtype=float)     # (1, 3), theta unwrapped
@@ -98,7 +98,8 @@ class RobotSim(SimLockstep, ShellNode, name='sim', params=PARAMS):
             self._lockstep_init()
         self.get_logger().info(
             f'robot {self.robot!r} at ({p.initial_pose[0]:.3f}, {p.initial_pose[1]:.3f}, '
-            f'{p.initial_pose[2]:.3f}), plant_dt {self.plant_dt:g} s, disturbance {p.disturbance}')
+            f'{p.initial_pose[2]:.3f}), plant_dt {self.plant_dt:g} s, disturbance {p.disturbance} '
+            f'x {p.disturbance_amplitude:g}')
 
     # -- plant ------------------------------------------------------------------------------------------
     def _advance_to(self, t: float) -> None:

@@ -8,6 +8,7 @@
     v_max: 1.5
     w_max: 3.0
     disturbance: paper
+    disturbance_amplitude: 1.0
     noise_position_std: 0.0
     noise_heading_std: 0.0
     noise_seed: 3
