@@ -160,7 +160,7 @@ def sweep_spec(args, scn):
         if not key.startswith('perturb.'):
             raw[key] = list(value) if isinstance(value, list) else value
     try:
-        return parse_sweep(raw, scn.task)
+        return parse_sweep(raw, scn.task, scn.disturbance)
     except ScenarioError as exc:
         option = next((opt for key, (opt, _) in given.items() if exc.field.startswith(f'sweep.{key}')), None)
         raise ScenarioError(option or exc.field, exc.message, scn.path) from None

@@ -82,6 +82,8 @@ def case_document(base: dict, values: dict, unit: np.ndarray, noise_seed: int) -
             section('noise')[name[len('noise_'):]] = value
         elif name == 'latency':
             section('simulation')['latency'] = value
+        elif name == 'disturbance_amplitude':
+            section('disturbance')['amplitude'] = value
         elif name == 'rate':
             sim = section('simulation')               # the rate: snapped to whole plant steps (make_cases)
             section('controller')['rate'] = value
@@ -372,8 +374,8 @@ def region_figure(path: Path, scn: Scenario, spec: SweepSpec, rows: list[dict]) 
     if (~ok).any():
         ax.scatter(xs[~ok], ys[~ok], c='tab:red', marker='x', s=60, label='not converged')
     pa, pb = PERTURBATIONS[a], PERTURBATIONS[b]
-    ax.set_xlabel(f'{a} [{pa.unit}]')
-    ax.set_ylabel(f'{b} [{pb.unit}]')
+    ax.set_xlabel(pa.label)
+    ax.set_ylabel(pb.label)
     ax.set_title(f'Region of attraction: {Path(scn.path).name}, {sum(ok)}/{len(rows)} converged')
     ax.legend(loc='upper center', bbox_to_anchor=(0.5, -0.13), ncol=2, fontsize='small', frameon=False)
     fig.tight_layout()

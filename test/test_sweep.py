@@ -136,6 +136,18 @@ BAD = [
     ({'samples': 3, 'perturb': {'k': [5, 10]}}, ('--samples', '-1'), '--samples: must be >= 1'),
     ({'samples': 3, 'perturb': {'latency': [0.0, 0.01]}}, (), 'sweep.perturb.latency: case 0',
      {'simulation': {'plant_dt': 0.001, 'publish_rate': 100.0, 'clock': 'lockstep'}}),
+    ({'samples': 3, 'perturb': {'disturbance_amplitude': -1}}, (), 'sweep.perturb.disturbance_amplitude: must be >= 0'),
+    ({'samples': 3, 'perturb': {'disturbance_amplitude': [0, 'x']}}, (),
+     'sweep.perturb.disturbance_amplitude[1]: must be a number'),
+    ({'samples': 3, 'perturb': {'disturbance_amplitude': [0, 1, 2]}}, (),
+     'sweep.perturb.disturbance_amplitude: must be a number or a range [lo, hi] (dimensionless)'),
+    (None, ('--perturb', 'disturbance_amplitude=-2:3'), '--perturb disturbance_amplitude: must be >= 0'),
+    ({'samples': 3, 'perturb': {'disturbance_amplitude': [0, 4]}}, (),
+     'sweep.perturb.disturbance_amplitude: scales the slip disturbance, but disturbance.type is none',
+     {'disturbance': {'type': 'none'}}),
+    ({'samples': 3, 'perturb': {'disturbance_amplitude': [0, 4]}}, (),
+     'sweep.perturb.disturbance_amplitude: scales the slip disturbance, but no robot is disturbed',
+     {'disturbance': {'type': 'paper', 'robots': 'none'}}),
     (None, (), 'sweep: missing; add a sweep: section'),
     (None, ('--perturb', 'k=abc'), "--perturb: 'k=abc': write NAME=VALUE or NAME=LO:HI"),
     (None, ('--perturb', 'kk=4:12'), "--perturb kk: unknown key 'kk'; did you mean 'k'"),
@@ -183,3 +195,34 @@ def test_options_alone_make_a_sweep(tmp_path, capsys):
     path = scenario(tmp_path, MC, duration=2.0, name='mc.yaml')
     assert sweep(path, tmp_path / 'g', '--grid', 'k', 'heading_spread', '--steps', 2) == 0
     assert len(rows(tmp_path / 'g')) == 4 and (tmp_path / 'g' / 'region_of_attraction.png').exists()
+
+
+def test_disturbance_amplitude_is_a_perturbation(tmp_path, capsys):
+    """Monte-Carlo over the factor on eta(t): each case's document carries its amplitude, and its row is what
+    `sim` gives for that document; in grid mode it is an axis of the region of attraction, and a larger
+    amplitude leaves a larger error."""
+    path = scenario(tmp_path, {'samples': 4, 'seed': 3, 'worst': 1,
+                               'perturb': {'disturbance_amplitude': [0.0, 3.0]}}, duration=3.0)
+    assert sweep(path, tmp_path / 'mc') == 0
+    got = rows(tmp_path / 'mc')
+    amps = [float(r['disturbance_amplitude']) for r in got]
+    assert len(set(amps)) == 4 and all(0.0 <= a <= 3.0 for a in amps)
+    doc = yaml.safe_load((tmp_path / 'mc' / 'worst_1.yaml').read_text())
+    worst = json.loads((tmp_path / 'mc' / 'summary.json').read_text())['worst'][0]
+    assert doc['disturbance']['amplitude'] == worst['disturbance_amplitude']
+    assert cli.main(['sim', str(tmp_path / 'mc' / 'worst_1.yaml'), '--out', str(tmp_path / 'sim')]) == 0
+    followers = json.loads((tmp_path / 'sim' / 'summary.json').read_text())['followers']
+    row = next(r for r in got if r['case'] == str(worst['case']))
+    for name, f in followers.items():
+        assert row[f'{name}.final_m'] == repr(f['final_error_m'])
+    grid = {'grid': ['disturbance_amplitude', 'switching_gain'], 'steps': [2, 2], 'worst': 0,
+            'perturb': {'disturbance_amplitude': [0.0, 40.0], 'switching_gain': [0.05, 0.11]}}
+    path = scenario(tmp_path, grid, duration=3.0, name='grid.yaml')
+    assert sweep(path, tmp_path / 'g') == 0
+    assert (tmp_path / 'g' / 'region_of_attraction.png').stat().st_size > 10_000
+    got = rows(tmp_path / 'g')
+    assert [(float(r['disturbance_amplitude']), float(r['switching_gain'])) for r in got] == [
+        (a, g) for a in (0.0, 40.0) for g in (0.05, 0.11)]
+    finals = {(float(r['disturbance_amplitude']), float(r['switching_gain'])): float(r['final_m']) for r in got}
+    for g in (0.05, 0.11):
+        assert finals[(40.0, g)] > 1.5 * finals[(0.0, g)], finals

@@ -265,7 +265,7 @@ def parse_scenario(raw, path: str = '<scenario>') -> Scenario:
         reference_pose=reference_pose, controller=controller, observer=observer, stabilizer=stab,
         tracker=sec['tracker'], limits=limits, disturbance=disturbance, noise=sec['noise'], simulation=sim,
         watchdog=sec['watchdog'], recording=rec, graph=graph, raw=raw, fleet=fleet,
-        sweep=parse_sweep(raw.get('sweep'), task), hosts=check_hosts(raw.get('hosts'), robots, rec.enabled))
+        sweep=parse_sweep(raw.get('sweep'), task, disturbance), hosts=check_hosts(raw.get('hosts'), robots, rec.enabled))
 
 
 def _limits(raw) -> Limits:

@@ -18,6 +18,11 @@ class Perturbation:
     positive: bool              # > 0 (else >= 0)
     what: str
 
+    @property
+    def label(self) -> str:
+        """`name [unit]`, or the name alone for a dimensionless one (an axis label)."""
+        return f'{self.name} [{self.unit}]' if self.unit else self.name
+
 
 PERTURBATIONS = {p.name: p for p in (
     Perturbation('position_spread', 'm', 'followers[*].pose[0:2]', False,
@@ -33,6 +38,8 @@ PERTURBATIONS = {p.name: p for p in (
     Perturbation('rate', 'Hz', 'controller.rate', True,
                  'the control rate, rounded to a whole number of plant steps per period'),
     Perturbation('latency', 's', 'simulation.latency', False, 'the modelled pose-to-command delay'),
+    Perturbation('disturbance_amplitude', '', 'disturbance.amplitude', False,
+                 'the factor on the slip disturbance eta(t) of the disturbed robots (1 = as defined)'),
 )}
 SWEEP_DEFAULTS = {'samples': None, 'seed': 1, 'perturb': None, 'grid': None, 'steps': 11, 'worst': 3}
 SWEEP_SAMPLES = 100             # Monte-Carlo cases when neither samples nor grid is given
@@ -54,8 +61,9 @@ class SweepSpec:
         return self.steps[0] * self.steps[1] if self.grid else self.samples
 
 
-def parse_sweep(value, task: str = 'formation') -> SweepSpec | None:
-    """The sweep: section validated (None when absent); ScenarioError naming the field."""
+def parse_sweep(value, task: str = 'formation', disturbance=None) -> SweepSpec | None:
+    """The sweep: section validated (None when absent); ScenarioError naming the field.  `disturbance`: the
+    scenario's disturbance section (robots typed), which an amplitude perturbation needs to act on."""
     if value is None:
         return None
     _mapping(value, 'sweep')
@@ -76,7 +84,8 @@ def parse_sweep(value, task: str = 'formation') -> SweepSpec | None:
         where, v = f'sweep.perturb.{name}', raw[name]
         if isinstance(v, (list, tuple)):
             if len(v) != 2:
-                raise ScenarioError(where, f'must be a number or a range [lo, hi] ({p.unit}), got {short(v)}')
+                raise ScenarioError(where, f"must be a number or a range [lo, hi] ({p.unit or 'dimensionless'}), "
+                                    f'got {short(v)}')
             lo, hi = (_number(x, f'{where}[{i}]', positive=p.positive, nonneg=not p.positive)
                       for i, x in enumerate(v))
             if lo > hi:
@@ -84,6 +93,13 @@ def parse_sweep(value, task: str = 'formation') -> SweepSpec | None:
         else:
             lo = hi = _number(v, where, positive=p.positive, nonneg=not p.positive)
         perturb[name] = (lo, hi)
+    if 'disturbance_amplitude' in perturb and disturbance is not None:
+        if disturbance.type == 'none':
+            raise ScenarioError('sweep.perturb.disturbance_amplitude', 'scales the slip disturbance, but '
+                                'disturbance.type is none: set disturbance.type: paper, or drop this perturbation')
+        if not disturbance.robots:
+            raise ScenarioError('sweep.perturb.disturbance_amplitude', 'scales the slip disturbance, but no robot '
+                                'is disturbed: set disturbance.robots (e.g. followers), or drop this perturbation')
     seed = _integer(s['seed'], 'sweep.seed')
     if not 0 <= seed < 2 ** 63:
         raise ScenarioError('sweep.seed', f'must be in 0 .. 2^63 - 1, got {short(seed)}')
