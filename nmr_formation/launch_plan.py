@@ -437,6 +437,7 @@ def node_specs(scenario: Scenario, out_dir) -> list[NodeSpec]:
         published += [(START_TOPIC, ORCHESTRATOR), (SCENARIO_TOPIC, ORCHESTRATOR)]
         rec.pairs = [Pair(t, pub, rec.fqn) for t, pub in published if not pattern.search(t)]
         rec.subscribes = sorted({p.topic for p in rec.pairs})
+        rec.parameters['expected_topics'] = rec.subscribes   # it reports their DDS matches (nodes/recorder)
         # Every node has a /parameter_events publisher from its creation on (rclpy's), so waiting for the
         # recorder's subscription to each costs nothing and a parameter set from the start on is recorded.
         # Not in `subscribes`: that topic carries messages only when a parameter is set.

@@ -217,6 +217,10 @@ def _recorder() -> list[Param]:
         Param('queue_depth', 1000, 'history depth of each subscription: the messages a topic may have waiting '
               'while the recorder is behind (10 s at 100 Hz); more are dropped, counted and reported as lost',
               min=1),
+        # the run's plan (launch_plan): until it records /formation/start the recorder reports on /diagnostics
+        # which of these have no publisher matched to its subscription, as every node does for its inputs
+        Param('expected_topics', [], 'topics the run will publish; reported unmatched until each has a matched '
+              'publisher (empty = no report)', type=PARAMETER_STRING_ARRAY),
     ]
 
 

@@ -57,9 +57,9 @@ class Readiness:
 
     def unconnected(self) -> list[str]:
         """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription: the
-        DDS-level check behind the graph's (see nodes.common.ShellNode._check_matched).  The recorder does
-        not report; its pairs are the graph's."""
-        return [s.fqn for s in self.specs if s.executable != 'recorder' and self.unmatched.get(s.fqn) != 0]
+        DDS-level check behind the graph's (see nodes.common.ShellNode._check_matched; the recorder reports
+        its planned topics, nodes/recorder).  An optional node (the live view) does not hold the run."""
+        return [s.fqn for s in self.specs if s.required and self.unmatched.get(s.fqn) != 0]
 
     def wait_ready(self, timeout: float = READY_TIMEOUT, should_stop=lambda: False, poll=None) -> float:
         """Block until every node is up, every pair is in the graph and every node reports its subscriptions

@@ -55,9 +55,11 @@ from nmr_formation.nodes.inputs import steady_clock, subscribe_with_info
 from nmr_formation.nodes.params import declare_parameters
 from nmr_formation.interfaces import CLOCK_TOPIC, FRAMES_TOPIC, MARKERS_TOPIC, RECORDED_TOPIC
 from nmr_formation.interfaces import DIAGNOSTICS_TOPIC, PARAMETER_EVENTS, ROSOUT
+from nmr_formation.interfaces import DIAGNOSTICS_QOS, START_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY
 from nmr_formation.view import ViewWriter
 
 DISCOVERY_PERIOD = 0.2  # s between looks at the graph
+MATCH_PERIOD = 0.2  # s between looks at the planned topics' matches, until the start
 FLUSH_PERIOD = 0.25  # s between flushes of the bag to the OS
 LOST_MARK = '; lost: '  # in the final log line, before lost_summary()
 PROGRESS_EVERY = 20  # /clock messages between two reports on RECORDED_TOPIC
@@ -133,6 +135,17 @@ class Recorder(Node):
             from std_msgs.msg import Header
             self._progress_pub = self.create_publisher(Header, RECORDED_TOPIC, 10)
         self._discovery_timer = self.create_timer(DISCOVERY_PERIOD, self._discover, clock=steady_clock())
+        # The run starts when the graph lists this node's subscriptions, but a reader the graph lists may not
+        # be matched to its writer yet, and a volatile topic's samples sent before that are lost without a
+        # loss event (in lockstep the first samples follow the start at once).  So, as the other nodes do,
+        # the recorder reports which planned topics have no matched publisher, until it records the start.
+        self._expected = sorted({self._absolute(t) for t in self._string_array('expected_topics')})
+        self._started = False
+        self._match_report = None
+        if self._expected:
+            from diagnostic_msgs.msg import DiagnosticArray
+            self._diag_pub = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+            self._match_timer = self.create_timer(MATCH_PERIOD, self._report_matched, clock=steady_clock())
         self._flush_timer = self.create_timer(FLUSH_PERIOD, self._bag.flush, clock=steady_clock())
         self.get_logger().info(f'Recording to {self.output}')
 
@@ -193,6 +206,27 @@ class Recorder(Node):
             request_qos(publishers, self._queue_depth), raw=True, event_callbacks=events)
         self.get_logger().info(f'Subscribed to topic {topic} [{type_name}]')
 
+    def _report_matched(self) -> None:
+        """`unmatched_inputs` / `unmatched_topics` of the planned topics on /diagnostics: at once when they
+        change, else once a second (a report sent before the orchestrator's reader matched is lost)."""
+        if self._started:
+            self._match_timer.cancel()
+            return
+        unmatched = [t for t in self._expected
+                     if t not in self._recorded or self._recorded[t].get_publisher_count() == 0]
+        now = time.monotonic()
+        if self._match_report is not None and self._match_report[1] == unmatched and now - self._match_report[0] < 1.0:
+            return
+        self._match_report = (now, unmatched)
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=self.get_fully_qualified_name(),
+                                  message='recording' if not unmatched else f'{len(unmatched)} topics not matched yet',
+                                  values=[KeyValue(key=UNMATCHED_KEY, value=str(len(unmatched))),
+                                          KeyValue(key=UNMATCHED_TOPICS_KEY, value=' '.join(unmatched))])
+        msg = DiagnosticArray(status=[status])
+        msg.header.stamp = self.get_clock().now().to_msg()
+        self._diag_pub.publish(msg)
+
     # -- recording
 
     def _on_message(self, topic: str, data: bytes, info) -> None:
@@ -203,6 +237,8 @@ class Recorder(Node):
         publish_ns = info.get('source_timestamp') or log_ns
         self._bag.write(topic, data, log_ns, publish_ns)
         self.counts[topic] += 1
+        if topic == START_TOPIC:
+            self._started = True
         gaps = self._gaps.get(topic)
         if gaps is not None:
             missed = gaps.see(info.get('publication_sequence_number'))

@@ -1,3 +1,6 @@
 /recorder:
   ros__parameters:
     exclude: ^/rosout$
+    expected_topics: [/diagnostics, /formation/scenario, /formation/start, /robot/cmd_vel,
+      /robot/cmd_vel_out, /robot/odom, /robot/pose, /robot/reference/pose, /robot/tracking/error,
+      /robot/tracking/sliding]
