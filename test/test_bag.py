@@ -833,3 +833,58 @@ def test_recorder_topic_selection(tmp_path):
     info = bag_info(tmp_path / 'hidden')
     assert info['/rosout']['type'] == 'rcl_interfaces/msg/Log'
     assert info['/b']['count'] == recorders['hidden'].counts['/b'] > 0
+
+
+def test_recorder_reports_its_planned_topics_until_the_start(tmp_path):
+    """With expected_topics, the recorder says on /diagnostics which of them have no publisher matched to its
+    subscription (unmatched_inputs, unmatched_topics), 0 once a publisher is matched, and stops reporting
+    once it has recorded /formation/start."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import Header, String
+
+    from nmr_formation.interfaces import (DIAGNOSTICS_QOS, DIAGNOSTICS_TOPIC, LATCHED_QOS, START_TOPIC,
+                                          UNMATCHED_KEY, UNMATCHED_TOPICS_KEY)
+    from nmr_formation.nodes.recorder import Recorder
+
+    context = Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID)
+    reports = []
+    recorder = None
+    try:
+        node = rclpy.create_node('planned_publisher', context=context)
+
+        def on_diag(msg):
+            for st in msg.status:
+                if st.name == '/rec_planned':
+                    reports.append({kv.key: kv.value for kv in st.values})
+        node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diag, DIAGNOSTICS_QOS)
+        recorder = Recorder('rec_planned', context=context, parameter_overrides=[
+            Parameter('output', value=str(tmp_path / 'planned')),
+            Parameter('expected_topics', value=['/planned', START_TOPIC])])
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        executor.add_node(recorder)
+
+        def spin_until(predicate, timeout=20.0):
+            deadline = time.monotonic() + timeout
+            while time.monotonic() < deadline and not predicate():
+                executor.spin_once(timeout_sec=0.05)
+            return predicate()
+        start_pub = node.create_publisher(Header, START_TOPIC, LATCHED_QOS)
+        assert spin_until(lambda: any(r[UNMATCHED_TOPICS_KEY] == '/planned' for r in reports)), reports
+        planned = node.create_publisher(String, '/planned', 10)
+        assert spin_until(lambda: reports and reports[-1][UNMATCHED_KEY] == '0'), reports[-3:]
+        assert planned.get_subscription_count() >= 1
+        start_pub.publish(Header(frame_id='run'))
+        assert spin_until(lambda: recorder.counts.get(START_TOPIC))
+        spin_until(lambda: False, timeout=1.5)                # no report once the start is recorded
+        n = len(reports)
+        spin_until(lambda: False, timeout=1.5)
+        assert len(reports) == n
+    finally:
+        if recorder is not None:
+            recorder.close()
+        rclpy.try_shutdown(context=context)
