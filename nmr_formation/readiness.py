@@ -57,9 +57,9 @@ class Readiness:
 
     def unconnected(self) -> list[str]:
         """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription: the
-        DDS-level check behind the graph's (see nodes.common.ShellNode._check_matched).  The recorder does
-        not report; its pairs are the graph's."""
-        return [s.fqn for s in self.specs if s.executable != 'recorder' and self.unmatched.get(s.fqn) != 0]
+        DDS-level check behind the graph's (see nodes.common.ShellNode._check_matched; the recorder reports
+        its planned topics, nodes/recorder).  An optional node (the live view) does not hold the run."""
+        return [s.fqn for s in self.specs if s.required and self.unmatched.get(s.fqn) != 0]
 
     def check_waiting(self, should_stop, what: str) -> None:
         """One look while waiting until `what` (the graph ready, the start): a dead child or a stop request
