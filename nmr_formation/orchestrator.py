@@ -50,6 +50,7 @@ import time
 from pathlib import Path
 
 from .bag import storage_path
+from .cpu import SATURATED, CpuMeter
 from .launch_plan import error_topics
 from . import network
 from .lockstep_watch import RESUME_TIMEOUT, await_stall
@@ -258,7 +259,7 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
         f'{len(stack.specs)} nodes in {len(stack.children)} processes, logs in {out_dir / "logs"}')
     lockstep = scenario.simulation.clock == 'lockstep'
     completed = False
-    ready_s = since_cmd = ran_s = None
+    ready_s = since_cmd = ran_s = cpu_busy = None
     stop_reason = None
     with _Signals(lambda: stack) as sig:
         try:
@@ -284,6 +285,7 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
                 log(f'scenario digest {stack.digests.own["sha256"][:12]}, the same on host'
                     f'{"s" if len(stack.digests.hosts()) > 1 else ""} {", ".join(stack.digests.hosts())}')
             prog = _Progress(stack, progress and not lockstep)   # lockstep: the clock's reports instead
+            meter = CpuMeter()                                 # the machine over the motion (nmr_formation.cpu)
             if stack.coordinator:
                 stack.start()
             else:
@@ -336,6 +338,8 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
                     break
             prog.end()
             ran_s = stack.elapsed()
+            cpu_busy = meter.busy()
+            cpu_busy = None if cpu_busy is None else round(cpu_busy, 3)
             executor.remove_node(stack.node)
             if sig.reason is not None and not stack.any_dead():
                 completed = True              # a user stop still finalizes
@@ -370,7 +374,12 @@ def _run(scenario: Scenario, out_dir: Path, domain_id, respawn, progress, ready_
     lost = recorder_lost(stack)
     if lost is not None:
         log(f'recording: messages DDS reported lost before they reached the recorder: {lost}')
-    extra = {'clock': scenario.simulation.clock, 'compose': compose, 'duration': scenario.duration}
+    extra = {'clock': scenario.simulation.clock, 'compose': compose, 'duration': scenario.duration,
+             'cpu_busy': cpu_busy}
+    if cpu_busy is not None and cpu_busy >= SATURATED and not lockstep:
+        log(f'note: the cores were {100 * cpu_busy:.0f} % busy during the run: in wall-clock time the nodes '
+            f'then run below their rates, and the errors show the machine as much as the laws '
+            f'(a run with --clock lockstep does not depend on it)')
     if host is not None:
         extra.update(host=host, coordinator=scenario.coordinator, hosts_lost=stack.hosts_lost,
                      discovery_server=stack.transport.discovery_server, scenario_digest=stack.digests.own,

@@ -25,41 +25,25 @@ from pathlib import Path
 
 import yaml
 
+from nmr_formation import cpu
 from nmr_formation.processes import pid_alive
 from nmr_formation.scenario import Scenario, load_scenario, parse_scenario
 from nmr_formation.stack import Stack
 
 REPO = Path(__file__).resolve().parents[1]
-SATURATED = 0.9          # busy fraction of all cores from which the machine counts as saturated
+SATURATED = cpu.SATURATED
 KEEP_UP = 0.9            # fraction of its configured rate below which a sim has fallen behind
 FORMATION_BAND = (0.01, 0.005)   # m: p90 and median of |e| of a follower that keeps formation (wall clock)
 STARVED_BAND = (0.04, 0.015)     # m: the same, judged in a starved run (see CpuMeter)
 
 
-def _cpu_times() -> tuple[int, int]:
-    """(busy, total) jiffies of all cores since boot, from /proc/stat (busy: all but idle and iowait)."""
-    with open('/proc/stat') as fh:
-        fields = [int(v) for v in fh.readline().split()[1:]]
-    idle = fields[3] + (fields[4] if len(fields) > 4 else 0)
-    total = sum(fields[:8])
-    return total - idle, total
-
-
-class CpuMeter:
-    """How busy the machine's cores were since the meter was made (all processes, this one included).
-
-    A wall-clock stack at 100 Hz needs the cycles it is configured for; on a shared 2-core machine it does
-    not always get them, and its rates then fall for that reason alone.  Tests that judge rates or the
-    errors of a wall-clock run use `saturated()` to tell the two cases apart and say which one they judged.
-    """
-
-    def __init__(self):
-        self.start = _cpu_times()
+class CpuMeter(cpu.CpuMeter):
+    """nmr_formation.cpu's meter, for tests that judge rates or the errors of a wall-clock run: `starved()`
+    tells a run the machine starved from a slow node, and the test says which one it judged."""
 
     def busy(self) -> float:
-        busy, total = _cpu_times()
-        dt = total - self.start[1]
-        return (busy - self.start[0]) / dt if dt > 0 else 0.0
+        busy = super().busy()
+        return 0.0 if busy is None else busy
 
     def starved(self, achieved: float, configured: float) -> bool:
         """The run did not get its cycles: the cores were saturated and the sims' rate `achieved` fell
@@ -72,18 +56,32 @@ def starved(busy: float, achieved: float, configured: float) -> bool:
     return busy >= SATURATED and achieved < KEEP_UP * configured
 
 
-def starvation(busy: float, bag, scn: Scenario) -> str | None:
+def starvation(busy: float | None, bag, scn: Scenario) -> str | None:
     """Why the recorded wall-clock run `bag` of `scn` was starved, in words for the test's output; None if
-    it got its cycles.  Starved: the cores were saturated over the run (`busy`, a CpuMeter's) and the
-    slowest robot's recorded odometry fell below KEEP_UP of the publish rate (`starved`)."""
+    it got its cycles.  Starved: the cores were saturated over the run (`busy`: a CpuMeter's, or run.json's
+    `cpu_busy` over the motion; None = not known, not starved) and the
+    node furthest behind fell below KEEP_UP of its rate (`starved`): a sim's odometry against the publish
+    rate, or a follower's cmd_vel against the control rate (with the sims on time, the controllers are
+    the ones a saturated machine holds back: seen, 43 Hz of 100)."""
     from nmr_formation.bag import bag_info
-    info = bag_info(bag)
-    rate = scn.simulation.publish_rate
-    per_s = {r.name: info.get(f'/{r.name}/odom', {}).get('count', 0) / scn.duration for r in scn.robots}
-    slowest = min(per_s, key=per_s.get)
-    if not starved(busy, per_s[slowest], rate):
+    if busy is None:
         return None
-    return f'starved: cores {100 * busy:.0f} % busy, {slowest}\'s odometry at {per_s[slowest]:.0f} of {rate:g} Hz'
+    info = bag_info(bag)
+    due = {f'/{r.name}/odom': scn.simulation.publish_rate for r in scn.robots}
+    due.update({f'/{f.name}/cmd_vel': scn.control_rate for f in scn.followers})
+    ratio = {t: _rate(info.get(t)) / rate for t, rate in due.items()}
+    slowest = min(ratio, key=ratio.get)
+    if not starved(busy, ratio[slowest], 1.0):
+        return None
+    return (f'starved: cores {100 * busy:.0f} % busy, {slowest} at {ratio[slowest] * due[slowest]:.0f} of '
+            f'{due[slowest]:g} Hz')
+
+
+def _rate(info) -> float:
+    """A topic's recorded rate [Hz] over the span of its messages (bag_info's entry; 0 without one)."""
+    if not info or info['count'] < 2 or info['last_ns'] <= info['first_ns']:
+        return 0.0
+    return (info['count'] - 1) / ((info['last_ns'] - info['first_ns']) * 1e-9)
 
 
 def as_scenario(scenario, out_dir, feedback=None, duration=None) -> Scenario:

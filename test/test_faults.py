@@ -897,9 +897,11 @@ def test_two_runs_do_not_hear_each_other(cli):
         scenario = json.loads(rec.topics['/formation/scenario'][0].msg.data)
         run_ids[k] = scenario['run_id']
         assert scenario['run_id'] == run_json(run.out)['run_id'] == rec.topics['/formation/start'][0].msg.frame_id
-        nodes = {st.name for _, st, _ in rec.statuses()}
+        # the robots' nodes (the recorder, no robot's, reports its matches before the start too)
+        robot_statuses = [st for _, st, _ in rec.statuses() if st.name != '/recorder']
+        nodes = {st.name for st in robot_statuses}
         assert {n.split('/')[1] for n in nodes} == own, (k, nodes)
-        assert {st.hardware_id for _, st, _ in rec.statuses()} == own
+        assert {st.hardware_id for st in robot_statuses} == own
         for robot in own:                     # one publisher per topic: at most ~the configured rate
             info = rec.info[f'/{robot}/odom']
             span = (info['last_ns'] - info['first_ns']) * 1e-9

@@ -434,7 +434,7 @@ def test_wall_run_with_a_forged_leader_odom_changes_no_error_by_1_cm(tmp_path):
     between two wall runs; STARVED_MAX if the machine starved either run), and the analysis (which drops the forged odometry) agrees.  (In the first half second two wall-clock runs differ by up to 1.4 cm anyway, with or
     without a forger: the nodes' start spread, measured here; the burst comes at t = 2-3 s.)"""
     import numpy as np
-    from launch_harness import CpuMeter, starvation
+    from launch_harness import starvation
     from test_faults import CliRun, v_formation, write_scenario
 
     from nmr_formation.analysis import summary_from_bag
@@ -444,7 +444,6 @@ def test_wall_run_with_a_forged_leader_odom_changes_no_error_by_1_cm(tmp_path):
     scn = load_scenario(path).with_overrides(feedback='state', duration=duration)
     for name in ('clean', 'forged'):
         out = tmp_path / name
-        meter = CpuMeter()
         run = CliRun(path, out, duration, '--feedback', 'state')
         intruder = None
         try:
@@ -459,7 +458,8 @@ def test_wall_run_with_a_forged_leader_odom_changes_no_error_by_1_cm(tmp_path):
             if intruder is not None:
                 intruder.close()
             run.close()
-        runs[name], starved[name] = run, starvation(meter.busy(), run.bag, scn)
+        busy = json.loads((out / 'run.json').read_text()).get('cpu_busy')
+        runs[name], starved[name] = run, starvation(busy, run.bag, scn)
     clean, forged = _errors_by_time(runs['clean'].bag), _errors_by_time(runs['forged'].bag)
     worst = {}
     for f, series in clean.items():

@@ -11,8 +11,9 @@ and the cell's outcome, from the recording:
 * stabilization / tracking: the robot's error falls below a fifth of its initial value;
 * a formation with actuator limits (feasible for the run: `Scenario.infeasible()`): every follower's
   formation error falls below a fifth of its initial value; in a run the machine starved
-  (`launch_harness.starvation`: cores saturated, a sim below 90 % of its rate) a follower may instead have
-  been stopped by its watchdog on a stale input, which it must have said in /diagnostics;
+  (`launch_harness.starvation`: cores saturated, a sim or a controller below 90 % of its rate) a follower
+  may instead have been stopped by its watchdog on a stale input, or one of its ancestors, which must
+  have said so in /diagnostics;
 * a formation without limits (the paper's case: its transient commands hundreds of m/s, so in wall-clock
   time latency dominates it): every recorded command and odometry sample is finite;
 * lockstep: the recorded poses, applied commands and formation errors equal the headless reference's at
@@ -35,7 +36,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from launch_harness import CpuMeter, starvation
+from launch_harness import starvation
 from nmr_formation.scenario import CLOCKS, OBSERVERS, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -98,15 +99,13 @@ def _run_cell(cell: Cell, out: Path) -> dict:
             '--duration', str(_duration(cell)), '--out', str(out / 'run'), '--no-progress']
     if cell.observer:
         args += ['--observer', cell.observer]
-    meter = CpuMeter()
     run = _cli(args, CELL_TIMEOUT)
-    busy = meter.busy()
     info_path = out / 'run' / 'run.json'
     info = json.loads(info_path.read_text()) if info_path.exists() else {}
     analyze = None
     if info.get('bag'):
         analyze = _cli(['analyze', info['bag'], '--out', str(out / 'analysis')], 120)
-    return {'run': run, 'info': info, 'analyze': analyze, 'out': out, 'busy': busy}
+    return {'run': run, 'info': info, 'analyze': analyze, 'out': out}
 
 
 @pytest.fixture(scope='module')
@@ -184,14 +183,21 @@ def test_cell(cell, matrix):
     for name, row in rows.items():
         assert math.isfinite(row['final_error_m'])
     late = {name: row for name, row in rows.items() if not row['final_error_m'] < SHRINK * row['initial_error_m']}
-    why = starvation(res['busy'], info['bag'], scn.with_overrides(duration=_duration(cell))) if late else None
+    why = starvation(info.get('cpu_busy'), info['bag'], scn.with_overrides(duration=_duration(cell))) if late else None
     if why:
-        # a run the machine starved: a follower that did not converge was stopped by its watchdog, which
-        # said so in /diagnostics (the designed behaviour on stale inputs, module doc)
+        # a run the machine starved: a follower that did not converge was stopped by its watchdog, or one of
+        # its ancestors was (its slot moved with the stopped robot), which said so in /diagnostics (the
+        # designed behaviour on stale inputs, module doc)
         from nmr_formation.analysis import watchdog_stops
         stopped = {robot for robot, _ in watchdog_stops(data).values()}
+        parent = {r.name: r.parent for r in scn.robots}
+
+        def chain(name):
+            while name is not None:
+                yield name
+                name = parent.get(name)
         print(f'{cell.id}: {why}; not converged {sorted(late)}, watchdog stops on {sorted(stopped)}')
-        late = {name: row for name, row in late.items() if name not in stopped}
+        late = {name: row for name, row in late.items() if not stopped & set(chain(name))}
     assert not late, (why or 'not starved', late)
     if scn.task == 'formation':
         assert summary['feasibility']['feasible'] is True

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from launch_harness import CpuMeter, node_processes_of, starvation, summary_of_run
+from launch_harness import node_processes_of, starvation, summary_of_run
 from nmr_formation.bag import METADATA_FILE, bag_info, storage_path
 from nmr_formation.launch_plan import bag_path
 from nmr_formation.scenario import load_scenario
@@ -42,11 +42,11 @@ def cli_run(tmp_path_factory):
 
 
 def _run(feedback, out):
-    """(the completed `nmr-formation run`, its out dir, the cores' busy fraction over it)."""
-    meter = CpuMeter()
+    """(the completed `nmr-formation run`, its out dir, the cores' busy fraction over its motion)."""
     proc = _cli('run', str(SCENARIO), '--feedback', feedback, '--duration', str(DURATION), '--out', str(out),
                 '--no-progress')
-    return proc, out, meter.busy()
+    info = out / 'run.json'
+    return proc, out, json.loads(info.read_text()).get('cpu_busy') if info.exists() else None
 
 
 def test_bad_scenario_exits_2_before_anything_starts(tmp_path):
@@ -73,6 +73,8 @@ def test_run_state_end_to_end(cli_run):
     assert set(summary['followers']) == {'f1', 'f2', 'f3', 'f4'}
     run = json.loads((out / 'run.json').read_text())
     assert run['ok'] and all(rc == 0 for rc in run['exit_codes'].values()), run
+    assert 0.0 < run['cpu_busy'] <= 1.0, run['cpu_busy']       # the cores over the motion (nmr_formation.cpu)
+    assert ('note: the cores were' in proc.stdout) == (run['cpu_busy'] >= 0.9)
     assert run['bag'] == str(bag.resolve()) and f'bag: {bag.resolve()}' in proc.stdout
     assert sorted(p.name for p in (out / 'logs').iterdir()) == sorted(
         f'{k}.log' for k in ['recorder', 'leader_sim', 'leader_reference']
