@@ -448,9 +448,15 @@ def node_specs(scenario: Scenario, out_dir) -> list[NodeSpec]:
     return specs
 
 
-def plan(scenario: Scenario, out_dir, python: str | None = None) -> list[NodeSpec]:
-    """The node processes of a scenario, parameter files written under out_dir/params.  See module doc."""
+def plan(scenario: Scenario, out_dir, python: str | None = None, foxglove: int | None = None) -> list[NodeSpec]:
+    """The node processes of a scenario, parameter files written under out_dir/params.  See module doc.
+    `foxglove`: the port on which the recorder also serves the live view (`run --foxglove`, nmr_formation.live)."""
     specs = node_specs(scenario, out_dir)
+    if foxglove is not None:
+        from .live import live_topics
+        for s in specs:
+            if s.executable == 'recorder':
+                s.parameters.update(foxglove_port=int(foxglove), foxglove_topics=live_topics(scenario))
     directory = Path(out_dir) / 'params'
     directory.mkdir(parents=True, exist_ok=True)
     python = python or sys.executable

@@ -10,8 +10,13 @@ schemas means one set of topic names and message paths for the live view, a repl
 so the one shipped layout (`foxglove/nmr_formation_layout.json`, `layout()`) serves all three, and the
 live path does no per-message conversion in Python.
 
-In a run the server lives in a process of its own, the node `live_view`: a `Recorder` whose sink is the
-server instead of a bag (the same discovery, raw subscriptions and view messages), started by the
+In a run that records (the default) the recorder serves it: it receives every message anyway, so its sink
+becomes a `LiveTee`, the bag first and then the server, and the live view costs the run no DDS delivery
+(a process of its own subscribing to the same topics took the cores' share that made the control latency
+31 % longer with a client connected: bench/bench_live.py).  The server's errors are caught and end only the
+live view; the bag is written first and closed first.  A run that does not record, or a host other than
+the coordinator, runs the server in a process of its own, the node `live_view`: a `Recorder` whose sink is
+the server instead of a bag (the same discovery, raw subscriptions and view messages), started by the
 orchestrator beside the run's nodes; it is in no control path and no node waits for it.  The SDK's server
 runs on its own threads: `Channel.log` only queues a message per connected client (dropping the oldest
 beyond `message_backlog_size`), so nothing blocks when no client is connected or a client is slow.
@@ -114,6 +119,63 @@ class FoxgloveSink:
             self.server = None
 
 
+class LiveTee:
+    """The recorder's sink in a run with --foxglove: every message goes to the bag first, then the live
+    view's topics (`topics`, empty = all; the fleet view's always) to a FoxgloveSink on `port`.  The live
+    view never costs the recording a message: an error of the server (or a port taken since the check)
+    is logged once (`log`, a logger's warning) and the server dropped; the bag goes on."""
+
+    def __init__(self, bag, port: int, topics=(), log=print):
+        self.bag, self._log = bag, log
+        self._topics = set(topics) | {MARKERS_TOPIC, FRAMES_TOPIC} if topics else None
+        self.server = None
+        self._guard(lambda: setattr(self, 'server', FoxgloveSink(port)), 'starting')
+        self.port = self.server.port if self.server is not None else None
+
+    def _guard(self, call, what: str) -> None:
+        try:
+            call()
+        except Exception as err:  # noqa: BLE001 - the live view never costs the recording a message
+            server, self.server = self.server, None
+            self._log(f'live view: {what} the Foxglove server failed ({type(err).__name__}: {err}); '
+                      f'serving nothing more, recording goes on')
+            if server is not None:
+                try:
+                    server.close()
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def _served(self, topic: str) -> bool:
+        return self.server is not None and (self._topics is None or topic in self._topics)
+
+    def add_topic(self, topic: str, type_name: str, *args, **kwargs) -> None:
+        self.bag.add_topic(topic, type_name, *args, **kwargs)
+        if self._served(topic):
+            self._guard(lambda: self.server.add_topic(topic, type_name, *args, **kwargs), f'adding {topic} to')
+
+    def write(self, topic: str, data, log_time_ns: int, publish_time_ns: int = 0) -> None:
+        self.bag.write(topic, data, log_time_ns, publish_time_ns)
+        if self._served(topic):
+            self._guard(lambda: self.server.write(topic, data, log_time_ns, publish_time_ns), 'logging to')
+
+    def frames(self, transforms) -> None:
+        if self.server is not None:
+            self._guard(lambda: self.server.frames(transforms), 'logging the frames to')
+
+    def flush(self) -> None:
+        self.bag.flush()
+
+    def close(self) -> None:
+        """The bag first (complete whatever happens next), then the server."""
+        self.bag.close()
+        if self.server is not None:
+            self._guard(self.server.close, 'stopping')
+            self.server = None
+
+    def __getattr__(self, name):            # the rest of the bag writer's interface (its path, counts)
+        return getattr(self.bag, name)
+
+
 def live_topics(scenario) -> list:
     """What the live view of a run subscribes to: what the layout shows (odometry, commands, formation
     errors, diagnostics) and the scenario; each further topic would cost the run one more DDS delivery per
@@ -197,7 +259,7 @@ def main(argv=None) -> int:
     return 0
 
 
-__all__ = ['FoxgloveSink', 'LiveError', 'check_port', 'require_sdk', 'layout', 'layout_for', 'DEFAULT_PORT',
+__all__ = ['FoxgloveSink', 'LiveError', 'LiveTee', 'check_port', 'require_sdk', 'layout', 'layout_for', 'DEFAULT_PORT',
            'TF_TOPIC', 'FRAMES_TOPIC']
 
 if __name__ == '__main__':

@@ -222,6 +222,11 @@ def _recorder() -> list[Param]:
         # which of these have no publisher matched to its subscription, as every node does for its inputs
         Param('expected_topics', [], 'topics the run will publish; reported unmatched until each has a matched '
               'publisher (empty = no report)', type=PARAMETER_STRING_ARRAY),
+        # `run --foxglove`: the live view served from the messages the recorder receives anyway (nmr_formation.live)
+        Param('foxglove_port', 0, 'also serve the live view (Foxglove WebSocket on localhost) on this port; '
+              '0 = no server', min=0, max=65535),
+        Param('foxglove_topics', [], 'the recorded topics the live view serves, besides the fleet view '
+              '(empty = all)', type=PARAMETER_STRING_ARRAY),
     ]
 
 

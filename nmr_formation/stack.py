@@ -54,13 +54,15 @@ class Stack(Readiness):
         self.out_dir = Path(out_dir).resolve()         # children get absolute paths only
         self.out_dir.mkdir(parents=True, exist_ok=True)
         (self.out_dir / 'logs').mkdir(exist_ok=True)
-        self.specs = plan(scenario, self.out_dir)
+        self.coordinator = host is None or host == scenario.coordinator   # publishes the start, records
+        # --foxglove: the recorder serves the live view where there is one (nmr_formation.live)
+        served_by_recorder = foxglove is not None and scenario.recording.enabled and self.coordinator
+        self.specs = plan(scenario, self.out_dir, foxglove=foxglove if served_by_recorder else None)
         self.pairs = expected_pairs(self.specs)
         self.domain_id = check_domain_id(int(domain_id)) if domain_id else pick_domain_id()
         # across hosts (`--host`): this host starts only its own nodes, but waits for every host's (self.specs)
         self.host = host
         self.transport = transport or Transport(lan=host is not None)
-        self.coordinator = host is None or host == scenario.coordinator   # publishes the start, records
         self.host_of = {s.fqn: (scenario.host_of('recorder') if s.executable == 'recorder' else scenario.host_of(s.robot))
                         for s in self.specs} if host is not None else {}
         self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
@@ -84,7 +86,7 @@ class Stack(Readiness):
         self.compose = compose
         self.children = [Child(s, self.out_dir / 'logs' / f'{s.key}.log')
                          for s in processes(self.local_specs, compose)]
-        if foxglove is not None:
+        if foxglove is not None and not served_by_recorder:
             self.children.append(Child(live_view_spec(scenario, foxglove), self.out_dir / 'logs' / 'live_view.log'))
         self.bag = (bag_path(scenario, self.out_dir) if scenario.recording.enabled and self.coordinator
                     else None)

@@ -220,7 +220,65 @@ def test_run_foxglove_without_client_completes_and_records_the_view(tmp_path):
         counts[m.topic] = counts.get(m.topic, 0) + 1
     assert counts.get(view.MARKERS_TOPIC, 0) >= 15, counts
     assert counts.get(view.FRAMES_TOPIC, 0) >= 15 * 5
+    # the recorder serves it: no process of its own
+    assert 'Foxglove WebSocket server' in (out_dir / 'logs' / 'recorder.log').read_text()
+    assert not (out_dir / 'logs' / 'live_view.log').exists()
+
+
+def _run_with_client(tmp_path, scenario, seconds: float):
+    """`run SCENARIO --foxglove` with a client subscribed to every robot's odometry and the fleet view for
+    the whole run: (the completed process, the client, the out dir, the robots)."""
+    from nmr_formation.orchestrator import pick_domain_id
+    from nmr_formation.scenario import load_scenario
+    robots = [r.name for r in load_scenario(scenario).robots]
+    port, out_dir = free_port(), tmp_path / 'run'
+    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(scenario), '--duration',
+                             str(seconds), '--foxglove', str(port), '--out', str(out_dir), '--no-progress'],
+                            env=env(pick_domain_id()), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        client = Client(port, timeout=120.0)
+        client.pump(seconds + 60.0, want={f'/{r}/odom' for r in robots} | {view.MARKERS_TOPIC})
+        client.close()
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    return out, client, out_dir, robots
+
+
+def test_run_foxglove_serves_every_robot_at_the_recorded_rate(tmp_path):
+    """A client connected to `run --foxglove` gets every robot's odometry: every recorded sample after its
+    subscription (at least 90 % of the recording), at the recorded rate (within 10 %), and the fleet view."""
+    out, client, out_dir, robots = _run_with_client(tmp_path, FLEET, 6.0)
+    recorded = {}
+    for m in read_bag(out_dir / 'v_formation', topics=[f'/{r}/odom' for r in robots], raw=True):
+        recorded.setdefault(m.topic, []).append(m.log_time_ns)
+    assert client.received.get(view.MARKERS_TOPIC), sorted(client.received)
+    for r in robots:
+        topic = f'/{r}/odom'
+        got = client.received.get(topic, [])
+        assert len(got) >= 0.9 * len(recorded[topic]), (r, len(got), len(recorded[topic]))
+        rate = (len(got) - 1) / ((got[-1][1] - got[0][1]) * 1e-9)
+        rec = np.array(recorded[topic])
+        rec_rate = (len(rec) - 1) / ((rec[-1] - rec[0]) * 1e-9)
+        assert abs(rate - rec_rate) <= 0.1 * rec_rate, (r, rate, rec_rate)
+
+
+def test_run_foxglove_without_recording_serves_from_a_process_of_its_own(tmp_path):
+    """recording.enabled false: no recorder to serve it, so the live_view process does (and the run records
+    nothing); a client still gets every robot's odometry."""
+    import yaml
+    raw = yaml.safe_load(FLEET.read_text())
+    raw['recording'] = dict(raw.get('recording') or {}, enabled=False)
+    path = tmp_path / 'v_formation.yaml'
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    out, client, out_dir, robots = _run_with_client(tmp_path, path, 4.0)
     assert 'Foxglove WebSocket server' in (out_dir / 'logs' / 'live_view.log').read_text()
+    assert not (out_dir / 'v_formation').exists()
+    for r in robots:
+        assert len(client.received.get(f'/{r}/odom', [])) >= 100, (r, sorted(client.received))
 
 
 def test_foxglove_port_in_use_is_refused_before_anything_starts(tmp_path):
@@ -267,3 +325,49 @@ def test_a_dead_live_view_does_not_stop_the_run(tmp_path):
     fake.children.append(child('robot_sim'))
     Stack.check_children(fake)
     assert failed and 'node /robot_sim died with exit code 1' in failed[0] and Stack.any_dead(fake)
+
+
+def test_live_tee_records_everything_whatever_the_server_does(monkeypatch):
+    """The recorder's sink with --foxglove: the bag gets every message first; the server only the live
+    topics (and the fleet view); a server that fails is dropped, said once, and the bag goes on."""
+    class Sink:
+        def __init__(self, port=0, fail_on=None):
+            self.port, self.fail_on, self.got, self.closed = port, fail_on, [], False
+
+        def add_topic(self, topic, type_name, *args, **kwargs):
+            self.got.append(('add', topic))
+
+        def write(self, topic, data, log_ns, publish_ns=0):
+            if topic == self.fail_on:
+                raise RuntimeError('server gone')
+            self.got.append((topic, data))
+
+        def flush(self):
+            pass
+
+        def close(self):
+            self.closed = True
+
+    servers = []
+    monkeypatch.setattr(live, 'FoxgloveSink', lambda port: servers.append(Sink(port, '/f1/odom')) or servers[-1])
+    bag, said = Sink(), []
+    tee = live.LiveTee(bag, 8765, ['/f1/odom', '/leader/odom'], said.append)
+    server = servers[0]
+    assert tee.port == 8765
+    for topic in ('/leader/odom', '/f1/pose', view.MARKERS_TOPIC, '/f1/odom', '/leader/odom'):
+        tee.add_topic(topic, 'T')
+        tee.write(topic, b'x', 1)
+    assert [t for t, _ in bag.got if t != 'add'] == ['/leader/odom', '/f1/pose', view.MARKERS_TOPIC, '/f1/odom',
+                                                     '/leader/odom']
+    assert [t for t, _ in server.got if t != 'add'] == ['/leader/odom', view.MARKERS_TOPIC]   # not /f1/pose
+    assert tee.server is None and server.closed and len(said) == 1 and 'server gone' in said[0]
+    tee.close()
+    assert bag.closed
+
+    def refuse(port):
+        raise OSError('address in use')
+    monkeypatch.setattr(live, 'FoxgloveSink', refuse)
+    said.clear()
+    tee = live.LiveTee(Sink(), 8765, [], said.append)
+    tee.write('/f1/odom', b'x', 1)
+    assert tee.server is None and tee.bag.got == [('/f1/odom', b'x')] and 'address in use' in said[0]

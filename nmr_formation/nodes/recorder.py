@@ -120,6 +120,12 @@ class Recorder(Node):
         self._recorded = {}  # topic -> subscription
         self._skipped = set()  # topics that cannot be recorded
         self._bag = self._open_bag(self.output)
+        port = int(self.get_parameter('foxglove_port').value)
+        if port:                 # `run --foxglove`: the live view from what is recorded (nmr_formation.live)
+            from nmr_formation.live import HOST, LiveTee
+            self._bag = LiveTee(self._bag, port, self._string_array('foxglove_topics'), self.get_logger().warning)
+            if self._bag.server is not None:
+                self.get_logger().info(f'Foxglove WebSocket server on ws://{HOST}:{self._bag.port}')
         self._closed = False
         self._view = ViewWriter(self._bag, self._selected)
         self._view_failed = False
