@@ -135,7 +135,10 @@ QOS = {
     # that came before the reader was taken would replace the one before it (one instance: a keyless topic)
     'HOSTS_READER_QOS': Qos(100, durability='transient_local'),
     'STATUS_QOS': Qos(10, durability='transient_local'),    # /formation/lockstep
-    'CLOCK_QOS': Qos(10),                       # /clock
+    # /clock, the lockstep clock's writer: deep as the other publishers, and more so needed, since it also
+    # resends the pending sample every 0.1 s of a slow step (at 0.4 s a step, 100 robots, depth 10 held 2.5
+    # steps, and a recorder that fell behind lost 7 /clock samples)
+    'CLOCK_QOS': Qos(PUBLISHER_DEPTH),
     'SNAPSHOT_QOS': Qos(10),                    # /formation/lockstep/snapshot, the nodes' publishers
     'SNAPSHOT_READER_QOS': Qos(100),            # ... the clock's subscription (a snapshot per node and step)
     'LATEST_QOS': Qos(1),                       # a viewer that wants the newest message only (the progress line)

@@ -199,6 +199,53 @@ def test_ctrl_c_stops_a_lockstep_run_with_the_bag_intact(tmp_path):
     assert (tmp_path / 'summary.json').exists()
 
 
+FREEZE_S = 0.8          # s the recorder is frozen: below the clock's stall_timeout (1 s)
+
+
+def test_a_recorder_frozen_for_a_moment_loses_nothing(tmp_path):
+    """The recorder frozen (SIGSTOP, every thread of it) for FREEZE_S mid-run: the clock goes on until it is
+    recorder_lag samples ahead, then holds; every writer still has what the recorder did not acknowledge
+    (PUBLISHER_QOS and CLOCK_QOS keep 100 samples), so after SIGCONT the bag is complete: nothing lost, the
+    run equal to the reference at every sample."""
+    import signal
+    import time
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
+    env.pop('ROS_DOMAIN_ID', None)
+    path, duration = ROOT / 'config/v_formation.yaml', 6.0
+    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
+                             '--duration', str(duration), '--out', str(tmp_path), '--no-progress'], cwd=ROOT,
+                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    pid = None
+    try:
+        lines = []
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith('ready:'):
+                break
+        time.sleep(1.0)
+        pid = _node_pid(tmp_path, '/', 'recorder')
+        assert pid is not None, ''.join(lines)
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(FREEZE_S)
+        os.kill(pid, signal.SIGCONT)
+        text = ''.join(lines) + proc.stdout.read()
+        proc.wait(timeout=120)
+    finally:
+        if pid is not None:
+            try:
+                os.kill(pid, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, text
+    info = json.loads((tmp_path / 'run.json').read_text())
+    assert info['recording_lost'] == 'none', (info['recording_lost'], text[-3000:])
+    scn = load_scenario(path).with_overrides(feedback='state', duration=duration, clock='lockstep')
+    _assert_equal(tmp_path / 'v_formation', scn)
+
+
 @pytest.mark.parametrize('namespace,module,feedback', [('/f4', 'formation_controller', 'state'),
                                                        ('/f2', 'robot_sim', 'output'),
                                                        ('/f4', 'hgo_observer', 'output')])
