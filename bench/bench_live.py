@@ -1,6 +1,6 @@
 """The control latency of a run with and without the live view (`run --foxglove` and a connected client).
 
-    PYTHONPATH=. .venv/bin/python bench/bench_live.py [--pairs 2] [--duration 8] [--out out/bench_live]
+    PYTHONPATH=. .venv/bin/python bench/bench_live.py [--pairs 2] [--duration 8] [--compose node] [--out DIR]
 
 Runs config/v_formation.yaml (state feedback, wall clock) alternately without `--foxglove` and with it, a
 Foxglove WebSocket client subscribed to every channel for the whole run, and prints per run the median and
@@ -60,9 +60,10 @@ def client(port: int, stop: threading.Event, counts: dict) -> None:
     ws.close()
 
 
-def one(out: Path, duration: float, port: int | None) -> dict:
+def one(out: Path, duration: float, port: int | None, compose: str = 'node') -> dict:
     cmd = [sys.executable, '-m', 'nmr_formation.cli', 'run', str(SCENARIO), '--feedback', 'state', '--duration',
-           str(duration), '--out', str(out), '--no-progress'] + (['--foxglove', str(port)] if port else [])
+           str(duration), '--out', str(out), '--no-progress', '--compose', compose] + \
+        (['--foxglove', str(port)] if port else [])
     counts, stop = {}, threading.Event()
     thread = threading.Thread(target=client, args=(port, stop, counts), daemon=True) if port else None
     if thread:
@@ -76,9 +77,10 @@ def one(out: Path, duration: float, port: int | None) -> dict:
         raise SystemExit(proc.stdout + proc.stderr)
     lat = latency(load_scenario(SCENARIO).with_overrides(feedback='state'), out / 'v_formation')
     values = np.concatenate([np.array(r['publish_to_applied']) for r in lat.values()]) * 1e3
+    busy = json.loads((out / 'run.json').read_text()).get('cpu_busy')
     return {'median_ms': float(np.median(values)), 'p90_ms': float(np.percentile(values, 90)),
             'updates': int(values.size), 'client_messages': counts.get('messages', 0),
-            'load': (load0, os.getloadavg()[0])}
+            'load': (load0, os.getloadavg()[0]), 'cpu_busy': busy}
 
 
 def main() -> int:
@@ -87,14 +89,15 @@ def main() -> int:
     p.add_argument('--duration', type=float, default=8.0)
     p.add_argument('--out', type=Path, default=ROOT / 'out' / f'bench_live-{time.strftime("%Y%m%d-%H%M%S")}')
     p.add_argument('--port', type=int, default=18765)
+    p.add_argument('--compose', default='node', help="run --compose (node, robot, fleet[:K])")
     a = p.parse_args()
     for i in range(a.pairs):
         for live in (False, True):
-            r = one(a.out / f'{i}_{"live" if live else "plain"}', a.duration, a.port if live else None)
+            r = one(a.out / f'{i}_{"live" if live else "plain"}', a.duration, a.port if live else None, a.compose)
             print(f'{"with live view + client" if live else "without live view      "}: publish -> applied '
                   f'median {r["median_ms"]:.2f} ms, p90 {r["p90_ms"]:.2f} ms over {r["updates"]} updates; '
-                  f'client got {r["client_messages"]} messages; load average {r["load"][0]:.1f} -> '
-                  f'{r["load"][1]:.1f}', flush=True)
+                  f'client got {r["client_messages"]} messages; cores {100 * (r["cpu_busy"] or 0):.0f} % busy, '
+                  f'load average {r["load"][0]:.1f} -> {r["load"][1]:.1f}', flush=True)
     return 0
 
 
