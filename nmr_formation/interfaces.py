@@ -86,6 +86,15 @@ def robot_topic(robot: str, name: str) -> str:
     return f'/{robot}/{name}'
 
 
+def topic_type(topic: str) -> str | None:
+    """The message type of one of the stack's absolute topics (GLOBAL_TOPICS, or a robot's ROBOT_TOPICS
+    under its namespace: '/f1/odom' -> T_ODOM); None for a topic the stack does not define."""
+    if topic in GLOBAL_TOPICS:
+        return GLOBAL_TOPICS[topic]
+    parts = topic.split('/', 2)
+    return ROBOT_TOPICS.get(parts[2]) if len(parts) == 3 and parts[0] == '' and parts[1] else None
+
+
 def node_fqn(namespace: str, name: str) -> str:
     """A node's fully qualified name, as the graph lists it: node_fqn('/f1', 'sim') -> '/f1/sim'."""
     return namespace.rstrip('/') + '/' + name

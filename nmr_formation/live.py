@@ -31,7 +31,7 @@ import sys
 from typing import Optional
 
 from .interfaces import (CMD_VEL, DIAGNOSTICS_TOPIC, FORMATION_ERROR, FRAMES_TOPIC, MARKERS_TOPIC, ODOM, SCENARIO_TOPIC,
-                         TF_TOPIC, WORLD_FRAME, robot_topic)
+                         TF_TOPIC, WORLD_FRAME, robot_topic, topic_type)
 
 DEFAULT_PORT = 8765                 # Foxglove's default for a WebSocket connection
 HOST = '127.0.0.1'                  # localhost only
@@ -71,15 +71,22 @@ class FoxgloveSink:
     """A Foxglove WebSocket server with the BagWriter interface (add_topic, write, flush, close), so that
     what would be recorded is served instead."""
 
-    def __init__(self, port: int = DEFAULT_PORT, host: str = HOST):
+    def __init__(self, port: int = DEFAULT_PORT, host: str = HOST, topics=()):
+        """`topics`: channels made before the server starts (those of them the stack defines a type for:
+        `interfaces.topic_type`).  A client connected while a channel is added may subscribe to it and be
+        told "Unknown channel ID" (foxglove-sdk 0.30, seen in 1 of 3 runs: that robot's odometry never
+        came), so the live view's channels exist before any client can connect."""
         foxglove = require_sdk()
         from foxglove.channels import FrameTransformsChannel
         self._fg = foxglove
         self.context = foxglove.Context()       # its own: channels of another sink in the process stay apart
-        self.server = foxglove.start_server(name=SERVER_NAME, host=host, port=port, context=self.context)
-        self.port = self.server.port
         self.channels = {}
         self._tf = FrameTransformsChannel(TF_TOPIC, context=self.context)
+        for topic in topics:
+            if topic_type(topic) is not None:
+                self.add_topic(topic, topic_type(topic))
+        self.server = foxglove.start_server(name=SERVER_NAME, host=host, port=port, context=self.context)
+        self.port = self.server.port
 
     def add_topic(self, topic: str, type_name: str, offered_qos_profiles: str = '', type_hash: str = '',
                   definition: Optional[str] = None) -> None:
@@ -129,7 +136,7 @@ class LiveTee:
         self.bag, self._log = bag, log
         self._topics = set(topics) | {MARKERS_TOPIC, FRAMES_TOPIC} if topics else None
         self.server = None
-        self._guard(lambda: setattr(self, 'server', FoxgloveSink(port)), 'starting')
+        self._guard(lambda: setattr(self, 'server', FoxgloveSink(port, topics=sorted(self._topics or ()))), 'starting')
         self.port = self.server.port if self.server is not None else None
 
     def _guard(self, call, what: str) -> None:
@@ -202,7 +209,7 @@ def _live_view_class():
             self.get_logger().info(f'Foxglove WebSocket server on ws://{HOST}:{self._bag.port}')
 
         def _open_bag(self, path):
-            return FoxgloveSink(self._port)
+            return FoxgloveSink(self._port, topics=[*sorted(self._topics), MARKERS_TOPIC, FRAMES_TOPIC])
 
     return LiveView
 

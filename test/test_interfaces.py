@@ -23,7 +23,7 @@ def test_importing_the_interfaces_loads_no_rclpy():
     ('LATCHED_QOS', 1, 'RELIABLE', 'TRANSIENT_LOCAL'),
     ('HOSTS_READER_QOS', 100, 'RELIABLE', 'TRANSIENT_LOCAL'),
     ('STATUS_QOS', 10, 'RELIABLE', 'TRANSIENT_LOCAL'),
-    ('CLOCK_QOS', 10, 'RELIABLE', 'VOLATILE'),
+    ('CLOCK_QOS', 100, 'RELIABLE', 'VOLATILE'),
     ('SNAPSHOT_QOS', 10, 'RELIABLE', 'VOLATILE'),
     ('SNAPSHOT_READER_QOS', 100, 'RELIABLE', 'VOLATILE'),
     ('LATEST_QOS', 1, 'RELIABLE', 'VOLATILE'),
@@ -64,3 +64,11 @@ def test_every_robot_topic_has_a_message_type():
     assert set(interfaces.ROBOT_TOPICS) >= {interfaces.POSE, interfaces.ODOM, interfaces.CMD_VEL, interfaces.CMD_VEL_OUT}
     assert all(t.count('/msg/') == 1 for t in [*interfaces.ROBOT_TOPICS.values(), *interfaces.GLOBAL_TOPICS.values()])
     assert interfaces.node_fqn('/', 'recorder') == '/recorder' and interfaces.node_fqn('/f1', 'sim') == '/f1/sim'
+
+
+def test_topic_type_of_global_and_robot_topics():
+    assert interfaces.topic_type('/f1/odom') == interfaces.T_ODOM
+    assert interfaces.topic_type('/leader/formation/error') == interfaces.T_VEC
+    assert interfaces.topic_type(interfaces.DIAGNOSTICS_TOPIC) == interfaces.T_DIAG
+    assert interfaces.topic_type(interfaces.MARKERS_TOPIC) == interfaces.T_MARKERS
+    assert interfaces.topic_type('/f1/nothing') is None and interfaces.topic_type('odom') is None

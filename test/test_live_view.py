@@ -175,25 +175,32 @@ def test_view_writer_draws_every_robot_its_slot_and_frames(tmp_path):
     assert all(f.header.frame_id == view.WORLD_FRAME for f in frames)
 
 
-def test_replay_foxglove_serves_every_robot_at_the_recorded_rate(tmp_path):
-    """A client connected to `replay --foxglove` receives every robot's odometry at the recorded rate."""
+def _served(args, want, seconds: float, connect_timeout: float = 30.0):
+    """`nmr-formation ARGS --foxglove PORT` with a client subscribed to the topics `want` for `seconds` (until
+    the server ends): (its output, the client).  The command must exit 0."""
     from nmr_formation.orchestrator import pick_domain_id
-    made = bagfactory.write_bag(tmp_path / 'bag', scenario=FLEET, duration=4.0)
-    robots = [r.name for r in made.scenario.robots]
     port = free_port()
-    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'replay', made.path, '--foxglove',
-                             str(port), '--delay', '3'], env=env(pick_domain_id()), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', *args, '--foxglove', str(port)],
+                            env=env(pick_domain_id()), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        client = Client(port)
-        client.pump(12.0, want={f'/{r}/odom' for r in robots} | {view.FRAMES_TOPIC})
+        client = Client(port, timeout=connect_timeout)
+        client.pump(seconds, want=want)
         client.close()
-        out, _ = proc.communicate(timeout=60)
+        out, _ = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
     assert proc.returncode == 0, out
+    return out, client
+
+
+def test_replay_foxglove_serves_every_robot_at_the_recorded_rate(tmp_path):
+    """A client connected to `replay --foxglove` receives every robot's odometry at the recorded rate."""
+    made = bagfactory.write_bag(tmp_path / 'bag', scenario=FLEET, duration=4.0)
+    robots = [r.name for r in made.scenario.robots]
+    out, client = _served(['replay', made.path, '--delay', '3'], {f'/{r}/odom' for r in robots} | {view.FRAMES_TOPIC},
+                          12.0)
     assert client.channels[f'/{robots[0]}/odom']['encoding'] == 'cdr'
     assert client.channels[f'/{robots[0]}/odom']['schemaName'] == 'nav_msgs/msg/Odometry'
     for r in robots:
@@ -228,23 +235,11 @@ def test_run_foxglove_without_client_completes_and_records_the_view(tmp_path):
 def _run_with_client(tmp_path, scenario, seconds: float):
     """`run SCENARIO --foxglove` with a client subscribed to every robot's odometry and the fleet view for
     the whole run: (the completed process, the client, the out dir, the robots)."""
-    from nmr_formation.orchestrator import pick_domain_id
     from nmr_formation.scenario import load_scenario
     robots = [r.name for r in load_scenario(scenario).robots]
-    port, out_dir = free_port(), tmp_path / 'run'
-    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(scenario), '--duration',
-                             str(seconds), '--foxglove', str(port), '--out', str(out_dir), '--no-progress'],
-                            env=env(pick_domain_id()), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        client = Client(port, timeout=120.0)
-        client.pump(seconds + 60.0, want={f'/{r}/odom' for r in robots} | {view.MARKERS_TOPIC})
-        client.close()
-        out, _ = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, out
+    out_dir = tmp_path / 'run'
+    out, client = _served(['run', str(scenario), '--duration', str(seconds), '--out', str(out_dir), '--no-progress'],
+                          {f'/{r}/odom' for r in robots} | {view.MARKERS_TOPIC}, seconds + 60.0, connect_timeout=120.0)
     return out, client, out_dir, robots
 
 
@@ -259,7 +254,7 @@ def test_run_foxglove_serves_every_robot_at_the_recorded_rate(tmp_path):
     for r in robots:
         topic = f'/{r}/odom'
         got = client.received.get(topic, [])
-        assert len(got) >= 0.9 * len(recorded[topic]), (r, len(got), len(recorded[topic]))
+        assert len(got) >= 0.9 * len(recorded[topic]), (r, len(got), len(recorded[topic]), sorted(client.received))
         rate = (len(got) - 1) / ((got[-1][1] - got[0][1]) * 1e-9)
         rec = np.array(recorded[topic])
         rec_rate = (len(rec) - 1) / ((rec[-1] - rec[0]) * 1e-9)
@@ -349,7 +344,7 @@ def test_live_tee_records_everything_whatever_the_server_does(monkeypatch):
             self.closed = True
 
     servers = []
-    monkeypatch.setattr(live, 'FoxgloveSink', lambda port: servers.append(Sink(port, '/f1/odom')) or servers[-1])
+    monkeypatch.setattr(live, 'FoxgloveSink', lambda port, topics=(): servers.append(Sink(port, '/f1/odom')) or servers[-1])
     bag, said = Sink(), []
     tee = live.LiveTee(bag, 8765, ['/f1/odom', '/leader/odom'], said.append)
     server = servers[0]
@@ -364,7 +359,7 @@ def test_live_tee_records_everything_whatever_the_server_does(monkeypatch):
     tee.close()
     assert bag.closed
 
-    def refuse(port):
+    def refuse(port, topics=()):
         raise OSError('address in use')
     monkeypatch.setattr(live, 'FoxgloveSink', refuse)
     said.clear()

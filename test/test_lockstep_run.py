@@ -117,15 +117,25 @@ def _node_pid(out: Path, namespace: str, module: str) -> int | None:
     return None
 
 
-def _start_long_lockstep_run(out):
-    """`nmr-formation run` of the paper's V in lockstep for 60 s of simulation time (to be interrupted), its
-    output on a pipe."""
+def _start_long_lockstep_run(out, path=ROOT / 'config/v_formation_paper.yaml', duration=60.0, *args):
+    """`nmr-formation run` of `path` (the paper's V) in lockstep for `duration` s of simulation time (60: to be
+    interrupted) with further `args`, its output on a pipe."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
     env.pop('ROS_DOMAIN_ID', None)
-    return subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(ROOT / 'config/v_formation_paper.yaml'),
-                             '--clock', 'lockstep', '--duration', '60', '--out', str(out), '--no-progress'], cwd=ROOT,
+    return subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
+                             '--duration', str(duration), '--out', str(out), '--no-progress', *args], cwd=ROOT,
                             env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True)
+
+
+def _until_ready(proc) -> list:
+    """The run's output lines up to its `ready:` line."""
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith('ready:'):
+            break
+    return lines
 
 
 @pytest.mark.parametrize('how', ['SIGSTOP', 'SIGKILL'])
@@ -137,11 +147,7 @@ def test_frozen_or_dead_node_stalls_the_step_and_is_named(tmp_path, how):
     proc = _start_long_lockstep_run(tmp_path)
     pid = None
     try:
-        lines = []
-        for line in proc.stdout:
-            lines.append(line)
-            if line.startswith('ready:'):
-                break
+        lines = _until_ready(proc)
         time.sleep(2.0)
         pid = _node_pid(tmp_path, '/f4', 'formation_controller')
         assert pid is not None
@@ -181,9 +187,7 @@ def test_ctrl_c_stops_a_lockstep_run_with_the_bag_intact(tmp_path):
     import time
     proc = _start_long_lockstep_run(tmp_path)
     try:
-        for line in proc.stdout:
-            if line.startswith('ready:'):
-                break
+        _until_ready(proc)
         time.sleep(2.0)
         proc.send_signal(signal.SIGINT)
         text = proc.stdout.read()
@@ -209,20 +213,11 @@ def test_a_recorder_frozen_for_a_moment_loses_nothing(tmp_path):
     run equal to the reference at every sample."""
     import signal
     import time
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
-    env.pop('ROS_DOMAIN_ID', None)
     path, duration = ROOT / 'config/v_formation.yaml', 6.0
-    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
-                             '--duration', str(duration), '--out', str(tmp_path), '--no-progress'], cwd=ROOT,
-                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            text=True)
+    proc = _start_long_lockstep_run(tmp_path, path, duration)
     pid = None
     try:
-        lines = []
-        for line in proc.stdout:
-            lines.append(line)
-            if line.startswith('ready:'):
-                break
+        lines = _until_ready(proc)
         time.sleep(1.0)
         pid = _node_pid(tmp_path, '/', 'recorder')
         assert pid is not None, ''.join(lines)
@@ -256,18 +251,9 @@ def test_respawn_resumes_a_killed_node_at_the_stalled_step(tmp_path, namespace, 
     import signal
     import time
     path = ROOT / 'config/v_formation_paper.yaml'
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get('PYTHONPATH', '')]))
-    env.pop('ROS_DOMAIN_ID', None)
-    proc = subprocess.Popen([sys.executable, '-m', 'nmr_formation.cli', 'run', str(path), '--clock', 'lockstep',
-                             '--feedback', feedback, '--duration', str(DURATION), '--respawn', '--out', str(tmp_path),
-                             '--no-progress'], cwd=ROOT, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    proc = _start_long_lockstep_run(tmp_path, path, DURATION, '--feedback', feedback, '--respawn')
     try:
-        lines = []
-        for line in proc.stdout:
-            lines.append(line)
-            if line.startswith('ready:'):
-                break
+        lines = _until_ready(proc)
         time.sleep(0.8)                 # into the run (the start lies 1 s after ready; 3 s of sim time follow)
         pid = _node_pid(tmp_path, namespace, module)
         assert pid is not None
