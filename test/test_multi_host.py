@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from launch_harness import starvation
 from nmr_formation.cli import main
 from nmr_formation.network import LAN_PROFILE, NetworkError, Transport, parse_server, server_command
 from nmr_formation.network import FASTDDS_PROFILE, child_env, pick_domain_id
@@ -169,6 +170,15 @@ def test_v_formation_across_hosts(fleet, tmp_path, discovery):
     assert run['recording_lost'] == 'none', run
     summary = summary_from_bag(run['bag'])
     ref = simulate(load_scenario(scenario)).summary
+    late = [(name, f['settle_5pct_s'], f['final_error_m']) for name, f in summary['followers'].items()
+            if not (f['settle_5pct_s'] is not None and f['final_error_m'] < 0.05
+                    and abs(f['settle_5pct_s'] - ref['followers'][name]['settle_5pct_s'])
+                    <= 0.2 * ref['followers'][name]['settle_5pct_s'])]
+    why = starvation(run.get('cpu_busy'), run['bag'], load_scenario(scenario))
+    if late and why:
+        # four hosts' nodes and two discovery layers on this 2-core machine (CI, 2026-12-17: cores 99 % busy,
+        # f1 5 % settle +25 %, or never): the timing claim needs the cycles (launch_harness.starvation)
+        pytest.skip(f'the machine starved the run ({why}): settle times not judged: {late}')
     for name, f in summary['followers'].items():
         # the 5 % settle time and the final error: a load spike on this 2-core machine (other tests, CI) can
         # push a wall-clock run's error above 1 cm for a moment after it settled (seen once at load 14), which
