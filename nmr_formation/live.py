@@ -31,7 +31,7 @@ import sys
 from typing import Optional
 
 from .interfaces import (CMD_VEL, DIAGNOSTICS_TOPIC, FORMATION_ERROR, FRAMES_TOPIC, MARKERS_TOPIC, ODOM, SCENARIO_TOPIC,
-                         TF_TOPIC, WORLD_FRAME, robot_topic, topic_type)
+                         TF_TOPIC, VIEW_TOPICS, WORLD_FRAME, robot_topic, topic_type)
 
 DEFAULT_PORT = 8765                 # Foxglove's default for a WebSocket connection
 HOST = '127.0.0.1'                  # localhost only
@@ -134,7 +134,7 @@ class LiveTee:
 
     def __init__(self, bag, port: int, topics=(), log=print):
         self.bag, self._log = bag, log
-        self._topics = set(topics) | {MARKERS_TOPIC, FRAMES_TOPIC} if topics else None
+        self._topics = set(topics) | set(VIEW_TOPICS) if topics else None
         self.server = None
         self._guard(lambda: setattr(self, 'server', FoxgloveSink(port, topics=sorted(self._topics or ()))), 'starting')
         self.port = self.server.port if self.server is not None else None
@@ -179,9 +179,6 @@ class LiveTee:
             self._guard(self.server.close, 'stopping')
             self.server = None
 
-    def __getattr__(self, name):            # the rest of the bag writer's interface (its path, counts)
-        return getattr(self.bag, name)
-
 
 def live_topics(scenario) -> list:
     """What the live view of a run subscribes to: what the layout shows (odometry, commands, formation
@@ -209,7 +206,7 @@ def _live_view_class():
             self.get_logger().info(f'Foxglove WebSocket server on ws://{HOST}:{self._bag.port}')
 
         def _open_bag(self, path):
-            return FoxgloveSink(self._port, topics=[*sorted(self._topics), MARKERS_TOPIC, FRAMES_TOPIC])
+            return FoxgloveSink(self._port, topics=[*sorted(self._topics), *VIEW_TOPICS])
 
     return LiveView
 

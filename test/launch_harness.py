@@ -69,12 +69,19 @@ def starvation(busy: float | None, bag, scn: Scenario) -> str | None:
     info = bag_info(bag)
     due = {f'/{r.name}/odom': scn.simulation.publish_rate for r in scn.robots}
     due.update({f'/{f.name}/cmd_vel': scn.control_rate for f in scn.followers})
-    ratio = {t: _rate(info.get(t)) / rate for t, rate in due.items()}
-    slowest = min(ratio, key=ratio.get)
-    if not starved(busy, ratio[slowest], 1.0):
+    slowest, ratio = lagging({t: _rate(info.get(t)) for t in due}, due, scn.control_rate)
+    if not starved(busy, ratio, 1.0):
         return None
-    return (f'starved: cores {100 * busy:.0f} % busy, {slowest} at {ratio[slowest] * due[slowest]:.0f} of '
-            f'{due[slowest]:g} Hz')
+    return f'starved: cores {100 * busy:.0f} % busy, {slowest} at {ratio * due[slowest]:.0f} of {due[slowest]:g} Hz'
+
+
+def lagging(rates: dict, configured: dict, control_rate: float) -> tuple[str, float]:
+    """(the topic furthest below its configured rate, its rate as if configured at 1 Hz): `rates` [Hz] per
+    topic against `configured` (else `control_rate`); with a busy fraction, what `starved` judges (a
+    saturated machine holds back whichever node it holds back)."""
+    ratio = {t: r / configured.get(t, control_rate) for t, r in rates.items()}
+    slowest = min(ratio, key=ratio.get)
+    return slowest, ratio[slowest]
 
 
 def _rate(info) -> float:

@@ -128,6 +128,18 @@ def _start_long_lockstep_run(out, path=ROOT / 'config/v_formation_paper.yaml', d
                             text=True)
 
 
+def _release(proc, pid) -> None:
+    """After a test that stopped node `pid` (or None): let it go on, and kill the run if it is still running."""
+    import signal
+    if pid is not None:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    if proc.poll() is None:
+        proc.kill()
+
+
 def _until_ready(proc) -> list:
     """The run's output lines up to its `ready:` line."""
     lines = []
@@ -164,13 +176,7 @@ def test_frozen_or_dead_node_stalls_the_step_and_is_named(tmp_path, how):
         rest = proc.stdout.read()
         proc.wait(timeout=60)
     finally:
-        if pid is not None:
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
-        if proc.poll() is None:
-            proc.kill()
+        _release(proc, pid)
     text = ''.join(lines) + rest
     assert noticed <= 2.0, (noticed, text)
     stall = next(ln for ln in lines if 'lockstep stalled' in ln)
@@ -227,13 +233,7 @@ def test_a_recorder_frozen_for_a_moment_loses_nothing(tmp_path):
         text = ''.join(lines) + proc.stdout.read()
         proc.wait(timeout=120)
     finally:
-        if pid is not None:
-            try:
-                os.kill(pid, signal.SIGCONT)
-            except ProcessLookupError:
-                pass
-        if proc.poll() is None:
-            proc.kill()
+        _release(proc, pid)
     assert proc.returncode == 0, text
     info = json.loads((tmp_path / 'run.json').read_text())
     assert info['recording_lost'] == 'none', (info['recording_lost'], text[-3000:])

@@ -20,7 +20,7 @@ import pytest
 from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
 from nav_msgs.msg import Odometry
 
-from launch_harness import FORMATION_BAND, STARVED_BAND, CpuMeter, launched, starved
+from launch_harness import FORMATION_BAND, STARVED_BAND, CpuMeter, lagging, launched, starved
 from nmr_formation.bag import bag_info
 
 SCENARIO = 'config/v_formation.yaml'
@@ -36,14 +36,6 @@ def rate_floors(topics, configured: dict, control_rate: float, starved_run: bool
     doc).  A node that blocks or dies fails either way."""
     fraction = SATURATED_FRACTION if starved_run else RATE_FRACTION
     return {topic: fraction * configured.get(topic, control_rate) for topic in topics}
-
-
-def lagging(rates: dict, configured: dict, control_rate: float) -> tuple[str, float]:
-    """(the topic furthest below its configured rate, its rate as if configured at 1 Hz): with `busy`,
-    what `launch_harness.starved` judges (a saturated machine holds back whichever node it holds back)."""
-    ratio = {t: r / configured.get(t, control_rate) for t, r in rates.items()}
-    slowest = min(ratio, key=ratio.get)
-    return slowest, ratio[slowest]
 
 
 @pytest.fixture(scope='module', params=['state', 'output'])
