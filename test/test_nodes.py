@@ -442,3 +442,49 @@ def test_matched_report_reaches_a_late_listener_before_a_sim_time_start(ros):
         reports.extend({kv.key: kv.value for kv in s.values} for s in msg.status if s.name == '/shell/shell')
     ros.probe.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, 10)
     assert ros.spin_until(lambda: any(r.get(UNMATCHED_KEY) == '0' for r in reports)), reports
+
+
+# -- lockstep: the order of a sample's outputs, and their republication on a resume ---------------------
+
+def _log_publications(node, names, log):
+    """Wrap `node.<name>.publish` for each name so that every publication appends (name, msg) to `log`."""
+    for name in names:
+        pub = getattr(node, name)
+        original = pub.publish
+        pub.publish = lambda msg, name=name, original=original: (log.append((name, msg)), original(msg))
+
+
+def _lockstep(**params):
+    return {'use_sim_time': True, 'lockstep': True, 'lockstep_snapshots': True, **params}
+
+
+def test_lockstep_controller_publishes_cmd_vel_last_and_republishes_every_output(ros):
+    """In lockstep the controller's snapshot comes first and cmd_vel (the output the step goes on with) last,
+    after formation/error and formation/sliding: a step that completed had every output published.  A
+    restarted controller whose robot still misses its acknowledgement publishes all three again, equal to
+    the first, from its snapshot (a kill between cmd_vel and formation/error lost an error sample in CI)."""
+    from nmr_formation.lockstep import Resume, parse_snapshot
+    node = ros.add(FormationControllerNode, '/f1', _lockstep(parent='leader'))
+    log = []
+    _log_publications(node, ('ls_snap', 'error_pub', 'sliding_pub', 'cmd_pub'), log)
+    node.ls_next = 8
+    node._lockstep_compute(7, {'own': (-1.0, 0.5, 0.1), 'parent': (0.0, 0.0, 0.0), 'parent_applied': (0.5, 0.2)})
+    assert [name for name, _ in log] == ['ls_snap', 'error_pub', 'sliding_pub', 'cmd_pub']
+    first = [(name, repr(msg)) for name, msg in log[1:]]
+    fqn, state = parse_snapshot(log[0][1].data)
+    assert state['step'] == 7 and len(state['error']) == 3 and len(state['sliding']) == 2
+    log.clear()
+    node._resume(Resume(fqn, 7, ['f1'], 'test', {fqn: state}))
+    assert [(name, repr(msg)) for name, msg in log] == first
+    log.clear()
+    node._resume(Resume(fqn, 7, ['f2'], 'test', {fqn: state}))     # its robot acknowledged: nothing again
+    assert log == []
+
+
+def test_lockstep_sim_publishes_its_pose_last(ros):
+    """The sim's snapshot, then odom (recorded), then pose (what the controllers go on with)."""
+    node = ros.add(RobotSim, '/f1', _lockstep())
+    log = []
+    _log_publications(node, ('ls_snap', 'odom_pub', 'pose_pub'), log)
+    node._lockstep_publish_sample()
+    assert [name for name, _ in log] == ['ls_snap', 'odom_pub', 'pose_pub']

@@ -5,17 +5,17 @@ node computes once per sample k, on the inputs of that sample only (`nmr_formati
 with exactly the calls of the headless reference (`nmr_formation.core.step`); no timer or wall clock is in
 the path.  Sample k is announced by the node clock reaching t_k = k T (a /clock jump; k = 0 is the start).
 
-* robot_sim: at t_k publishes `pose` (the measured pose, heading not wrapped: the very floats the
-  reference's controllers see) and `odom` (stamp t_k, twist = the command applied over the last interval);
+* robot_sim: at t_k publishes `odom` (stamp t_k, twist = the command applied over the last interval) and
+  `pose` (the measured pose, heading not wrapped: the very floats the reference's controllers see);
   on its command for sample k publishes `cmd_vel_out` (stamp t_k: the acknowledgement the clock waits
   for) and integrates to t_{k+1}.  A command that arrives before t_k (the leader's) waits for t_k.
-* leader_reference: at t_k, the clipped trajectory at t_k on `cmd_vel` and `reference` (stamp t_k).
+* leader_reference: at t_k, the clipped trajectory at t_k on `reference` (stamp t_k) and `cmd_vel`.
 * hgo_observer: on own pose k, parent pose k (and, HGO-B, its own cmd_vel of sample k - 1, the input
   applied over the last interval) publishes the estimate stamped t_k.
 * formation_controller: on own pose k, parent pose k and the parent's applied v, w over the last interval
   (state feedback: its `cmd_vel_out` of sample k - 1, a TwistStamped, lighter to take than odom k, which
-  holds the same floats) or the estimate k (output feedback) publishes cmd_vel, formation/error and
-  formation/sliding (t_k).  Published messages are reused from sample to sample (constructing an
+  holds the same floats) or the estimate k (output feedback) publishes formation/error,
+  formation/sliding (t_k) and cmd_vel.  Published messages are reused from sample to sample (constructing an
   Odometry costs ~80 us in Python).
 
 A non-finite input is counted (`rejected_nonfinite`) and replaced by that input's last valid value; a
@@ -26,8 +26,10 @@ dropped without moving the topic's sample count (`SeqCounter.restore`): the genu
 
 Respawn (docs/interfaces.md, "Respawn in lockstep"): with `lockstep_snapshots: true` every node publishes
 its state on /formation/lockstep/snapshot once per step, *before* the outputs it describes (so whatever a
-node published is in its last snapshot); with `lockstep_resume: <file>` a restarted node restores its last
-snapshot, waits until its endpoints are matched, then rejoins at the stalled step (`nodes.lockstep_resume`).
+node published is in its last snapshot), and the output the step goes on with (a sim's pose, a commander's
+cmd_vel) after its stamped outputs (so a step that went on had all of them); with `lockstep_resume: <file>`
+a restarted node restores its last snapshot, waits until its endpoints are matched, then rejoins at the
+stalled step (`nodes.lockstep_resume`).
 """
 from __future__ import annotations
 
@@ -168,9 +170,6 @@ class SimLockstep(LockstepResume):
         if self.ls_snap is not None:
             self._publish_snapshot({'step': k, 'state': list(self.ls_state), 'applied': list(self.ls_applied),
                                     'noise': noise_state(self.noise), 'pose': [float(mx), float(my), float(mth)]})
-        pose = self.__dict__.setdefault('ls_pose_msg', Pose2D())
-        pose.x, pose.y, pose.theta = float(mx), float(my), float(mth)
-        self.pose_pub.publish(pose)
         odom = self.__dict__.get('ls_odom_msg')
         if odom is None:
             odom = self.ls_odom_msg = Odometry()
@@ -183,6 +182,10 @@ class SimLockstep(LockstepResume):
         odom.twist.twist.linear.x = float(self.ls_applied[0])
         odom.twist.twist.angular.z = float(self.ls_applied[1])
         self.odom_pub.publish(odom)
+        # the pose last: it is what the step goes on with (ControllerLockstep._lockstep_publish)
+        pose = self.__dict__.setdefault('ls_pose_msg', Pose2D())
+        pose.x, pose.y, pose.theta = float(mx), float(my), float(mth)
+        self.pose_pub.publish(pose)
         self.ls_published = k
 
 
@@ -226,12 +229,12 @@ class ReferenceLockstep(LockstepResume):
             self._publish_snapshot({'step': k, 'cmd': self.ls_cmds})
         cmd = Twist()
         cmd.linear.x, cmd.angular.z = float(v), float(w)
-        self.cmd_pub.publish(cmd)
-        msg = TwistStamped()
+        msg = TwistStamped()                   # the stamped output first, cmd_vel last (ControllerLockstep)
         msg.header.stamp = sim_time(stamp_ns(k, self.ls_period)).to_msg()
         msg.header.frame_id = self.base_frame
         msg.twist = cmd
         self.ref_pub.publish(msg)
+        self.cmd_pub.publish(cmd)
 
 
 class _Stepper(LockstepResume):
@@ -420,10 +423,8 @@ class ControllerLockstep(_Stepper):
             inputs['parent_applied'] = (parent, 'applied', c)       # held over [t_c-1, t_c]
 
         def republish():
-            v, w = self.ls_cmds[str(c)]
-            cmd = self.ls_msgs[0] if getattr(self, 'ls_msgs', None) else Twist()
-            cmd.linear.x, cmd.angular.z = float(v), float(w)
-            self.cmd_pub.publish(cmd)
+            own = resume.own
+            self._lockstep_publish(c, self.ls_cmds[str(c)], own['error'], own['sliding'])
         self._resume_stepper(resume, inputs, republish)
         # the parent's acknowledgement of c (its applied v, w over [t_c, t_c+1], an input of c + 1) may have
         # been sent before this process existed: the clock kept it
@@ -453,21 +454,30 @@ class ControllerLockstep(_Stepper):
             if self.health.state != 'running':
                 self.health.set(OK, 'running')
             v, w = out.v, out.w
+        error, sliding = [float(q) for q in out.error], [float(q) for q in out.sliding]
+        if self.ls_snap is not None:             # before the outputs it records (module doc)
+            self.ls_cmds = last_two(self.ls_cmds, k, (v, w))
+            self._publish_snapshot({'step': k, 'ism': controller_state(self.controller), 'cmd': self.ls_cmds,
+                                    'error': error, 'sliding': sliding,
+                                    'last': {n: list(q) for n, q in self.ls_buffer.last.items()}})
+        self._lockstep_publish(k, (v, w), error, sliding)
+
+    def _lockstep_publish(self, k: int, cmd_vw, error, sliding) -> None:
+        """The outputs of sample k: the stamped ones first, cmd_vel last.  cmd_vel is what completes the
+        step (the sim applies it and acknowledges), so a step that completed had every output of this node
+        published; a node killed between them has its robot's acknowledgement missing and, restarted,
+        publishes all of them again (module doc)."""
         if getattr(self, 'ls_msgs', None) is None:          # reused from sample to sample
             self.ls_msgs = (Twist(), Vector3Stamped(), Vector3Stamped())
             for m in self.ls_msgs[1:]:
                 m.header.frame_id = self.base_frame
         cmd, err, sl = self.ls_msgs
-        if self.ls_snap is not None:             # before the command it records (module doc)
-            self.ls_cmds = last_two(self.ls_cmds, k, (v, w))
-            self._publish_snapshot({'step': k, 'ism': controller_state(self.controller), 'cmd': self.ls_cmds,
-                                    'last': {n: list(q) for n, q in self.ls_buffer.last.items()}})
-        cmd.linear.x, cmd.angular.z = float(v), float(w)
-        self.cmd_pub.publish(cmd)
         sec, nsec = divmod(stamp_ns(k, self.ls_period), 1_000_000_000)
         err.header.stamp.sec, err.header.stamp.nanosec = sec, nsec
-        err.vector.x, err.vector.y, err.vector.z = (float(q) for q in out.error)
+        err.vector.x, err.vector.y, err.vector.z = error
         self.error_pub.publish(err)
         sl.header.stamp.sec, sl.header.stamp.nanosec = sec, nsec
-        sl.vector.x, sl.vector.y = (float(q) for q in out.sliding)
+        sl.vector.x, sl.vector.y = sliding
         self.sliding_pub.publish(sl)
+        cmd.linear.x, cmd.angular.z = float(cmd_vw[0]), float(cmd_vw[1])
+        self.cmd_pub.publish(cmd)
