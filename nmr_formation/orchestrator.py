@@ -196,6 +196,10 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
         truncated = analysis.describe_extent(summary.get('recording', {}))
         if truncated:
             log(truncated)
+        gaps = analysis.describe_gaps(summary.get('recording', {}))
+        if gaps:                     # a lockstep run promises every sample: one missing fails the run
+            log(f'error: {gaps}')
+            ok = False
         log(format_table(summary))
         log(f'wrote {path}')
     except Exception as exc:         # noqa: BLE001 - report in one line, keep going

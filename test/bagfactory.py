@@ -62,7 +62,8 @@ def _stamp(msg, ns: int) -> None:
 def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: str | None = None,
               observer_type: str | None = None, start_ns: int = START_NS, seed: int = 0,
               compression: str = 'zstd', keep_records: bool = False, omit_topics=(),
-              flush_period: float | None = None, stop_at: float | None = None) -> FactoryBag:
+              flush_period: float | None = None, stop_at: float | None = None, clock: str | None = None,
+              omit_samples: dict | None = None) -> FactoryBag:
     """Simulate `scenario` (path) headless and write it as a recording, the bag directory `path`; returns a
     FactoryBag.
 
@@ -70,7 +71,9 @@ def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: 
     recorded time] closes a chunk whenever the log time passes a multiple of it, as the recorder does every
     `nodes.recorder.FLUSH_PERIOD` of wall time (so a cut file loses what a killed recorder would); the default
     closes chunks by size only (1 MB).  `stop_at` [s after the start] ends the recording there, the bag
-    closed properly and /formation/scenario still giving the full duration (a run stopped early).
+    closed properly and /formation/scenario still giving the full duration (a run stopped early).  `clock`
+    goes into /formation/scenario as the run's clock ('lockstep'); `omit_samples` (topic -> sample numbers k)
+    leaves those samples of an odom or Vector3Stamped topic out (lost messages).
     """
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from geometry_msgs.msg import Pose2D, Twist, TwistStamped, Vector3Stamped
@@ -108,7 +111,8 @@ def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: 
 
     # -- the run description, published before the start
     info = {'scenario_yaml': text, 'feedback': scn.feedback, 'duration': scn.duration, 'run_id': run_id,
-            'start_ns': int(start_ns)}
+            'start_ns': int(start_ns), **({'clock': clock} if clock else {})}
+    omit = {topic: set(ks) for topic, ks in (omit_samples or {}).items()}
     add('/formation/scenario', T_STRING, String(data=json.dumps(info)), start_ns - 1_000_000_000,
         latched=True)
     hdr = Header(frame_id=run_id)
@@ -142,7 +146,8 @@ def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: 
         lo, lp, lc = lat(n), lat(n), lat(n)
         for k in range(n):
             s = int(stamps[k])
-            add(f'/{name}/odom', T_ODOM, odom_msg(name, s, x[k], y[k], th[k], va[k], wa[k]), s + lo[k], s)
+            if k not in omit.get(f'/{name}/odom', ()):
+                add(f'/{name}/odom', T_ODOM, odom_msg(name, s, x[k], y[k], th[k], va[k], wa[k]), s + lo[k], s)
             add(f'/{name}/pose', T_POSE, Pose2D(x=float(x[k]), y=float(y[k]), theta=float(th[k])),
                 s + lp[k], s)
             tw = Twist()
@@ -159,6 +164,8 @@ def write_bag(path, scenario=DEFAULT_SCENARIO, duration: float = 6.0, feedback: 
     def vec_series(topic, xs, ys, zs):
         lv = lat(n)
         for k in range(n):
+            if k in omit.get(topic, ()):
+                continue
             m = Vector3Stamped()
             _stamp(m.header.stamp, int(stamps[k]))
             m.vector.x, m.vector.y, m.vector.z = float(xs[k]), float(ys[k]), float(zs[k])

@@ -152,6 +152,34 @@ def test_bag_without_scenario_uses_recorded_errors(tmp_path):
         assert abs(g['settle_1cm_s'] - (w['settle_1cm_s'] + 2 * SAMPLE)) <= SAMPLE + 1e-9
 
 
+def test_lockstep_recording_names_its_missing_samples(tmp_path):
+    """A lockstep run has one message per sample on each stamped topic: samples lost inside a series (a node
+    killed between two of its publications) are named in summary.json's `recording` and the notes, and the
+    run that recorded them fails (orchestrator._finalize: exit 1); a complete one has none, and a wall-clock
+    recording is not judged so."""
+    from types import SimpleNamespace
+
+    from nmr_formation.orchestrator import _finalize
+    omit = {'/f4/formation/error': [109], '/f2/odom': [5, 6]}
+    lost = bagfactory.write_bag(tmp_path / 'lost', duration=2.0, clock='lockstep', omit_samples=omit)
+    got = summary_from_bag(lost.path)['recording']['samples_missing']
+    assert got == {'/f4/formation/error': {'count': 1, 'first_s': pytest.approx(1.09)},
+                   '/f2/odom': {'count': 2, 'first_s': pytest.approx(0.05)}}, got
+    assert any('SAMPLES MISSING' in n and '/f4/formation/error 1 (first t = 1.090 s)' in n
+               for n in load_run(lost.path).notes)
+    lines = []
+    (tmp_path / 'out_lost').mkdir()
+    assert _finalize(SimpleNamespace(bag=lost.path), tmp_path / 'out_lost', lines.append) is False
+    assert any(line.startswith('error: SAMPLES MISSING') for line in lines), lines
+    whole = bagfactory.write_bag(tmp_path / 'whole', duration=2.0, clock='lockstep')
+    assert summary_from_bag(whole.path)['recording']['samples_missing'] == {}
+    lines = []
+    (tmp_path / 'out_whole').mkdir()
+    assert _finalize(SimpleNamespace(bag=whole.path), tmp_path / 'out_whole', lines.append) is True, lines
+    wall = bagfactory.write_bag(tmp_path / 'wall', duration=2.0, omit_samples=omit)
+    assert 'samples_missing' not in summary_from_bag(wall.path)['recording']
+
+
 @pytest.mark.parametrize('scenario', ['stabilization', 'tracking_circle'])
 def test_single_robot_tasks(tmp_path, scenario):
     made = bagfactory.write_bag(tmp_path / scenario, scenario=REPO / 'config' / f'{scenario}.yaml',

@@ -17,13 +17,13 @@ This module re-exports the names the rest of the package and the tests use.
 """
 from .claims import (CLAIM_OF, CLAIM_RECOVERS, CLAIM_SF, NOT_JUDGED, OF_LIMIT_S, SF_LIMIT_S, evaluate_claims,
                      summary_from_bag, summary_from_run)
-from .extent import bag_extent, common_end, describe_extent, recording_extent
+from .extent import bag_extent, common_end, describe_extent, describe_gaps, recording_extent
 from .reconstruction import RunData, Series, load_run, watchdog_stops
 from .records import (T_DIAG, T_HEADER, T_ODOM, T_POSE2D, T_STRING, T_TWIST, T_TWIST_ST, T_VEC, AnalysisError)
 from .report import analyze, clock_mode, default_out_dir, render_report, write_timeseries
 
 __all__ = ['AnalysisError', 'RunData', 'Series', 'analyze', 'bag_extent', 'clock_mode', 'common_end',
-           'default_out_dir', 'describe_extent', 'evaluate_claims', 'load_run', 'recording_extent',
+           'default_out_dir', 'describe_extent', 'describe_gaps', 'evaluate_claims', 'load_run', 'recording_extent',
            'render_report', 'summary_from_bag', 'summary_from_run', 'watchdog_stops', 'write_timeseries',
            'CLAIM_SF', 'CLAIM_OF',
            'CLAIM_RECOVERS', 'NOT_JUDGED', 'OF_LIMIT_S', 'SF_LIMIT_S', 'T_DIAG', 'T_HEADER', 'T_ODOM', 'T_POSE2D',

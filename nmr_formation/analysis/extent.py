@@ -3,7 +3,9 @@
 A truncated recording (a cut file: no footer, a chunk lost, zeros, metadata.yaml listing more than the file
 holds; or a run stopped early) is a result, not an error: `recording_extent` says up to which instant data
 exist and how much of the expected duration (/formation/scenario's, else run.json's) is missing
-(docs/interfaces.md, "Truncated recordings").  `bag_extent` computes it from an opened bag's scenario, start
+(docs/interfaces.md, "Truncated recordings").  A lockstep recording has one message per sample on each
+stamped topic: `sample_gaps` names the samples missing inside a topic's series (`recording`'s
+`samples_missing`; `describe_gaps` the line).  `bag_extent` computes it from an opened bag's scenario, start
 and last odom stamps alone (what `replay` needs); `load_run` from all the data.
 """
 from __future__ import annotations
@@ -12,6 +14,8 @@ import json
 import math
 import os
 from typing import Dict, List, Optional, Sequence
+
+import numpy as np
 
 from ..bag import BagStatus, load_message_class
 from ..interfaces import ODOM
@@ -172,3 +176,27 @@ def describe_extent(recording: dict) -> str:
     return f"TRUNCATED recording: {held}; {recording['cause']}"
 
 
+def sample_gaps(series: Sequence, step: float) -> Dict[str, dict]:
+    """topic -> {'count': samples missing, 'first_s': the first of them [s]} for the stamped per-sample
+    series of a lockstep recording (`Series`: .t [s after the start], .topic), each on the grid k `step`:
+    the samples k missing between a series' first and its last (an end that comes early is the extent's)."""
+    out: Dict[str, dict] = {}
+    if not step > 0:
+        return out
+    for s in series:
+        k = np.unique(np.rint(np.asarray(s.t, dtype=float) / step).astype(np.int64))
+        k = k[k >= 0]
+        if k.size < 2 or k.size == k[-1] - k[0] + 1:
+            continue
+        gone = np.setdiff1d(np.arange(k[0], k[-1] + 1), k)
+        out[s.topic] = {'count': int(gone.size), 'first_s': float(gone[0] * step)}
+    return out
+
+
+def describe_gaps(recording: dict) -> str:
+    """One line naming the topics of a lockstep recording with samples missing ('' when none are)."""
+    gaps = recording.get('samples_missing') or {}
+    if not gaps:
+        return ''
+    listed = ', '.join(f"{topic} {g['count']} (first t = {g['first_s']:.3f} s)" for topic, g in sorted(gaps.items()))
+    return f'SAMPLES MISSING from the lockstep recording: {listed}'

@@ -35,7 +35,7 @@ from ..core.watchdog import STOP_STATES
 from ..interfaces import (CMD_VEL, FORMATION_ERROR, FORMATION_SLIDING, OBSERVER_DISTURBANCE, OBSERVER_PARENT_VELOCITY,
                           ODOM, POSE, REFERENCE, REFERENCE_POSE, STABILIZER_ERROR, TRACKING_ERROR, TRACKING_SLIDING,
                           robot_topic)
-from .extent import common_end, expected_duration, recording_extent
+from .extent import common_end, describe_gaps, expected_duration, recording_extent, sample_gaps
 from .records import T_DIAG, T_ODOM, AnalysisError, TopicRecord, first_line, read_topics
 
 OBSERVER_SKIP_S = 1.0       # observer errors are reported after the initial transient
@@ -369,6 +369,11 @@ def load_run(bag_path) -> RunData:
                             + ('' if status.intact else ' (' + status.problems[0].split(':')[0] + ')'))
     recording = recording_extent(status, float(t_grid[-1]), expected, source, step,
                                  stop_reason=(run_json or {}).get('stop_reason'))
+    if info.get('clock') == 'lockstep':           # one message per sample on every stamped topic
+        recording['samples_missing'] = sample_gaps(
+            [s for s in recorded.values() if topics[s.topic].stamp and topics[s.topic].stamp[0] is not None], step)
+        if recording['samples_missing']:
+            notes.append(describe_gaps(recording))
     columns: Dict[str, np.ndarray] = {'t': t_grid}
     per_robot = {}
     for r in robots:
