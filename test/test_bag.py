@@ -888,3 +888,48 @@ def test_recorder_reports_its_planned_topics_until_the_start(tmp_path):
         if recorder is not None:
             recorder.close()
         rclpy.try_shutdown(context=context)
+
+
+def test_recorder_records_what_arrived_before_the_stop(tmp_path):
+    """Messages that DDS delivered to the recorder's reader before the stop but its executor had not taken
+    yet (the backlog of a busy machine, whose publishers the orchestrator stopped first) are recorded: after
+    the stop the recorder is spun until its readers are empty (`nodes.process.drain`), then the bag is
+    closed.  Without the drain the bag held none of the backlog."""
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.duration import Duration
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+
+    from nmr_formation.interfaces import PUBLISHER_QOS
+    from nmr_formation.nodes.process import drain, make_executor
+    from nmr_formation.nodes.recorder import Recorder
+
+    backlog = 400
+    context = Context()
+    rclpy.init(context=context, domain_id=pick_domain_id())
+    recorder = None
+    try:
+        node = rclpy.create_node('backlog_publisher', context=context)
+        pub = node.create_publisher(String, '/backlog', PUBLISHER_QOS)
+        recorder = Recorder('rec_backlog', context=context,
+                            parameter_overrides=[Parameter('output', value=str(tmp_path / 'backlog'))])
+        executor = make_executor(context)                   # the recorder's own (nodes.process)
+        executor.add_node(recorder)
+        deadline = time.monotonic() + 30.0
+        while not recorder.counts.get('/backlog') and time.monotonic() < deadline:
+            pub.publish(String(data='first'))
+            executor.spin_once(timeout_sec=0.1)
+        first = recorder.counts.get('/backlog', 0)
+        assert first > 0
+        for i in range(backlog):                            # the recorder is not spun meanwhile
+            pub.publish(String(data=f'm{i}'))
+        assert pub.wait_for_all_acked(Duration(seconds=30))  # every one is in the recorder's reader
+        node.destroy_publisher(pub)                         # the publishers stop first (Stack.shutdown)
+        taken = drain(recorder, executor)
+        assert taken == backlog, taken
+    finally:
+        if recorder is not None:
+            recorder.close()
+        rclpy.try_shutdown(context=context)
+    assert bag_info(tmp_path / 'backlog')['/backlog']['count'] == first + backlog

@@ -17,7 +17,8 @@ refuses its parameters (`ConfigError`), 1 on any other error.
   spin loop reads between two callbacks.  rclpy's own handler shuts the context down asynchronously, in
   the middle of whatever callback runs, which then fails to publish ("context is invalid",
   ros2/rclpy#398); the loop never sees that state.
-* The clean-up (`shutdown`): `close()` (what the node must save, e.g. the recorder's bag), then
+* The clean-up (`shutdown`): a node that counts what it takes (the recorder) is first spun until its
+  readers are empty (`drain`), then `close()` (what the node must save, e.g. the recorder's bag), then
   destroy_node and context shutdown, guarded by a native exit timer (`nodes.exit_timer`): destroy_node can
   hang while holding the GIL, and only a timer that needs no Python ends such a process (with the status
   it should have, after a stack dump to the log).
@@ -32,6 +33,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from typing import Optional
 
 import rclpy
@@ -49,6 +51,8 @@ CLOSE_DEADLINE = 8.0      # s for close() (the recorder finalizing its bag), ins
                           # SIGINT + SIGTERM stages (2 x 5 s): on a loaded machine it took longer than the
                           # rest of STOP_DEADLINE, and the process exited 0 with the bag unfinished
 CLEANUP_DEADLINE = 3.0    # s from the end of close() to the exit, clean-up finished or not
+DRAIN_QUIET = 0.3         # s without a message after the stop: the node's readers are empty (`drain`)
+DRAIN_MAX = 3.0           # s: the longest drain, inside CLOSE_DEADLINE with the bag's finalization
 EXECUTOR_ENV = 'NMR_FORMATION_EXECUTOR'
 
 
@@ -89,8 +93,8 @@ def make_executor(context=None):
     return SingleThreadedExecutor(context=context)
 
 
-def spin(node: Node, stop: StopRequest) -> None:
-    """Spin `node` until a stop signal (or until its context is shut down by someone else).
+def spin(node: Node, stop: StopRequest):
+    """Spin `node` until a stop signal (or until its context is shut down by someone else); its executor.
 
     In spin_once steps: rclpy 7.1's EventsExecutor.spin() keeps the GIL while it waits and does not return
     when the context is shut down, while its spin_once(timeout) does both right.
@@ -99,6 +103,23 @@ def spin(node: Node, stop: StopRequest) -> None:
     executor.add_node(node)
     while not stop.requested and node.context.ok():
         executor.spin_once(timeout_sec=SPIN_STEP)
+    return executor
+
+
+def drain(node: Node, executor, quiet: float = DRAIN_QUIET, longest: float = DRAIN_MAX) -> int:
+    """After the stop, spin a node that counts the messages it takes (`taken()`: the recorder) until `quiet`
+    s pass without one, or `longest` s in all: what DDS had delivered to its readers and the executor had
+    not taken yet (a backlog on a busy machine; the publishers stopped before it) is handled, not dropped
+    with the node.  The number taken meanwhile (0 for a node without `taken`)."""
+    if not hasattr(node, 'taken'):
+        return 0
+    first = last = node.taken()
+    begun = since = time.monotonic()
+    while node.context.ok() and time.monotonic() - since < quiet and time.monotonic() - begun < longest:
+        executor.spin_once(timeout_sec=min(SPIN_STEP, quiet / 2))
+        if node.taken() != last:
+            last, since = node.taken(), time.monotonic()
+    return last - first
 
 
 def install_stop_handlers() -> StopRequest:
@@ -147,14 +168,19 @@ def arm_exit_watchdog(code: int, seconds: float) -> None:
     timer.start()
 
 
-def shutdown(node: Optional[Node], status: int, stop: Optional[StopRequest] = None) -> None:
-    """close() what the node must save within CLOSE_DEADLINE (the stop deadline no longer applies once it
-    has begun), then destroy_node and shut the context down within CLEANUP_DEADLINE."""
+def shutdown(node: Optional[Node], status: int, stop: Optional[StopRequest] = None, executor=None) -> None:
+    """`drain` (after a clean stop) and close() what the node must save within CLOSE_DEADLINE (the stop
+    deadline no longer applies once they have begun), then destroy_node and shut the context down within
+    CLEANUP_DEADLINE."""
     closes = node is not None and hasattr(node, 'close')
     try:
         if closes:
             (stop or StopRequest()).close_begins()
             arm_exit_watchdog(status, CLOSE_DEADLINE)
+            if executor is not None and status == 0:
+                taken = drain(node, executor)
+                if taken:
+                    node.get_logger().info(f'took {taken} messages that had arrived before the stop')
             node.close()
     finally:
         if closes:                        # close()'s deadline is over; a node without close() keeps the
@@ -187,17 +213,17 @@ def run_node(node_cls, args=None, **kwargs) -> None:
     parse_args(node_cls, args)
     stop = install_stop_handlers()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
+    node = executor = None
     status = 1                            # until it ends cleanly
     try:
         node = node_cls(**kwargs)
-        spin(node, stop)
+        executor = spin(node, stop)
         status = 0
     except ConfigError as exc:
         status = 2
         rclpy.logging.get_logger(getattr(node_cls, 'DEFAULT_NAME', node_cls.__name__)).fatal(
             f'cannot start: {exc}')
     finally:
-        shutdown(node, status, stop)
+        shutdown(node, status, stop, executor)
     if status:
         sys.exit(status)

@@ -31,7 +31,8 @@ are logged as a warning as they happen and totalled in the final log line, so th
 says so.
 
 The bag is finalized on SIGINT / SIGTERM (both end the spin loop of ``nodes.process.run_node``, which
-then calls ``close()``: MCAP summary, then metadata.yaml) and its MCAP file stays readable up to the last
+then spins on until no message came for 0.3 s, at most 3 s, so that what had arrived is recorded
+(``nodes.process.drain``), and calls ``close()``: MCAP summary, then metadata.yaml) and its MCAP file stays readable up to the last
 ~0.5 s if the process is killed outright (no metadata.yaml then).
 """
 import datetime
@@ -118,6 +119,7 @@ class Recorder(Node):
         self._publisher_counts = {}  # topic -> (monotonic time, publishers then)
         self._queue_depth = int(self.get_parameter('queue_depth').value)
         self._recorded = {}  # topic -> subscription
+        self._taken = 0      # messages recorded
         self._skipped = set()  # topics that cannot be recorded
         self._bag = self._open_bag(self.output)
         port = int(self.get_parameter('foxglove_port').value)
@@ -243,6 +245,7 @@ class Recorder(Node):
         publish_ns = info.get('source_timestamp') or log_ns
         self._bag.write(topic, data, log_ns, publish_ns)
         self.counts[topic] += 1
+        self._taken += 1
         if topic == START_TOPIC:
             self._started = True
         gaps = self._gaps.get(topic)
@@ -266,6 +269,11 @@ class Recorder(Node):
             self._clocks += 1
             if self._clocks % PROGRESS_EVERY == 0:
                 self._report_progress(data)
+
+    def taken(self) -> int:
+        """Messages recorded so far (`nodes.process.drain` spins the recorder after the stop until this
+        stays still)."""
+        return self._taken
 
     def _publisher_count(self, topic: str) -> int:
         """How many publishers `topic` has (the graph, looked at once a second per topic at most)."""
