@@ -75,6 +75,16 @@ def starvation(busy: float | None, bag, scn: Scenario) -> str | None:
     return f'starved: cores {100 * busy:.0f} % busy, {slowest} at {ratio * due[slowest]:.0f} of {due[slowest]:g} Hz'
 
 
+def held_back(bag, scn: Scenario) -> set:
+    """The robots of the recorded run `bag` whose loop ran below KEEP_UP of its rate: a sim's odometry
+    against the publish rate, a follower's cmd_vel against the control rate (`starvation` says whether the
+    machine, not the code, held them back)."""
+    from nmr_formation.bag import bag_info
+    info = bag_info(bag)
+    out = {r.name for r in scn.robots if _rate(info.get(f'/{r.name}/odom')) < KEEP_UP * scn.simulation.publish_rate}
+    return out | {f.name for f in scn.followers if _rate(info.get(f'/{f.name}/cmd_vel')) < KEEP_UP * scn.control_rate}
+
+
 def lagging(rates: dict, configured: dict, control_rate: float) -> tuple[str, float]:
     """(the topic furthest below its configured rate, its rate as if configured at 1 Hz): `rates` [Hz] per
     topic against `configured` (else `control_rate`); with a busy fraction, what `starved` judges (a
