@@ -232,8 +232,9 @@ def _transport(args, scn):
                                 '(docs/deployment.md)')
         if args.host not in scn.hosts:
             raise ScenarioError('--host', f'unknown host {args.host!r} (hosts: {", ".join(scn.hosts)})')
-        if scn.simulation.clock == 'lockstep':
-            raise ScenarioError('--host', 'a lockstep run runs on one host; use --clock wall across hosts')
+        if scn.simulation.clock == 'lockstep' and args.respawn:
+            raise ScenarioError('--respawn', 'a lockstep run resumes a node on one host only; leave out '
+                                '--respawn across hosts, or run on one host')
     if args.start_discovery_server and not args.discovery_server:
         raise ScenarioError('--start-discovery-server', 'needs --discovery-server IP:PORT (where it listens)')
     if args.ready_timeout is not None and not args.ready_timeout > 0:

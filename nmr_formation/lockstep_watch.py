@@ -96,6 +96,14 @@ class LockstepWatch:
                 bad.append(f'{c.name} (frozen: stopped)')
             else:
                 others.append(c.name)
+        if self.stack.host is not None:          # across hosts: another host's nodes, by the graph
+            nodes = self.stack.graph_nodes()
+            for spec in self.stack.specs:
+                if self.stack.host_of.get(spec.fqn) in (None, self.stack.host):
+                    continue
+                if spec.robot in robots or (spec.executable == 'recorder' and 'recorder' in robots):
+                    (others if spec.fqn in nodes else bad).append(
+                        spec.fqn if spec.fqn in nodes else f'{spec.fqn} (gone from the graph)')
         return bad, others
 
     def describe_stall(self) -> str:

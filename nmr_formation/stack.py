@@ -21,12 +21,22 @@ from .launch_plan import NodeSpec, bag_path, expected_pairs, plan, processes
 from .lockstep_watch import RESUMABLE, LockstepWatch
 from .network import Transport, check_domain_id, child_env, pick_domain_id
 from .processes import SHUTDOWN_TIMEOUT, Child, StackError, stop_processes
-from .scenario import Scenario
+from .scenario import RECORDER, Scenario
 from .graph_names import EndpointNames
 from .host_check import HostDigests
 from .readiness import Readiness
 
 MAX_RESPAWNS = 3
+
+
+def host_of_spec(scenario: Scenario, spec: NodeSpec) -> str | None:
+    """The host that runs a node across hosts: its robot's, the recorder's for the recorder, the
+    coordinator's for the lockstep clock (it steps the run that host starts)."""
+    if spec.executable == 'recorder':
+        return scenario.host_of(RECORDER)
+    if spec.executable == 'lockstep_clock':
+        return scenario.coordinator
+    return scenario.host_of(spec.robot)
 
 
 def live_view_spec(scenario: Scenario, port: int) -> NodeSpec:
@@ -63,8 +73,7 @@ class Stack(Readiness):
         # across hosts (`--host`): this host starts only its own nodes, but waits for every host's (self.specs)
         self.host = host
         self.transport = transport or Transport(lan=host is not None)
-        self.host_of = {s.fqn: (scenario.host_of('recorder') if s.executable == 'recorder' else scenario.host_of(s.robot))
-                        for s in self.specs} if host is not None else {}
+        self.host_of = {s.fqn: host_of_spec(scenario, s) for s in self.specs} if host is not None else {}
         self.local_specs = [s for s in self.specs if host is None or self.host_of[s.fqn] == host]
         self.hosts_lost: dict[str, float] = {}    # host -> scenario time its nodes left the graph
         self.hosts_seen: set[str] = set()         # other hosts with a node seen in this host's graph (watch_hosts)

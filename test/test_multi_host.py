@@ -68,7 +68,8 @@ def test_run_options_refused_before_anything_starts(tmp_path, capsys):
     scn.write_text(yaml.safe_dump(v_raw(hosts=HOSTS)))
     cases = [([str(V_FORMATION), '--host', 'base'], '--host: '),
              ([str(scn), '--host', 'nope'], "--host: unknown host 'nope'"),
-             ([str(scn), '--host', 'base', '--clock', 'lockstep'], '--host: a lockstep run runs on one host'),
+             ([str(scn), '--host', 'base', '--clock', 'lockstep', '--respawn'],
+              '--respawn: a lockstep run resumes a node on one host only'),
              ([str(scn), '--host', 'base', '--discovery-server', 'srv'], '--discovery-server: give the IPv4'),
              ([str(scn), '--host', 'base', '--start-discovery-server'], '--start-discovery-server: needs')]
     for args, message in cases:
@@ -191,6 +192,33 @@ def test_v_formation_across_hosts(fleet, tmp_path, discovery):
                 'settle_1cm_s': {n: f['settle_1cm_s'] for n, f in summary['followers'].items()}}
     (tmp_path / 'measured.json').write_text(json.dumps(measured))
     print('measured:', json.dumps(measured))
+
+
+@pytest.mark.parametrize('feedback', ['state', 'output'])
+def test_lockstep_across_hosts_equals_the_reference(fleet, tmp_path, feedback):
+    """`run --host H --clock lockstep` on the four hosts: the clock runs on the coordinator (the station)
+    and every robot's nodes step with it over the bridge, so the recording equals the headless reference at
+    every sample (poses, commands, errors <= 1e-9), whatever the load; every host exits 0 and names the
+    real-time factor of the run it took part in."""
+    from nmr_formation.equality import compare_with_reference
+    from nmr_formation.scenario import load_scenario
+    scenario, duration = _scenario(tmp_path, 3.0), 3.0
+    out = tmp_path / 'out'
+    out.mkdir()
+    procs = start_hosts(fleet, scenario, out, ('--clock', 'lockstep', '--feedback', feedback))
+    codes = wait(procs, 300)
+    logs = {h: text(out, h) for h in fleet.hosts}
+    assert codes == {h: 0 for h in fleet.hosts}, logs
+    run = json.loads((out / 'station' / 'run.json').read_text())
+    assert run['clock'] == 'lockstep' and run['recording_lost'] == 'none', run
+    for h in fleet.hosts:
+        info = json.loads((out / h / 'run.json').read_text())
+        assert info['ok'] and info['stop_reason'] == 'duration', (h, info)
+    got = compare_with_reference(run['bag'], load_scenario(scenario).with_overrides(
+        clock='lockstep', duration=duration, feedback=feedback))
+    assert not got['missing'], got['missing']
+    for quantity in ('pose', 'command', 'error'):
+        assert got[quantity] <= 1e-9, (quantity, got)
 
 
 def test_host_lost_other_branch_keeps_formation(fleet, tmp_path):
