@@ -121,6 +121,25 @@ def test_snapshots_restore_noise_controller_and_observer_state_exactly():
         assert o.update(*inputs(3), 0.01) == p.update(*inputs(3), 0.01)
 
 
+def test_a_stall_on_another_hosts_robot_is_judged_by_the_graph():
+    """Across hosts (`run --host`) the nodes a stalled step waits on may run elsewhere: in the graph they
+    count as alive (the run waits them out as a slow step), gone from it as lost."""
+    from types import SimpleNamespace
+
+    from nmr_formation import lockstep_watch
+    specs = [SimpleNamespace(fqn='/f2/sim', robot='f2', executable='robot_sim'),
+             SimpleNamespace(fqn='/f2/controller', robot='f2', executable='formation_controller'),
+             SimpleNamespace(fqn='/f1/sim', robot='f1', executable='robot_sim')]
+    graph = {'/f2/sim', '/f2/controller', '/f1/sim'}
+    stack = SimpleNamespace(children=[], slow_steps=[], resume_started=None, host='base', specs=specs,
+                            host_of={'/f2/sim': 'branch2', '/f2/controller': 'branch2', '/f1/sim': 'base'},
+                            graph_nodes=lambda: graph, node=SimpleNamespace(create_subscription=lambda *a, **k: None))
+    watch = lockstep_watch.LockstepWatch(stack)
+    assert watch.suspects(['f2']) == ([], ['/f2/sim', '/f2/controller'])
+    graph.discard('/f2/controller')
+    assert watch.suspects(['f2']) == (['/f2/controller (gone from the graph)'], ['/f2/sim'])
+
+
 def test_a_stall_on_live_nodes_is_waited_out_and_a_frozen_one_is_not(monkeypatch):
     """The orchestrator's view of a stall report (lockstep_watch.LockstepWatch.slow_stall): while the nodes
     the step waits on are alive and running the run waits (a loaded machine), up to SLOW_STALL_LIMIT s;
@@ -137,7 +156,7 @@ def test_a_stall_on_live_nodes_is_waited_out_and_a_frozen_one_is_not(monkeypatch
     try:
         child = SimpleNamespace(name='/recorder', popen=proc, poll=proc.poll,
                                 spec=SimpleNamespace(executable='recorder', members=[], robot=None))
-        stack = SimpleNamespace(children=[child], slow_steps=[], resume_started=None,
+        stack = SimpleNamespace(children=[child], slow_steps=[], resume_started=None, host=None,
                                 node=SimpleNamespace(create_subscription=lambda *a, **k: None))
         watch = lockstep_watch.LockstepWatch(stack)
         said = []
