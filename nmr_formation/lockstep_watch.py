@@ -19,6 +19,14 @@ SLOW_STALL_LIMIT = 30.0       # s (wall) a lockstep step may wait on live, runni
 RESUMABLE = ('robot_sim', 'formation_controller', 'hgo_observer', 'leader_reference')   # lockstep --respawn
 
 
+def _runs_one_of(spec, robots) -> bool:
+    """Whether a node's (or a composed process's) spec runs a node of one of `robots`, the recorder being
+    'recorder' there (a stall report's `missing`)."""
+    if spec.executable == 'recorder':
+        return 'recorder' in robots
+    return bool(({m.robot for m in spec.members} | {spec.robot}) & set(robots))
+
+
 class LockstepWatch:
     """The orchestrator's view of a lockstep run: the clock node's reports on /formation/lockstep (progress,
     done, stalled; nodes/lockstep_clock.py), and which node a stall waits on."""
@@ -84,10 +92,7 @@ class LockstepWatch:
         """(nodes of these robots that are dead or stopped (frozen), the other nodes of these robots)."""
         bad, others = [], []
         for c in self.stack.children:
-            if c.spec.executable == 'recorder':
-                if 'recorder' not in robots:
-                    continue
-            elif not ({m.robot for m in c.spec.members} | {c.spec.robot}) & set(robots):
+            if not _runs_one_of(c.spec, robots):
                 continue
             state = None if c.popen is None else process_state(c.popen.pid)
             if c.popen is None or c.poll() is not None or state in (None, 'Z', 'X'):
@@ -99,11 +104,12 @@ class LockstepWatch:
         if self.stack.host is not None:          # across hosts: another host's nodes, by the graph
             nodes = self.stack.graph_nodes()
             for spec in self.stack.specs:
-                if self.stack.host_of.get(spec.fqn) in (None, self.stack.host):
+                if self.stack.host_of.get(spec.fqn) in (None, self.stack.host) or not _runs_one_of(spec, robots):
                     continue
-                if spec.robot in robots or (spec.executable == 'recorder' and 'recorder' in robots):
-                    (others if spec.fqn in nodes else bad).append(
-                        spec.fqn if spec.fqn in nodes else f'{spec.fqn} (gone from the graph)')
+                if spec.fqn in nodes:
+                    others.append(spec.fqn)
+                else:
+                    bad.append(f'{spec.fqn} (gone from the graph)')
         return bad, others
 
     def describe_stall(self) -> str:

@@ -63,26 +63,30 @@ def starvation(busy: float | None, bag, scn: Scenario) -> str | None:
     node furthest behind fell below KEEP_UP of its rate (`starved`): a sim's odometry against the publish
     rate, or a follower's cmd_vel against the control rate (with the sims on time, the controllers are
     the ones a saturated machine holds back: seen, 43 Hz of 100)."""
-    from nmr_formation.bag import bag_info
     if busy is None:
         return None
-    info = bag_info(bag)
-    due = {f'/{r.name}/odom': scn.simulation.publish_rate for r in scn.robots}
-    due.update({f'/{f.name}/cmd_vel': scn.control_rate for f in scn.followers})
-    slowest, ratio = lagging({t: _rate(info.get(t)) for t in due}, due, scn.control_rate)
+    rates = loop_rates(bag, scn)
+    due = {t: configured for t, (_, _, configured) in rates.items()}
+    slowest, ratio = lagging({t: rate for t, (_, rate, _) in rates.items()}, due, scn.control_rate)
     if not starved(busy, ratio, 1.0):
         return None
     return f'starved: cores {100 * busy:.0f} % busy, {slowest} at {ratio * due[slowest]:.0f} of {due[slowest]:g} Hz'
 
 
-def held_back(bag, scn: Scenario) -> set:
-    """The robots of the recorded run `bag` whose loop ran below KEEP_UP of its rate: a sim's odometry
-    against the publish rate, a follower's cmd_vel against the control rate (`starvation` says whether the
-    machine, not the code, held them back)."""
+def loop_rates(bag, scn: Scenario) -> dict:
+    """topic -> (robot, recorded rate [Hz], configured rate) of each robot's loop in the recorded run `bag`:
+    a sim's odometry against the publish rate, a follower's cmd_vel against the control rate."""
     from nmr_formation.bag import bag_info
     info = bag_info(bag)
-    out = {r.name for r in scn.robots if _rate(info.get(f'/{r.name}/odom')) < KEEP_UP * scn.simulation.publish_rate}
-    return out | {f.name for f in scn.followers if _rate(info.get(f'/{f.name}/cmd_vel')) < KEEP_UP * scn.control_rate}
+    loops = {f'/{r.name}/odom': (r.name, scn.simulation.publish_rate) for r in scn.robots}
+    loops.update({f'/{f.name}/cmd_vel': (f.name, scn.control_rate) for f in scn.followers})
+    return {t: (robot, _rate(info.get(t)), configured) for t, (robot, configured) in loops.items()}
+
+
+def held_back(bag, scn: Scenario) -> set:
+    """The robots of the recorded run `bag` whose loop ran below KEEP_UP of its rate (`loop_rates`;
+    `starvation` says whether the machine, not the code, held them back)."""
+    return {robot for robot, rate, configured in loop_rates(bag, scn).values() if rate < KEEP_UP * configured}
 
 
 def lagging(rates: dict, configured: dict, control_rate: float) -> tuple[str, float]:

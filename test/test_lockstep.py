@@ -127,9 +127,9 @@ def test_a_stall_on_another_hosts_robot_is_judged_by_the_graph():
     from types import SimpleNamespace
 
     from nmr_formation import lockstep_watch
-    specs = [SimpleNamespace(fqn='/f2/sim', robot='f2', executable='robot_sim'),
-             SimpleNamespace(fqn='/f2/controller', robot='f2', executable='formation_controller'),
-             SimpleNamespace(fqn='/f1/sim', robot='f1', executable='robot_sim')]
+    specs = [SimpleNamespace(fqn='/f2/sim', robot='f2', executable='robot_sim', members=[]),
+             SimpleNamespace(fqn='/f2/controller', robot='f2', executable='formation_controller', members=[]),
+             SimpleNamespace(fqn='/f1/sim', robot='f1', executable='robot_sim', members=[])]
     graph = {'/f2/sim', '/f2/controller', '/f1/sim'}
     stack = SimpleNamespace(children=[], slow_steps=[], resume_started=None, host='base', specs=specs,
                             host_of={'/f2/sim': 'branch2', '/f2/controller': 'branch2', '/f1/sim': 'base'},

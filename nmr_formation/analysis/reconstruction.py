@@ -116,9 +116,14 @@ def _scenario_from(tp: Optional[TopicRecord], path: str, notes: List[str]):
     return scn, {k: v for k, v in info.items() if k != 'scenario_yaml'}
 
 
+def _stamped(tp: TopicRecord) -> bool:
+    """Whether a topic's messages carry header stamps."""
+    return bool(tp.stamp) and tp.stamp[0] is not None
+
+
 def _times(tp: TopicRecord, clock_shift: int) -> np.ndarray:
     """Sample times [ns] of a topic: header stamps, or log times moved into the stamp clock."""
-    if tp.stamp and tp.stamp[0] is not None:
+    if _stamped(tp):
         return np.array(tp.stamp, dtype=np.int64)
     return np.array(tp.log, dtype=np.int64) - clock_shift
 
@@ -371,7 +376,7 @@ def load_run(bag_path) -> RunData:
                                  stop_reason=(run_json or {}).get('stop_reason'))
     if info.get('clock') == 'lockstep':           # one message per sample on every stamped topic
         recording['samples_missing'] = sample_gaps(
-            [s for s in recorded.values() if topics[s.topic].stamp and topics[s.topic].stamp[0] is not None], step)
+            [s for s in recorded.values() if _stamped(topics[s.topic])], step)
         if recording['samples_missing']:
             notes.append(describe_gaps(recording))
     columns: Dict[str, np.ndarray] = {'t': t_grid}

@@ -117,8 +117,9 @@ def drain(node: Node, executor, quiet: float = DRAIN_QUIET, longest: float = DRA
     begun = since = time.monotonic()
     while node.context.ok() and time.monotonic() - since < quiet and time.monotonic() - begun < longest:
         executor.spin_once(timeout_sec=min(SPIN_STEP, quiet / 2))
-        if node.taken() != last:
-            last, since = node.taken(), time.monotonic()
+        now = node.taken()
+        if now != last:
+            last, since = now, time.monotonic()
     return last - first
 
 

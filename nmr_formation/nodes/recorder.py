@@ -119,7 +119,6 @@ class Recorder(Node):
         self._publisher_counts = {}  # topic -> (monotonic time, publishers then)
         self._queue_depth = int(self.get_parameter('queue_depth').value)
         self._recorded = {}  # topic -> subscription
-        self._taken = 0      # messages recorded
         self._skipped = set()  # topics that cannot be recorded
         self._bag = self._open_bag(self.output)
         port = int(self.get_parameter('foxglove_port').value)
@@ -245,7 +244,6 @@ class Recorder(Node):
         publish_ns = info.get('source_timestamp') or log_ns
         self._bag.write(topic, data, log_ns, publish_ns)
         self.counts[topic] += 1
-        self._taken += 1
         if topic == START_TOPIC:
             self._started = True
         gaps = self._gaps.get(topic)
@@ -273,7 +271,7 @@ class Recorder(Node):
     def taken(self) -> int:
         """Messages recorded so far (`nodes.process.drain` spins the recorder after the stop until this
         stays still)."""
-        return self._taken
+        return sum(self.counts.values())
 
     def _publisher_count(self, topic: str) -> int:
         """How many publishers `topic` has (the graph, looked at once a second per topic at most)."""
