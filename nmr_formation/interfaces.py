@@ -117,6 +117,24 @@ START_LEAD = 1.0              # s: the start stamp lies this far ahead of its pu
 UNMATCHED_KEY = 'unmatched_inputs'        # /diagnostics: subscriptions without a matched publisher (0: ready)
 UNMATCHED_TOPICS_KEY = 'unmatched_topics'  # /diagnostics: their topics
 EXTRA_PUBLISHERS_KEY = 'extra_publishers'  # /diagnostics: more publishers on an input than planned
+MATCHED_OUTPUTS_KEY = 'matched_outputs'    # /diagnostics: 'topic=n ...', the readers each publisher has matched
+UNCOUNTED_OUTPUTS = (DIAGNOSTICS_TOPIC, PARAMETER_EVENTS, ROSOUT)   # infrastructure: not in matched_outputs
+
+
+def format_matched(counts: dict) -> str:
+    """The `matched_outputs` value: 'topic=n' per published topic, space separated, sorted."""
+    return ' '.join(f'{topic}={n}' for topic, n in sorted(counts.items()))
+
+
+def parse_matched(text: str) -> dict:
+    """topic -> readers matched, from a `matched_outputs` value (malformed items are left out)."""
+    out = {}
+    for item in text.split():
+        topic, _, n = item.rpartition('=')
+        if topic and n.isdigit():
+            out[topic] = int(n)
+    return out
+
 
 # -- QoS ---------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)

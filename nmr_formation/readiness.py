@@ -1,8 +1,9 @@
 """When a run is ready to start: `Readiness`, the part of `stack.Stack` that waits for the graph.
 
 Ready means: every planned node is in the ROS graph, every expected publisher/subscriber pair is matched
-there, every node reports on /diagnostics that each of its subscriptions has a matched publisher (the
-DDS-level check: nodes.common.ShellNode._check_matched), and, across hosts, every host's orchestrator has
+there, every node reports on /diagnostics that each of its subscriptions has a matched publisher and that
+each of its publishers has matched the readers the plan gives it (the DDS-level check, in both directions:
+nodes.common.ShellNode._check_matched), and, across hosts, every host's orchestrator has
 published the same scenario digest.  The nodes' reports are read first and the graph is queried only when
 they all say so (a query costs two graph calls per topic).  `not_ready` says, one phrase each, what is
 missing.  A mixin: it uses the Stack's node, specs, pairs, names and digests.
@@ -13,7 +14,7 @@ import time
 
 from .graph_names import PARTICIPANT_PREFIX, UNKNOWN_FQN
 from .host_check import CoordinatorGone
-from .interfaces import node_fqn
+from .interfaces import UNCOUNTED_OUTPUTS, node_fqn
 from .processes import StackError
 
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
@@ -56,10 +57,43 @@ class Readiness:
                 else self.node.get_subscriptions_info_by_topic(topic))
 
     def unconnected(self) -> list[str]:
-        """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription: the
-        DDS-level check behind the graph's (see nodes.common.ShellNode._check_matched; the recorder reports
-        its planned topics, nodes/recorder).  An optional node (the live view) does not hold the run."""
-        return [s.fqn for s in self.specs if s.required and self.unmatched.get(s.fqn) != 0]
+        """Nodes that have not reported (on /diagnostics) a matched publisher for every subscription, or
+        whose publishers have not matched every reader planned for them: the DDS-level check behind the
+        graph's (see nodes.common.ShellNode._check_matched; the recorder reports its planned topics,
+        nodes/recorder).  An optional node (the live view) does not hold the run."""
+        self.outputs_unmatched = self.outputs_short()
+        return [s.fqn for s in self.specs
+                if s.required and (self.unmatched.get(s.fqn) != 0 or s.fqn in self.outputs_unmatched)]
+
+    def planned_readers(self) -> dict:
+        """(publisher FQN, topic) -> how many planned nodes read it: the required subscribers of the pairs
+        whose publisher is a planned node (infrastructure topics left out: UNCOUNTED_OUTPUTS)."""
+        if getattr(self, '_planned_readers', None) is None:
+            nodes = {s.fqn: s for s in self.specs}
+            readers: dict = {}
+            for p in self.pairs:
+                sub = nodes.get(p.subscriber)
+                if p.publisher in nodes and sub is not None and sub.required and p.topic not in UNCOUNTED_OUTPUTS:
+                    readers.setdefault((p.publisher, p.topic), set()).add(p.subscriber)
+            self._planned_readers = {k: len(v) for k, v in readers.items()}
+        return self._planned_readers
+
+    def outputs_short(self) -> dict:
+        """node FQN -> ['topic n of m', ...]: its planned outputs whose publisher has matched fewer readers at
+        the DDS level (its `matched_outputs`) than the plan gives it plus this orchestrator's own
+        subscriptions on the topic.  Discovery runs separately in each direction: a reader can have
+        matched its writer while the writer does not know the reader yet and sends it nothing, and a
+        volatile topic's samples are not sent again.  A reader outside the plan (a viewer) counts too, so
+        it can stand in for a planned one that is missing: the check is necessary, not sufficient."""
+        own: dict = {}
+        for sub in self.node.subscriptions:
+            own[sub.topic_name] = own.get(sub.topic_name, 0) + 1
+        short: dict = {}
+        for (pub, topic), n in self.planned_readers().items():
+            want, have = n + own.get(topic, 0), self.matched_outputs.get(pub, {}).get(topic, 0)
+            if have < want:
+                short.setdefault(pub, []).append(f'{topic} {have} of {want}')
+        return short
 
     def check_waiting(self, should_stop, what: str) -> None:
         """One look while waiting until `what` (the graph ready, the start): a dead child or a stop request
@@ -125,9 +159,14 @@ class Readiness:
             what.append(mismatch)
         silent = [n for n in unconnected if n not in self.unmatched]
         waiting = [f'{n} ({self.unmatched_topics.get(n) or self.unmatched[n]})'
-                   for n in unconnected if n in self.unmatched]
+                   for n in unconnected if self.unmatched.get(n, 0) != 0]
         if waiting:
             what.append(f'nodes without a matched publisher for every subscription: {", ".join(waiting)}')
+        short = getattr(self, 'outputs_unmatched', {})
+        writers = [f'{n} ({", ".join(short[n])} readers matched)' for n in unconnected
+                   if n in self.unmatched and n in short]
+        if writers:
+            what.append(f'nodes whose publishers have not matched every planned reader: {", ".join(writers)}')
         if silent:
             what.append(f'nodes that never reported on /diagnostics: {", ".join(silent)}')
         absent = self.hosts_absent(missing_nodes)

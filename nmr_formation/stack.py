@@ -15,8 +15,9 @@ import sys
 import time
 from pathlib import Path
 
-from .interfaces import (DIAGNOSTICS_TOPIC, HOSTS_TOPIC, ORCHESTRATOR, SCENARIO_TOPIC, SNAPSHOT_TOPIC, START_LEAD,
-                         START_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, orchestrator_fqn)
+from .interfaces import (DIAGNOSTICS_TOPIC, HOSTS_TOPIC, MATCHED_OUTPUTS_KEY, ORCHESTRATOR, SCENARIO_TOPIC,
+                         SNAPSHOT_TOPIC, START_LEAD, START_TOPIC, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY,
+                         orchestrator_fqn, parse_matched)
 from .launch_plan import NodeSpec, bag_path, expected_pairs, plan, processes
 from .lockstep_watch import RESUMABLE, LockstepWatch
 from .network import Transport, check_domain_id, child_env, pick_domain_id
@@ -256,6 +257,7 @@ class Stack(Readiness):
 
         self.unmatched = {}               # node FQN -> its last `unmatched_inputs` (nodes.common.ShellNode)
         self.unmatched_topics = {}        # node FQN -> its last `unmatched_topics`
+        self.matched_outputs = {}         # node FQN -> {topic: readers its publisher has matched}
 
         def on_diagnostics(msg):
             for status in msg.status:
@@ -264,6 +266,8 @@ class Stack(Readiness):
                         self.unmatched[status.name] = int(kv.value)
                     elif kv.key == UNMATCHED_TOPICS_KEY:
                         self.unmatched_topics[status.name] = kv.value
+                    elif kv.key == MATCHED_OUTPUTS_KEY:
+                        self.matched_outputs[status.name] = parse_matched(kv.value)
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics, DIAGNOSTICS_QOS)
         if self.scenario.simulation.clock == 'lockstep':
             self.lockstep = LockstepWatch(self)

@@ -180,6 +180,21 @@ def test_lockstep_recording_names_its_missing_samples(tmp_path):
     assert 'samples_missing' not in summary_from_bag(wall.path)['recording']
 
 
+def test_lockstep_recording_names_samples_missing_at_its_start_and_end(tmp_path):
+    """Every stepping node publishes sample 0: a series that begins late lost its first samples (a writer
+    that had not yet matched the recorder's reader sent it nothing: f3's first 8 errors in CI), and in a
+    whole recording of a run that ran its duration, one that ends before the last sample lost its last."""
+    omit = {'/f3/formation/error': range(8), '/f1/formation/sliding': [199, 200]}
+    bag = bagfactory.write_bag(tmp_path / 'ends', duration=2.0, clock='lockstep', omit_samples=omit)
+    got = summary_from_bag(bag.path)['recording']['samples_missing']
+    assert got == {'/f3/formation/error': {'count': 8, 'first_s': 0.0},
+                   '/f1/formation/sliding': {'count': 2, 'first_s': pytest.approx(1.99)}}, got
+    stopped = bagfactory.write_bag(tmp_path / 'stopped', duration=2.0, clock='lockstep', stop_at=1.0,
+                                   omit_samples={'/f1/formation/sliding': [99, 100]})
+    recording = summary_from_bag(stopped.path)['recording']
+    assert recording['truncated'] and recording['samples_missing'] == {}, recording   # the extent says it
+
+
 @pytest.mark.parametrize('scenario', ['stabilization', 'tracking_circle'])
 def test_single_robot_tasks(tmp_path, scenario):
     made = bagfactory.write_bag(tmp_path / scenario, scenario=REPO / 'config' / f'{scenario}.yaml',

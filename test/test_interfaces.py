@@ -72,3 +72,42 @@ def test_topic_type_of_global_and_robot_topics():
     assert interfaces.topic_type(interfaces.DIAGNOSTICS_TOPIC) == interfaces.T_DIAG
     assert interfaces.topic_type(interfaces.MARKERS_TOPIC) == interfaces.T_MARKERS
     assert interfaces.topic_type('/f1/nothing') is None and interfaces.topic_type('odom') is None
+
+
+def test_matched_outputs_round_trip():
+    counts = {'/f1/pose': 3, '/f1/odom': 0}
+    assert interfaces.parse_matched(interfaces.format_matched(counts)) == counts
+    assert interfaces.parse_matched('/a=1 junk /b=x /c=2') == {'/a': 1, '/c': 2}
+
+
+def test_readiness_waits_for_every_publisher_to_match_its_planned_readers(tmp_path):
+    """A run is not ready while a publisher has matched fewer readers (its `matched_outputs`) than the plan
+    gives it plus the orchestrator's own: the recorder's reader had matched f3's error writer, the writer
+    not yet the reader, and the bag lacked f3's first 8 errors.  `not_ready` names the node and topic."""
+    from pathlib import Path
+    from types import SimpleNamespace
+
+    from nmr_formation.scenario import load_scenario
+    from nmr_formation.stack import Stack
+    scn = load_scenario(Path(__file__).resolve().parents[1] / 'config/v_formation.yaml').with_overrides(
+        clock='lockstep')
+    stack = Stack(scn, tmp_path)
+    stack.node = SimpleNamespace(subscriptions=[SimpleNamespace(topic_name='/f3/formation/error')])
+    readers = stack.planned_readers()
+    assert readers[('/f3/controller', '/f3/formation/error')] == 1           # the recorder
+    assert readers[('/leader/sim', '/leader/cmd_vel_out')] >= 2               # the clock, the recorder, ...
+    assert not any(topic in interfaces.UNCOUNTED_OUTPUTS for _, topic in readers)
+    stack.unmatched = {s.fqn: 0 for s in stack.specs}
+    stack.matched_outputs = {}
+    for (pub, topic), n in readers.items():
+        stack.matched_outputs.setdefault(pub, {})[topic] = n
+    assert stack.unconnected() == ['/f3/controller']                          # the orchestrator's own reader too
+    assert stack.outputs_unmatched == {'/f3/controller': ['/f3/formation/error 1 of 2']}
+    stack.matched_outputs['/f3/controller']['/f3/formation/error'] = 2
+    assert stack.unconnected() == []
+    stack.matched_outputs['/f3/controller']['/f3/formation/error'] = 0
+    assert stack.unconnected() == ['/f3/controller']
+    line = '; '.join(stack.not_ready([], [], stack.unconnected()))
+    assert ('nodes whose publishers have not matched every planned reader: /f3/controller '
+            '(/f3/formation/error 0 of 2 readers matched)') in line, line
+    assert 'without a matched publisher' not in line

@@ -444,6 +444,25 @@ def test_matched_report_reaches_a_late_listener_before_a_sim_time_start(ros):
     assert ros.spin_until(lambda: any(r.get(UNMATCHED_KEY) == '0' for r in reports)), reports
 
 
+def test_a_node_reports_the_readers_its_publishers_have_matched(ros):
+    """`matched_outputs` counts, per published topic, the readers its DDS writer has matched: 0 before a
+    reader exists, 1 and 2 as readers come.  The orchestrator waits on it (readiness.outputs_short): a reader
+    that matched the writer is not yet one the writer sends to."""
+    from nmr_formation.interfaces import MATCHED_OUTPUTS_KEY, parse_matched
+    from nmr_formation.nodes.common import ShellNode
+    node = ros.add_node(ShellNode('shell', [], context=ros.context, namespace='/shell'))
+    node.create_publisher(Pose2D, 'pose', SENSOR_QOS)
+
+    def matched():
+        return parse_matched(node.health.values.get(MATCHED_OUTPUTS_KEY, ''))
+    assert ros.spin_until(lambda: matched().get('/shell/pose') == 0), node.health.values
+    assert '/diagnostics' not in matched() and '/parameter_events' not in matched()
+    ros.probe.create_subscription(Pose2D, '/shell/pose', lambda msg: None, SENSOR_QOS)
+    assert ros.spin_until(lambda: matched().get('/shell/pose') == 1), node.health.values
+    ros.probe.create_subscription(Pose2D, '/shell/pose', lambda msg: None, SENSOR_QOS)
+    assert ros.spin_until(lambda: matched().get('/shell/pose') == 2), node.health.values
+
+
 # -- lockstep: the order of a sample's outputs, and their republication on a resume ---------------------
 
 def _log_publications(node, names, log):

@@ -4,7 +4,7 @@ A truncated recording (a cut file: no footer, a chunk lost, zeros, metadata.yaml
 holds; or a run stopped early) is a result, not an error: `recording_extent` says up to which instant data
 exist and how much of the expected duration (/formation/scenario's, else run.json's) is missing
 (docs/interfaces.md, "Truncated recordings").  A lockstep recording has one message per sample on each
-stamped topic: `sample_gaps` names the samples missing inside a topic's series (`recording`'s
+stamped topic from sample 0 on: `sample_gaps` names the samples missing from a topic's series (`recording`'s
 `samples_missing`; `describe_gaps` the line).  `bag_extent` computes it from an opened bag's scenario, start
 and last odom stamps alone (what `replay` needs); `load_run` from all the data.
 """
@@ -176,19 +176,24 @@ def describe_extent(recording: dict) -> str:
     return f"TRUNCATED recording: {held}; {recording['cause']}"
 
 
-def sample_gaps(series: Sequence, step: float) -> Dict[str, dict]:
+def sample_gaps(series: Sequence, step: float, last_k: Optional[int] = None) -> Dict[str, dict]:
     """topic -> {'count': samples missing, 'first_s': the first of them [s]} for the stamped per-sample
     series of a lockstep recording (`Series`: .t [s after the start], .topic), each on the grid k `step`:
-    the samples k missing between a series' first and its last (an end that comes early is the extent's)."""
+    every stepping node publishes sample 0 (the start) and each one after, so the samples k missing from 0
+    to a series' last, and, with `last_k` (the run's last sample, given when the recording is whole and
+    the run ran its duration), to that one (an end that comes early otherwise is the extent's)."""
     out: Dict[str, dict] = {}
     if not step > 0:
         return out
     for s in series:
         k = np.unique(np.rint(np.asarray(s.t, dtype=float) / step).astype(np.int64))
         k = k[k >= 0]
-        if k.size < 2 or k.size == k[-1] - k[0] + 1:
+        if not k.size:
             continue
-        gone = np.setdiff1d(np.arange(k[0], k[-1] + 1), k)
+        end = k[-1] if last_k is None else max(int(k[-1]), int(last_k))
+        if k.size == end + 1:
+            continue
+        gone = np.setdiff1d(np.arange(0, end + 1), k)
         out[s.topic] = {'count': int(gone.size), 'first_s': float(gone[0] * step)}
     return out
 

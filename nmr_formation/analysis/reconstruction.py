@@ -375,8 +375,11 @@ def load_run(bag_path) -> RunData:
     recording = recording_extent(status, float(t_grid[-1]), expected, source, step,
                                  stop_reason=(run_json or {}).get('stop_reason'))
     if info.get('clock') == 'lockstep':           # one message per sample on every stamped topic
+        whole = (not recording['truncated'] and recording['file_intact']
+                 and recording['run_stop_reason'] in (None, 'duration'))
         recording['samples_missing'] = sample_gaps(
-            [s for s in recorded.values() if _stamped(topics[s.topic])], step)
+            [s for s in recorded.values() if _stamped(topics[s.topic])], step,
+            last_k=int(round(t_grid[-1] / step)) if whole else None)
         if recording['samples_missing']:
             notes.append(describe_gaps(recording))
     columns: Dict[str, np.ndarray] = {'t': t_grid}

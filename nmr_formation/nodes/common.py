@@ -46,7 +46,8 @@ from nmr_formation.interfaces import CLOCK_TOPIC, PARAMETER_EVENTS
 
 MATCH_CHECK_PERIOD = 0.1      # s, until every subscription has a matched publisher
 MATCH_REPORT_PERIOD = 1.0     # s of steady time: the matched report is repeated this often until the start
-from nmr_formation.interfaces import EXTRA_PUBLISHERS_KEY, UNMATCHED_KEY, UNMATCHED_TOPICS_KEY  # noqa: E402
+from nmr_formation.interfaces import (EXTRA_PUBLISHERS_KEY, MATCHED_OUTPUTS_KEY, UNCOUNTED_OUTPUTS,  # noqa: E402
+                                      UNMATCHED_KEY, UNMATCHED_TOPICS_KEY, format_matched)
 PUBLISHER_CHECK_PERIOD = 0.5  # s: how often a node looks for more publishers on its inputs than planned
 PLANNED_PUBLISHERS = 1        # every input topic of the plan has exactly one publisher (launch_plan)
 UNWATCHED_TOPICS = (START_TOPIC, CLOCK_TOPIC, PARAMETER_EVENTS)   # (publishers: the orchestrator, the clock)
@@ -136,6 +137,12 @@ class ShellNode(Node):
         processes have discovered each other, and samples published before they have are never delivered,
         so a node could miss its first inputs after the start.
 
+        `matched_outputs` is the other end: the readers each of its publishers has matched at the DDS level
+        (`get_subscription_count`).  The two processes discover each other's endpoints separately, so a
+        reader that has matched its writer may still be unknown to the writer, which then sends it nothing
+        (the recorder missed a follower's first errors that way); the orchestrator compares these counts
+        with the readers the plan expects (`readiness.Readiness.outputs_short`).
+
         The report is repeated every MATCH_REPORT_PERIOD s of steady time until the start instant is known,
         matched or not: a report published before this node's diagnostics writer has matched the
         orchestrator's reader is lost (the topic is volatile), and under lockstep the Health's own 1 Hz
@@ -148,6 +155,9 @@ class ShellNode(Node):
         unmatched = [sub.topic_name for sub in self.subscriptions if sub.get_publisher_count() == 0]
         self.health.set_value(UNMATCHED_TOPICS_KEY, ' '.join(unmatched))
         self.health.set_value(UNMATCHED_KEY, len(unmatched))
+        self.health.set_value(MATCHED_OUTPUTS_KEY, format_matched(
+            {pub.topic_name: pub.get_subscription_count() for pub in self.publishers
+             if pub.topic_name not in UNCOUNTED_OUTPUTS}))
         now = time.monotonic()
         if now - self._match_reported >= MATCH_REPORT_PERIOD:
             self._match_reported = now
