@@ -24,6 +24,7 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'))
 
 from nmr_formation.scenario import load_scenario  # noqa: E402
+from nmr_formation.allocator import keep_freed_memory  # noqa: E402
 from nmr_formation.batch import simulate_batch  # noqa: E402
 from nmr_formation.sim import Diverged, simulate  # noqa: E402
 
@@ -80,6 +81,7 @@ def main() -> int:
     ap.add_argument('--batch', type=int, default=200)
     ap.add_argument('--seed', type=int, default=1)
     args = ap.parse_args()
+    keep_freed_memory()             # as `nmr-formation sim` and the sweep do (nmr_formation.allocator)
     base = load_scenario(V)
     print(f'python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} cores')
     for fb in ('state', 'output'):

@@ -10,7 +10,8 @@ on the machine inflates wall time; CPU time is the engine's own cost):
      and scaled to the batch;
   3. 30 s of a 1000-robot tree (target <= 10 s); the per-robot loop on 3 s of it, scaled by 10 (the loop's
      cost is linear in time), unless --full.
-Run: make bench   (or: python bench/bench_fleet_sim.py [--repeat N] [--robot-sample K] [--full])
+Run: make bench   (or: python bench/bench_fleet_sim.py [--repeat N] [--robot-sample K] [--full]
+     [--malloc keep|default])
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), '..'
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from bench_core import batch_outcome, random_scenario  # noqa: E402
+from nmr_formation.allocator import keep_freed_memory  # noqa: E402
 from nmr_formation.batch import simulate_batch  # noqa: E402
 from nmr_formation.core.formation import Geometry  # noqa: E402
 from nmr_formation.core.graph import FormationGraph  # noqa: E402
@@ -63,13 +65,17 @@ def tree(n_followers: int, duration: float = 30.0, seed: int = 1, **changes):
                          trajectory={'type': 'line', 'v': 1.0}, duration=duration, **changes)
 
 
+FIRST_CPU: dict = {}        # fn -> CPU [s] of its first call (the one a user of a fresh process waits for)
+
+
 def timed(fn, repeat: int):
     """(best wall [s], CPU of that run [s], result) over `repeat` calls."""
     best = (math.inf, math.nan, None)
-    for _ in range(repeat):
+    for i in range(repeat):
         c0, t0 = time.process_time(), time.perf_counter()
         result = fn()
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        FIRST_CPU.setdefault(fn, cpu)
         if wall < best[0]:
             best = (wall, cpu, result)
     return best
@@ -110,7 +116,12 @@ def main() -> int:
     ap.add_argument('--repeat', type=int, default=3, help='best of N for the vectorised runs')
     ap.add_argument('--robot-sample', type=int, default=10, help='scenarios of the batch timed per robot')
     ap.add_argument('--full', action='store_true', help='run the per-robot loop on the whole 1000-robot tree')
+    ap.add_argument('--malloc', choices=('keep', 'default'), default='keep',
+                    help="keep: glibc keeps freed memory, as `nmr-formation sim` and the sweep set it "
+                         "(nmr_formation.allocator); default: glibc's own thresholds")
     args = ap.parse_args()
+    if args.malloc == 'keep':
+        keep_freed_memory()
     print(f'python {sys.version.split()[0]}, numpy {np.__version__}, {os.cpu_count()} cores; {load()}')
 
     for fb in ('state', 'output'):
@@ -123,13 +134,14 @@ def main() -> int:
               f'{converged(fleet.summary)}')
 
     batch = [random_scenario(seed) for seed in range(1, 201)]
-    wall, cpu, results = timed(lambda: simulate_batch(batch), args.repeat)
+    run_batch = lambda: simulate_batch(batch)  # noqa: E731
+    wall, cpu, results = timed(run_batch, args.repeat)
     ok, diverged = batch_outcome(results)
     k = max(1, min(args.robot_sample, len(batch)))
     rwall, rcpu, loop = timed(lambda: [robot_loop(s) for s in batch[:k]], 1)
     scale = len(batch) / k
     print(f'[batch 200] random V formations, 30 s each, one batch: {wall:.2f} s wall (cpu {cpu:.2f} s; target '
-          f'<= 2.0 s); per-robot loop {rwall * scale:.1f} s (cpu {rcpu * scale:.1f} s; {k} timed, x{scale:g}), '
+          f'<= 2.0 s; the first of {args.repeat}: cpu {FIRST_CPU[run_batch]:.2f} s, malloc {args.malloc}); per-robot loop {rwall * scale:.1f} s (cpu {rcpu * scale:.1f} s; {k} timed, x{scale:g}), '
           f'{rwall * scale / wall:.0f}x; converged {len(ok)}/{len(batch)}, diverged {diverged}, worst {max(ok):.2f} s, median '
           f'{np.median(ok):.2f} s; the loop diverged on {sum(r is None for r in loop)} of its {k}')
 

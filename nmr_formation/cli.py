@@ -106,7 +106,9 @@ def out_claim(args, default, kind: str, source):
 
 
 def cmd_sim(args) -> int:
+    from .allocator import keep_freed_memory
     from .sim import Diverged, format_table, simulate, write_outputs
+    keep_freed_memory()
     scn = _load(args, 'sim')
     warn_infeasible(scn)
     with out_claim(args, f'out/sim_{scn.feedback}', 'sim', scn.path) as out:

@@ -205,9 +205,12 @@ def case_row(case_index: int, values: dict, noise_seed: int, result) -> dict:
 
 def run_chunk(path: str, chunk: list) -> list[dict]:
     """The rows of a chunk of cases [(index, values, noise_seed, raw), ...], run as one `iter_batch`, in
-    index order.  What a Dask worker runs; self-contained (it parses its cases again)."""
+    index order.  What a Dask worker runs; self-contained (it parses its cases again).  The process keeps
+    its freed memory for the next chunk (`allocator.keep_freed_memory`)."""
+    from .allocator import keep_freed_memory
     from .batch import iter_batch
     from .sim import _time_grid
+    keep_freed_memory()
     scenarios = [parse_scenario(raw, path) for _, _, _, raw in chunk]
     longest = max(_time_grid(s)[1] for s in scenarios)
     max_robots = max(max(len(s.robots) for s in scenarios), bounds.value('max_sim_samples') // longest)
