@@ -65,17 +65,13 @@ def tree(n_followers: int, duration: float = 30.0, seed: int = 1, **changes):
                          trajectory={'type': 'line', 'v': 1.0}, duration=duration, **changes)
 
 
-FIRST_CPU: dict = {}        # fn -> CPU [s] of its first call (the one a user of a fresh process waits for)
-
-
 def timed(fn, repeat: int):
     """(best wall [s], CPU of that run [s], result) over `repeat` calls."""
     best = (math.inf, math.nan, None)
-    for i in range(repeat):
+    for _ in range(repeat):
         c0, t0 = time.process_time(), time.perf_counter()
         result = fn()
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        FIRST_CPU.setdefault(fn, cpu)
         if wall < best[0]:
             best = (wall, cpu, result)
     return best
@@ -134,14 +130,13 @@ def main() -> int:
               f'{converged(fleet.summary)}')
 
     batch = [random_scenario(seed) for seed in range(1, 201)]
-    run_batch = lambda: simulate_batch(batch)  # noqa: E731
-    wall, cpu, results = timed(run_batch, args.repeat)
+    wall, cpu, results = timed(lambda: simulate_batch(batch), args.repeat)
     ok, diverged = batch_outcome(results)
     k = max(1, min(args.robot_sample, len(batch)))
     rwall, rcpu, loop = timed(lambda: [robot_loop(s) for s in batch[:k]], 1)
     scale = len(batch) / k
     print(f'[batch 200] random V formations, 30 s each, one batch: {wall:.2f} s wall (cpu {cpu:.2f} s; target '
-          f'<= 2.0 s; the first of {args.repeat}: cpu {FIRST_CPU[run_batch]:.2f} s, malloc {args.malloc}); per-robot loop {rwall * scale:.1f} s (cpu {rcpu * scale:.1f} s; {k} timed, x{scale:g}), '
+          f'<= 2.0 s; malloc {args.malloc}); per-robot loop {rwall * scale:.1f} s (cpu {rcpu * scale:.1f} s; {k} timed, x{scale:g}), '
           f'{rwall * scale / wall:.0f}x; converged {len(ok)}/{len(batch)}, diverged {diverged}, worst {max(ok):.2f} s, median '
           f'{np.median(ok):.2f} s; the loop diverged on {sum(r is None for r in loop)} of its {k}')
 

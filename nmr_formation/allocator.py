@@ -2,9 +2,9 @@
 
 A sample of a vectorised fleet allocates and frees a few dozen arrays of (stages x robots), 100 kB to a
 few MB each.  glibc serves blocks above M_MMAP_THRESHOLD (128 kB at start) with a fresh mmap and returns
-freed heap above M_TRIM_THRESHOLD to the kernel, so every such temporary is page-faulted in again: measured
-here, the first batch of 200 V formations in a process took 800,000 page faults and 2.7 s of system time
-(7.1 s in all, 3.4 s with these settings).  `keep_freed_memory` raises both thresholds, so the process
+freed heap above M_TRIM_THRESHOLD to the kernel, so every such temporary is page-faulted in again until
+glibc raises its thresholds itself (a 200-case sweep: 243,000 page faults, 15,000 with these settings;
+README, "Memory reuse").  `keep_freed_memory` raises both thresholds at once, so the process
 keeps and reuses its freed memory (its peak stays what the run needs).  Only where glibc is the C library
 (elsewhere, nothing happens); process-wide, so it is called by the commands that own their process
 (`nmr-formation sim`, a sweep's chunks) and the benchmarks, never on import.

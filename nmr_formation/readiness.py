@@ -11,6 +11,7 @@ missing.  A mixin: it uses the Stack's node, specs, pairs, names and digests.
 from __future__ import annotations
 
 import time
+from collections import Counter
 
 from .graph_names import PARTICIPANT_PREFIX, UNKNOWN_FQN
 from .host_check import CoordinatorGone
@@ -61,9 +62,9 @@ class Readiness:
         whose publishers have not matched every reader planned for them: the DDS-level check behind the
         graph's (see nodes.common.ShellNode._check_matched; the recorder reports its planned topics,
         nodes/recorder).  An optional node (the live view) does not hold the run."""
-        self.outputs_unmatched = self.outputs_short()
+        short = self.outputs_short()
         return [s.fqn for s in self.specs
-                if s.required and (self.unmatched.get(s.fqn) != 0 or s.fqn in self.outputs_unmatched)]
+                if s.required and (self.unmatched.get(s.fqn) != 0 or s.fqn in short)]
 
     def planned_readers(self) -> dict:
         """(publisher FQN, topic) -> how many planned nodes read it: the required subscribers of the pairs
@@ -85,12 +86,10 @@ class Readiness:
         matched its writer while the writer does not know the reader yet and sends it nothing, and a
         volatile topic's samples are not sent again.  A reader outside the plan (a viewer) counts too, so
         it can stand in for a planned one that is missing: the check is necessary, not sufficient."""
-        own: dict = {}
-        for sub in self.node.subscriptions:
-            own[sub.topic_name] = own.get(sub.topic_name, 0) + 1
+        own = Counter(sub.topic_name for sub in self.node.subscriptions)
         short: dict = {}
         for (pub, topic), n in self.planned_readers().items():
-            want, have = n + own.get(topic, 0), self.matched_outputs.get(pub, {}).get(topic, 0)
+            want, have = n + own[topic], self.matched_outputs.get(pub, {}).get(topic, 0)
             if have < want:
                 short.setdefault(pub, []).append(f'{topic} {have} of {want}')
         return short
@@ -162,7 +161,7 @@ class Readiness:
                    for n in unconnected if self.unmatched.get(n, 0) != 0]
         if waiting:
             what.append(f'nodes without a matched publisher for every subscription: {", ".join(waiting)}')
-        short = getattr(self, 'outputs_unmatched', {})
+        short = self.outputs_short()
         writers = [f'{n} ({", ".join(short[n])} readers matched)' for n in unconnected
                    if n in self.unmatched and n in short]
         if writers:

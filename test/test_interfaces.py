@@ -102,7 +102,7 @@ def test_readiness_waits_for_every_publisher_to_match_its_planned_readers(tmp_pa
     for (pub, topic), n in readers.items():
         stack.matched_outputs.setdefault(pub, {})[topic] = n
     assert stack.unconnected() == ['/f3/controller']                          # the orchestrator's own reader too
-    assert stack.outputs_unmatched == {'/f3/controller': ['/f3/formation/error 1 of 2']}
+    assert stack.outputs_short() == {'/f3/controller': ['/f3/formation/error 1 of 2']}
     stack.matched_outputs['/f3/controller']['/f3/formation/error'] = 2
     assert stack.unconnected() == []
     stack.matched_outputs['/f3/controller']['/f3/formation/error'] = 0
