@@ -161,7 +161,7 @@ class Readiness:
                    for n in unconnected if self.unmatched.get(n, 0) != 0]
         if waiting:
             what.append(f'nodes without a matched publisher for every subscription: {", ".join(waiting)}')
-        short = self.outputs_short()
+        short = self.outputs_short() if unconnected else {}
         writers = [f'{n} ({", ".join(short[n])} readers matched)' for n in unconnected
                    if n in self.unmatched and n in short]
         if writers:
