@@ -1,15 +1,18 @@
 """Scale of the distributed run on this machine, per process layout (`--compose`).
 
-    PYTHONPATH=. .venv/bin/python bench/bench_scale.py [--compose robot fleet fleet:2] [--robots 5 10 20 30]
+    PYTHONPATH=. .venv/bin/python bench/bench_scale.py [--compose node robot fleet fleet:2] [--robots 3 5 7 10 20]
         [--duration 20] [--lockstep 10 20 50 100] [--lockstep-duration 30] [--out DIR]
 
 Wall time: for each layout, generated binary trees (`fleet: {shape: tree, count: N - 1, branching: 2}` under
 config/v_formation.yaml's leader, limits and gains; state feedback, 100 Hz) of growing size, run with
-`nmr-formation run --compose MODE`; a size passes when the run completes (exit 0), every follower is within
-1 cm for the rest of the run (summary.json `settle_1cm_s`) and no controller or sim stopped its robot on a
+`nmr-formation run --compose MODE`.  A size passes (issue 12's criterion) when the run completes (exit 0)
+with nothing lost from the recording; every loop ran at its rate (each sim's odometry and each follower's
+cmd_vel recorded at >= RATE_KEPT of the configured rate, `analysis.extent.loop_rates`); every follower is
+within 1 cm for the rest of the run (summary.json `settle_1cm_s`) by SETTLE_MARGIN times its own settle
+time in the headless reference (`nmr-formation sim`); and no controller or sim stopped its robot on a
 watchdog (/diagnostics state `stopped` / `cmd_timeout` after the start).  The first failing size ends the
-layout: the largest passing one is its figure.  Each row also gives the worst settle time against the
-headless reference's (`nmr-formation sim`), the time to ready and the load average.
+layout: the largest passing one is its figure.  Each row also gives the worst settle time and ratio, the
+slowest loop, the time to ready and the load average.
 
 Lockstep: for each `--lockstep` size, `--clock lockstep --compose fleet`, recorded: the real-time factor
 (run.json), the memory of the run (the largest sum over its process tree of each process's proportional set
@@ -35,10 +38,14 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from nmr_formation.analysis import load_run, watchdog_stops  # noqa: E402
+from nmr_formation.analysis.extent import loop_rates  # noqa: E402
 from nmr_formation.outdir import claim_fresh  # noqa: E402
+from nmr_formation.scenario import load_scenario  # noqa: E402
 
 BASE = ROOT / 'config' / 'v_formation.yaml'
 SETTLE = 0.01          # m
+SETTLE_MARGIN = 1.2    # a follower's wall-time settle time against its headless one (issue 12: +20 %)
+RATE_KEPT = 0.95       # a loop's recorded rate against its configured one that counts as "runs at 100 Hz"
 RUN_TIMEOUT = 900.0    # s of wall time for one wall-clock run
 LOCKSTEP_TIMEOUT = 3600.0   # s for one lockstep run (100 robots: ~20 min here, and its analysis)
 
@@ -123,6 +130,19 @@ def worst_settle(summary: dict) -> tuple:
     return vals[n], n
 
 
+def worst_ratio(summary: dict, ref: dict) -> tuple:
+    """(the largest settle time over the headless one's of any follower, that follower); (None, name) when
+    one never settles."""
+    ratio = {}
+    for name, r in summary['followers'].items():
+        headless_s = ref['followers'][name]['settle_1cm_s']
+        if r['settle_1cm_s'] is None or headless_s is None:
+            return None, name
+        ratio[name] = r['settle_1cm_s'] / max(headless_s, 1e-9)
+    n = max(ratio, key=ratio.get)
+    return ratio[n], n
+
+
 def headless(scn: Path, out: Path, duration: float) -> dict:
     proc = cli('sim', scn, '--feedback', 'state', '--duration', duration, '--out', out)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -144,8 +164,16 @@ def wall_row(scn: Path, out: Path, compose: str, duration: float, ref: dict) -> 
         row['settle_ref'] = max(r['settle_1cm_s'] for r in ref['followers'].values())
         row['final_max_m'] = max(r['final_error_m'] for r in summary['followers'].values())
         row['watchdog'] = sorted(watchdog_stops(load_run(info['bag'])))
-    row['pass'] = (proc.returncode == 0 and row.get('settle') is not None and not row.get('watchdog')
-                   and row.get('final_max_m', 1.0) < SETTLE)
+        ratio, who = worst_ratio(summary, ref)
+        row['settle_ratio'] = None if ratio is None else round(ratio, 3)
+        row['settle_ratio_worst'] = who
+        rates = loop_rates(info['bag'], load_scenario(scn).with_overrides(feedback='state', duration=duration))
+        topic = min(rates, key=lambda t: rates[t][1] / rates[t][2])
+        row['slowest_loop'] = (topic, round(rates[topic][1], 1), rates[topic][2])
+    row['pass'] = (proc.returncode == 0 and row.get('lost') == 'none' and not row.get('watchdog')
+                   and row.get('settle_ratio') is not None and row['settle_ratio'] <= SETTLE_MARGIN
+                   and row.get('final_max_m', 1.0) < SETTLE
+                   and row['slowest_loop'][1] >= RATE_KEPT * row['slowest_loop'][2])
     if row['rc'] not in (0, 1):
         row['stderr'] = proc.stderr[-500:]
     return row
@@ -153,7 +181,6 @@ def wall_row(scn: Path, out: Path, compose: str, duration: float, ref: dict) -> 
 
 def lockstep_row(scn: Path, d: Path, robots: int, duration: float, ready_timeout: float) -> dict:
     from nmr_formation.equality import compare_with_reference
-    from nmr_formation.scenario import load_scenario
     load0, t0 = loadavg(), time.monotonic()
     rc, peak_kb = cli_with_memory('run', scn, '--feedback', 'state', '--clock', 'lockstep', '--compose', 'fleet',
                                   '--duration', duration, '--out', d / 'run', '--no-progress',
@@ -197,12 +224,12 @@ def plot(rows: list, path: Path) -> Path | None:
     axes[1].set(xlabel='robots', ylabel='MB (Pss, whole run)', title='lockstep memory')
     for compose in dict.fromkeys(r['compose'] for r in wall):
         rs = [r for r in wall if r['compose'] == compose]
-        ratio = [(r['settle'] / r['settle_ref']) if r.get('settle') else None for r in rs]
+        ratio = [r.get('settle_ratio') for r in rs]
         axes[2].plot([r['robots'] for r, q in zip(rs, ratio) if q], [q for q in ratio if q], 'o-', label=compose)
         axes[2].plot([r['robots'] for r, q in zip(rs, ratio) if not q], [2.0 for q in ratio if not q], 'x',
                      color=axes[2].lines[-1].get_color(), ms=9)
     axes[2].axhline(1.2, color='#b00', ls=':', lw=1)
-    axes[2].set(xlabel='robots', ylabel='settle / headless settle', title='wall time, 100 Hz (x: never)',
+    axes[2].set(xlabel='robots', ylabel='settle / headless (worst follower)', title='wall time, 100 Hz (x: never)',
                 ylim=(0.9, 2.1))
     axes[2].legend(fontsize=7)
     for ax in axes:
@@ -215,8 +242,8 @@ def plot(rows: list, path: Path) -> Path | None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    ap.add_argument('--compose', nargs='*', default=['robot', 'fleet', 'fleet:2'])
-    ap.add_argument('--robots', nargs='*', type=int, default=[5, 10, 20, 30], help='wall-time sizes (none: skip)')
+    ap.add_argument('--compose', nargs='*', default=['node', 'robot', 'fleet', 'fleet:2'])
+    ap.add_argument('--robots', nargs='*', type=int, default=[3, 5, 7, 10, 20], help='wall-time sizes (none: skip)')
     ap.add_argument('--duration', type=float, default=20.0)
     ap.add_argument('--lockstep', nargs='*', type=int, default=[10, 20, 50, 100])
     ap.add_argument('--lockstep-duration', type=float, default=30.0)

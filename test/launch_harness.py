@@ -26,6 +26,7 @@ from pathlib import Path
 import yaml
 
 from nmr_formation import cpu
+from nmr_formation.analysis.extent import loop_rates
 from nmr_formation.processes import pid_alive
 from nmr_formation.scenario import Scenario, load_scenario, parse_scenario
 from nmr_formation.stack import Stack
@@ -73,16 +74,6 @@ def starvation(busy: float | None, bag, scn: Scenario) -> str | None:
     return f'starved: cores {100 * busy:.0f} % busy, {slowest} at {ratio * due[slowest]:.0f} of {due[slowest]:g} Hz'
 
 
-def loop_rates(bag, scn: Scenario) -> dict:
-    """topic -> (robot, recorded rate [Hz], configured rate) of each robot's loop in the recorded run `bag`:
-    a sim's odometry against the publish rate, a follower's cmd_vel against the control rate."""
-    from nmr_formation.bag import bag_info
-    info = bag_info(bag)
-    loops = {f'/{r.name}/odom': (r.name, scn.simulation.publish_rate) for r in scn.robots}
-    loops.update({f'/{f.name}/cmd_vel': (f.name, scn.control_rate) for f in scn.followers})
-    return {t: (robot, _rate(info.get(t)), configured) for t, (robot, configured) in loops.items()}
-
-
 def held_back(bag, scn: Scenario) -> set:
     """The robots of the recorded run `bag` whose loop ran below KEEP_UP of its rate (`loop_rates`;
     `starvation` says whether the machine, not the code, held them back)."""
@@ -96,13 +87,6 @@ def lagging(rates: dict, configured: dict, control_rate: float) -> tuple[str, fl
     ratio = {t: r / configured.get(t, control_rate) for t, r in rates.items()}
     slowest = min(ratio, key=ratio.get)
     return slowest, ratio[slowest]
-
-
-def _rate(info) -> float:
-    """A topic's recorded rate [Hz] over the span of its messages (bag_info's entry; 0 without one)."""
-    if not info or info['count'] < 2 or info['last_ns'] <= info['first_ns']:
-        return 0.0
-    return (info['count'] - 1) / ((info['last_ns'] - info['first_ns']) * 1e-9)
 
 
 def as_scenario(scenario, out_dir, feedback=None, duration=None) -> Scenario:

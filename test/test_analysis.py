@@ -195,6 +195,22 @@ def test_lockstep_recording_names_samples_missing_at_its_start_and_end(tmp_path)
     assert recording['truncated'] and recording['samples_missing'] == {}, recording   # the extent says it
 
 
+def test_loop_rates_are_the_recorded_rates_of_each_robots_loops(tmp_path):
+    """extent.loop_rates (what bench_scale's "runs at 100 Hz" and the tests' starvation judgement read): each
+    sim's odometry and each follower's cmd_vel, at the rate they were recorded, beside the configured one; a
+    sim that published every other sample shows at half its rate."""
+    from nmr_formation.analysis.extent import loop_rates
+    from nmr_formation.scenario import load_scenario
+    made = bagfactory.write_bag(tmp_path / 'half', duration=2.0, omit_samples={'/f2/odom': range(1, 200, 2)})
+    scn = load_scenario(bagfactory.DEFAULT_SCENARIO)
+    rates = loop_rates(made.path, scn)
+    assert set(rates) == ({f'/{r.name}/odom' for r in scn.robots} | {f'/{f.name}/cmd_vel' for f in scn.followers})
+    for topic, (robot, rate, configured) in rates.items():
+        assert topic.startswith(f'/{robot}/')
+        want = configured / 2 if topic == '/f2/odom' else configured
+        assert rate == pytest.approx(want, rel=0.02), (topic, rate, configured)
+
+
 @pytest.mark.parametrize('scenario', ['stabilization', 'tracking_circle'])
 def test_single_robot_tasks(tmp_path, scenario):
     made = bagfactory.write_bag(tmp_path / scenario, scenario=REPO / 'config' / f'{scenario}.yaml',

@@ -5,7 +5,7 @@ holds; or a run stopped early) is a result, not an error: `recording_extent` say
 exist and how much of the expected duration (/formation/scenario's, else run.json's) is missing
 (docs/interfaces.md, "Truncated recordings").  A lockstep recording has one message per sample on each
 stamped topic from sample 0 on: `sample_gaps` names the samples missing from a topic's series (`recording`'s
-`samples_missing`; `describe_gaps` the line).  `bag_extent` computes it from an opened bag's scenario, start
+`samples_missing`; `describe_gaps` the line).  `loop_rates` gives the rate each robot's loop ran at.  `bag_extent` computes it from an opened bag's scenario, start
 and last odom stamps alone (what `replay` needs); `load_run` from all the data.
 """
 from __future__ import annotations
@@ -17,8 +17,8 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from ..bag import BagStatus, load_message_class
-from ..interfaces import ODOM
+from ..bag import BagStatus, bag_info, load_message_class
+from ..interfaces import CMD_VEL, ODOM
 from .records import T_HEADER, T_ODOM, T_STRING, AnalysisError, first_line, stamp_ns
 
 STOPPED_S = 1.0             # a robot whose odom ends this long before the leader's had stopped publishing
@@ -196,6 +196,23 @@ def sample_gaps(series: Sequence, step: float, last_k: Optional[int] = None) -> 
         gone = np.setdiff1d(np.arange(0, end + 1), k)
         out[s.topic] = {'count': int(gone.size), 'first_s': float(gone[0] * step)}
     return out
+
+
+def recorded_rate(info) -> float:
+    """A topic's recorded rate [Hz] over the span of its messages (`bag.bag_info`'s entry; 0 without one)."""
+    if not info or info['count'] < 2 or info['last_ns'] <= info['first_ns']:
+        return 0.0
+    return (info['count'] - 1) / ((info['last_ns'] - info['first_ns']) * 1e-9)
+
+
+def loop_rates(bag, scn) -> dict:
+    """topic -> (robot, recorded rate [Hz], configured rate) of each robot's loop in the recorded run `bag`
+    of scenario `scn`: a sim's odometry against the publish rate, a follower's cmd_vel against the control
+    rate."""
+    info = bag_info(bag)
+    loops = {f'/{r.name}/{ODOM}': (r.name, scn.simulation.publish_rate) for r in scn.robots}
+    loops.update({f'/{f.name}/{CMD_VEL}': (f.name, scn.control_rate) for f in scn.followers})
+    return {t: (robot, recorded_rate(info.get(t)), configured) for t, (robot, configured) in loops.items()}
 
 
 def describe_gaps(recording: dict) -> str:
