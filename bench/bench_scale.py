@@ -215,8 +215,9 @@ def plot(rows: list, path: Path) -> Path | None:
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.2))
     n = [r['lockstep_robots'] for r in lock]
     axes[0].plot(n, [r['rtf'] for r in lock], 'o-')
-    axes[0].set(xlabel='robots', ylabel='real-time factor', title='lockstep, --compose fleet', xscale='log',
-                yscale='log')
+    axes[0].set(xlabel='robots', ylabel='real-time factor', title='lockstep, --compose fleet')
+    if lock:                                            # a log axis needs positive data
+        axes[0].set(xscale='log', yscale='log')
     axes[1].plot(n, [r['memory_mb'] for r in lock], 'o-')
     for r in lock:
         axes[1].annotate(f" {r['memory_per_robot_mb']:.1f} MB/robot", (r['lockstep_robots'], r['memory_mb']),
