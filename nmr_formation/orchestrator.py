@@ -188,9 +188,11 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
     except ImportError:
         log('note: nmr_formation.analysis is not available: no summary.json, no analysis')
         return True
-    ok = True
+    ok, loaded = True, None
     try:
-        summary = analysis.summary_from_bag(str(stack.bag))
+        run = analysis.load_run(str(stack.bag))
+        summary = analysis.summary_from_run(run)
+        loaded = (run, dict(summary))             # analyze adds its claims to a copy
         path = out_dir / 'summary.json'
         path.write_text(json.dumps(summary, indent=2) + '\n')
         truncated = analysis.describe_extent(summary.get('recording', {}))
@@ -207,7 +209,7 @@ def _finalize(stack: Stack, out_dir: Path, log) -> bool:
         ok = False
     if hasattr(analysis, 'analyze'):
         try:
-            analysis.analyze(str(stack.bag), str(out_dir))
+            analysis.analyze(str(stack.bag), str(out_dir), loaded=loaded)   # the recording read once
         except Exception as exc:     # noqa: BLE001
             log(f'error: analysis of {stack.bag} failed: {exc.__class__.__name__}: {exc}')
             ok = False

@@ -71,6 +71,7 @@ def test_run_state_end_to_end(cli_run):
     assert info['/f4/cmd_vel']['count'] > 0
     summary = json.loads((out / 'summary.json').read_text())
     assert set(summary['followers']) == {'f1', 'f2', 'f3', 'f4'}
+    assert summary['claims'] and (out / 'report.html').is_file()    # the analysis, from the same reading
     run = json.loads((out / 'run.json').read_text())
     assert run['ok'] and all(rc == 0 for rc in run['exit_codes'].values()), run
     assert 0.0 < run['cpu_busy'] <= 1.0, run['cpu_busy']       # the cores over the motion (nmr_formation.cpu)

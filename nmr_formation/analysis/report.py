@@ -176,13 +176,17 @@ def default_out_dir(bag_path) -> Path:
     return Path(os.path.dirname(os.path.abspath(where.directory or where.file)))
 
 
-def analyze(bag_path, out_dir=None, compare: Sequence = ()) -> dict:
+def analyze(bag_path, out_dir=None, compare: Sequence = (), loaded: tuple | None = None) -> dict:
     """Analyse a recording (and optional comparison recordings) into out_dir; returns what was written.
 
-    Each recording is a bag directory or an .mcap file; out_dir defaults to `default_out_dir(bag_path)`."""
+    Each recording is a bag directory or an .mcap file; out_dir defaults to `default_out_dir(bag_path)`.
+    `loaded`: the (RunData, summary) of `bag_path` when the caller has them already (`load_run`,
+    `summary_from_run`: the orchestrator's finalize), so the recording is read once."""
     bag_path = os.fspath(bag_path)
-    run = load_run(bag_path)
-    summary = summary_from_run(run)
+    run, summary = loaded if loaded is not None else (None, None)
+    if run is None:
+        run = load_run(bag_path)
+        summary = summary_from_run(run)
     others = [load_run(os.fspath(p)) for p in compare]
     runs = [(run, summary)] + [(r, summary_from_run(r)) for r in others]
     out = Path(out_dir) if out_dir else default_out_dir(bag_path)
