@@ -119,6 +119,7 @@ UNMATCHED_TOPICS_KEY = 'unmatched_topics'  # /diagnostics: their topics
 EXTRA_PUBLISHERS_KEY = 'extra_publishers'  # /diagnostics: more publishers on an input than planned
 MATCHED_OUTPUTS_KEY = 'matched_outputs'    # /diagnostics: 'topic=n ...', the readers each publisher has matched
 UNCOUNTED_OUTPUTS = (DIAGNOSTICS_TOPIC, PARAMETER_EVENTS, ROSOUT)   # infrastructure: not in matched_outputs
+EVERY_ORCHESTRATOR_READS = (STATUS_TOPIC,)      # every host's orchestrator has a reader (LockstepWatch)
 
 
 def format_matched(counts: dict) -> str:

@@ -15,7 +15,7 @@ from collections import Counter
 
 from .graph_names import PARTICIPANT_PREFIX, UNKNOWN_FQN
 from .host_check import CoordinatorGone
-from .interfaces import UNCOUNTED_OUTPUTS, node_fqn
+from .interfaces import EVERY_ORCHESTRATOR_READS, UNCOUNTED_OUTPUTS, node_fqn
 from .processes import StackError
 
 READY_TIMEOUT = 90.0          # s to wait for the graph: generous, 15 Python processes start on 2 cores
@@ -85,10 +85,19 @@ class Readiness:
         subscriptions on the topic.  Discovery runs separately in each direction: a reader can have
         matched its writer while the writer does not know the reader yet and sends it nothing, and a
         volatile topic's samples are not sent again.  A reader outside the plan (a viewer) counts too, so
-        it can stand in for a planned one that is missing: the check is necessary, not sufficient."""
+        it can stand in for a planned one that is missing: the check is necessary, not sufficient.
+        A topic every host's orchestrator reads (EVERY_ORCHESTRATOR_READS: the lockstep clock's reports)
+        wants one reader per host: a host whose reader the clock's writer never matched would not hear
+        `done` once the clock has exited, transient-local or not."""
         own = Counter(sub.topic_name for sub in self.node.subscriptions)
+        wanted = dict(self.planned_readers())
+        others = len(self.scenario.hosts) - 1 if self.host is not None else 0
+        for s in self.specs:
+            for topic in s.publishes:
+                if topic in EVERY_ORCHESTRATOR_READS and own[topic]:
+                    wanted[(s.fqn, topic)] = wanted.get((s.fqn, topic), 0) + others * own[topic]
         short: dict = {}
-        for (pub, topic), n in self.planned_readers().items():
+        for (pub, topic), n in wanted.items():
             want, have = n + own[topic], self.matched_outputs.get(pub, {}).get(topic, 0)
             if have < want:
                 short.setdefault(pub, []).append(f'{topic} {have} of {want}')

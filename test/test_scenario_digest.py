@@ -2,6 +2,7 @@
 make with it across hosts before the start (host_check.HostDigests).  No ROS."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -140,6 +141,29 @@ def hosts_scenario(tmp_path, name='mh.yaml', **change):
 def host_message(scn, host, compose='node') -> SimpleNamespace:
     return SimpleNamespace(data=json.dumps({'host': host, 'coordinator': host == scn.coordinator,
                                             **scenario_digest(scn, compose)}))
+
+
+def test_readiness_waits_for_the_clock_to_match_every_hosts_orchestrator(tmp_path):
+    """In lockstep every host's orchestrator reads the clock's reports (/formation/lockstep, LockstepWatch)
+    and ends on its `done`: the run is not ready until the clock's writer has matched one reader per host
+    (seen in CI: a host whose reader it never matched did not hear `done` and waited until killed).  On
+    one host, the orchestrator's own reader."""
+    from nmr_formation.interfaces import STATUS_TOPIC
+    from nmr_formation.stack import Stack
+    for host, hosts_want in ((None, 1), ('station', 4), ('base', 4)):
+        scn = (hosts_scenario(tmp_path) if host else load_scenario(V_FORMATION)).with_overrides(clock='lockstep')
+        stack = Stack(scn, tmp_path / f'{host}', host=host)
+        clock = next(s.fqn for s in stack.specs if STATUS_TOPIC in s.publishes)
+        stack.node = SimpleNamespace(subscriptions=[SimpleNamespace(topic_name=STATUS_TOPIC)])
+        stack.unmatched = {s.fqn: 0 for s in stack.specs}
+        stack.matched_outputs = {}
+        for (pub, topic), n in stack.planned_readers().items():
+            stack.matched_outputs.setdefault(pub, {})[topic] = n
+        stack.matched_outputs.setdefault(clock, {})[STATUS_TOPIC] = hosts_want - 1
+        assert stack.outputs_short() == {clock: [f'{STATUS_TOPIC} {hosts_want - 1} of {hosts_want}']}, host
+        assert clock in stack.unconnected()
+        stack.matched_outputs[clock][STATUS_TOPIC] = hosts_want
+        assert stack.outputs_short() == {} and stack.unconnected() == [], host
 
 
 def test_stack_compares_every_host_with_the_coordinator(tmp_path):
